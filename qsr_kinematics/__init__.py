@@ -1,0 +1,1 @@
+"""qsr-kinematics: probabilistic qualitative spatial relations with a kinematic DBN in JAX."""

@@ -1,0 +1,142 @@
+"""Calculi: RCC-5, the paper's 3-tuple QTC and QDC; deterministic relations from the five metrics.
+
+Metric convention (see docs/calculi.md), at step k of one ordered pair (subject 1, object 2):
+  m1 = min distance between the two point sets, m2 = |c1(k) - c2(k)|,
+  m3 = (m2(k) - m2(k-1)) / dt,
+  m4 = (|c1(k-1) - c2(k)| - |c1(k-1) - c2(k-1)|) / dt   (object moves, subject held fixed),
+  m5 = (|c1(k) - c2(k-1)| - |c1(k-1) - c2(k-1)|) / dt   (subject moves, object held fixed),
+with dt = t(k) - t(k-1); the rates are NaN at the first step.
+QTC symbols: q1 <- m5 (subject's motion w.r.t. the fixed object), q2 <- m4, q3 <- m3.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .errors import QSRKError
+
+RCC5 = ("DC", "PO", "EQ", "PP", "PPi")
+RCC3 = ("DC", "PO", "PP")
+QTC_SYMBOLS = ("-", "0", "+")
+QTC27 = tuple(",".join(s) for s in itertools.product(QTC_SYMBOLS, repeat=3))
+QDC_LABELS = ("very_close", "close", "commensurate", "far", "very_far")
+QDC_BOUNDARIES = (0.5, 1.0, 1.5, 2.0)
+METRICS = ("m1", "m2", "m3", "m4", "m5")
+
+
+@dataclass(frozen=True)
+class Thresholds:
+    """Thresholds of the deterministic calculi (SI units).
+
+    contact_distance: m1 at or below this (metres) is contact, so not DC.
+    qtc_dead_zone: a rate with |rate| <= this (m/s) is the QTC symbol "0".
+    qdc_boundaries / qdc_labels: D = labels[i] where boundaries[i-1] <= m2 < boundaries[i].
+    containment: fraction of one object's points inside the other above which it counts as a proper part
+      (used only when the containment columns are given).
+    """
+
+    contact_distance: float = 0.01
+    qtc_dead_zone: float = 0.05
+    qdc_boundaries: tuple[float, ...] = QDC_BOUNDARIES
+    qdc_labels: tuple[str, ...] = QDC_LABELS
+    containment: float = 0.9
+    extra: dict = field(default_factory=dict, compare=False)
+
+    def __post_init__(self):
+        b = tuple(float(x) for x in self.qdc_boundaries)
+        if len(self.qdc_labels) != len(b) + 1:
+            raise QSRKError(
+                f"qdc_labels: expected {len(b) + 1} labels for {len(b)} boundaries, got {len(self.qdc_labels)}"
+            )
+        if any(b2 <= b1 for b1, b2 in zip(b, b[1:], strict=False)):
+            raise QSRKError(f"qdc_boundaries: expected strictly increasing values, got {list(b)}")
+        if self.contact_distance < 0 or self.qtc_dead_zone < 0:
+            raise QSRKError("contact_distance and qtc_dead_zone must be >= 0")
+        object.__setattr__(self, "qdc_boundaries", b)
+        object.__setattr__(self, "qdc_labels", tuple(self.qdc_labels))
+
+
+def centre_rates(t: np.ndarray, c1: np.ndarray, c2: np.ndarray) -> np.ndarray:
+    """m2..m5 from centre trajectories of one pair.
+
+    t: [T] seconds, strictly increasing; c1, c2: [T, dim] centres (NaN rows = object not seen).
+    Returns [T, 4] = (m2, m3, m4, m5); the rates at step 0, or next to a NaN centre, are NaN.
+    """
+    t = np.asarray(t, dtype=float)
+    c1 = np.asarray(c1, dtype=float)
+    c2 = np.asarray(c2, dtype=float)
+    m2 = np.linalg.norm(c1 - c2, axis=-1)
+    out = np.full((len(t), 4), np.nan)
+    out[:, 0] = m2
+    if len(t) > 1:
+        dt = np.diff(t)
+        if np.any(dt <= 0):
+            raise QSRKError("t: expected strictly increasing times")
+        prev1, prev2 = c1[:-1], c2[:-1]
+        d_prev = m2[:-1]
+        out[1:, 1] = (m2[1:] - d_prev) / dt
+        out[1:, 2] = (np.linalg.norm(prev1 - c2[1:], axis=-1) - d_prev) / dt
+        out[1:, 3] = (np.linalg.norm(c1[1:] - prev2, axis=-1) - d_prev) / dt
+    return out
+
+
+def _sign_symbol(rate: np.ndarray, dead_zone: float) -> np.ndarray:
+    rate = np.asarray(rate, dtype=float)
+    sym = np.where(rate > dead_zone, "+", np.where(rate < -dead_zone, "-", "0")).astype(object)
+    sym[np.isnan(rate)] = ""
+    return sym
+
+
+def qtc_from_rates(m3, m4, m5, dead_zone: float = Thresholds.qtc_dead_zone) -> np.ndarray:
+    """QTC labels "q1,q2,q3" with q1 <- m5, q2 <- m4, q3 <- m3 ([N] object array; "" where a rate is NaN)."""
+    q1, q2, q3 = (_sign_symbol(m, dead_zone) for m in (m5, m4, m3))
+    missing = (q1 == "") | (q2 == "") | (q3 == "")
+    lab = np.array([f"{a},{b},{c}" for a, b, c in zip(q1, q2, q3, strict=True)], dtype=object)
+    lab[missing] = ""
+    return lab
+
+
+def qdc_from_distance(m2, boundaries=QDC_BOUNDARIES, labels=QDC_LABELS) -> np.ndarray:
+    """QDC labels from the centre distance ([N] object array; "" where m2 is NaN)."""
+    m2 = np.asarray(m2, dtype=float)
+    idx = np.searchsorted(np.asarray(boundaries, dtype=float), m2, side="right")
+    lab = np.asarray(labels, dtype=object)[np.clip(idx, 0, len(labels) - 1)]
+    lab[np.isnan(m2)] = ""
+    return lab
+
+
+def rcc_from_metrics(m1, contact_distance: float = Thresholds.contact_distance, inside_12=None, inside_21=None,
+                     containment: float = Thresholds.containment) -> np.ndarray:
+    """RCC-5 labels from m1 and, optionally, containment ratios ([N] object array; "" where m1 is NaN).
+
+    DC when m1 > contact_distance, else PO; with the ratios (share of the subject's points inside the object,
+    and the converse) PP / PPi / EQ when one or both exceed `containment`.
+    m1 alone cannot tell PP, PPi or EQ from PO: without ratios every contact is PO.
+    """
+    m1 = np.asarray(m1, dtype=float)
+    lab = np.where(m1 > contact_distance, "DC", "PO").astype(object)
+    if inside_12 is not None and inside_21 is not None:
+        a = np.asarray(inside_12, dtype=float) >= containment
+        b = np.asarray(inside_21, dtype=float) >= containment
+        touching = m1 <= contact_distance
+        lab[touching & a & ~b] = "PP"
+        lab[touching & b & ~a] = "PPi"
+        lab[touching & a & b] = "EQ"
+    lab[np.isnan(m1)] = ""
+    return lab
+
+
+def threshold_labels(metrics: np.ndarray, thresholds: Thresholds | None = None) -> dict[str, np.ndarray]:
+    """The deterministic "thresholds" baseline: {"rcc", "qtc", "qdc"} label arrays from metrics [N, 5]."""
+    th = thresholds or Thresholds()
+    m = np.asarray(metrics, dtype=float)
+    if m.ndim != 2 or m.shape[1] < 5:
+        raise QSRKError(f"metrics: expected shape [N, 5] (m1..m5), got {list(m.shape)}")
+    return {
+        "rcc": rcc_from_metrics(m[:, 0], th.contact_distance),
+        "qtc": qtc_from_rates(m[:, 2], m[:, 3], m[:, 4], th.qtc_dead_zone),
+        "qdc": qdc_from_distance(m[:, 1], th.qdc_boundaries, th.qdc_labels),
+    }

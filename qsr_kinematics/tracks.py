@@ -1,0 +1,190 @@
+"""The metric-track table (long format) and its conversion to padded batches.
+
+One row per (sequence, time step, ordered object pair):
+  sequence (str), t (float s, strictly increasing per sequence and pair), subject, object (str),
+  m1..m5 (float, NaN = missing), any further metric columns, optional label columns (e.g. rcc, qtc, qdc;
+  "" or NaN = unlabelled). See docs/tracks.md.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+import pandas as pd
+
+from .calculi import METRICS
+from .errors import QSRKError
+
+KEY_COLUMNS = ("sequence", "subject", "object")
+
+
+class TrackBatch(NamedTuple):
+    """A padded batch: one batch row per (sequence, subject, object) track.
+
+    metrics: [B, T, M] float32, NaN = missing (also at padded steps).
+    lengths: [B] int32, number of valid steps of each track.
+    labels: [B, T, V] int32, label index per variable, -1 = unlabelled or padded.
+    rows: [B, T] int64, index of the source row in the table, -1 at padded steps.
+    keys: DataFrame [B] of (sequence, subject, object).
+    """
+
+    metrics: np.ndarray
+    lengths: np.ndarray
+    labels: np.ndarray
+    rows: np.ndarray
+    keys: pd.DataFrame
+
+
+def read_tracks(path: str | os.PathLike) -> pd.DataFrame:
+    """Read a track table from .csv or .parquet and check its basic schema."""
+    path = Path(path)
+    if not path.exists():
+        raise QSRKError(f"{path}: no such file")
+    suffix = path.suffix.lower()
+    try:
+        if suffix == ".csv":
+            df = pd.read_csv(path, dtype={c: str for c in KEY_COLUMNS}, keep_default_na=True)
+        elif suffix in (".parquet", ".pq"):
+            df = pd.read_parquet(path)
+        else:
+            raise QSRKError(f"{path}: expected a .csv or .parquet file, got suffix {suffix!r}")
+    except QSRKError:
+        raise
+    except Exception as exc:  # the reader's own message is the useful part
+        raise QSRKError(f"{path}: cannot read track table: {exc}") from exc
+    validate_tracks(df, source=str(path))
+    return df
+
+
+def write_tracks(df: pd.DataFrame, path: str | os.PathLike) -> None:
+    """Write a table to .csv or .parquet atomically (temporary file + rename: nothing half-written)."""
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix not in (".csv", ".parquet", ".pq"):
+        raise QSRKError(f"{path}: expected a .csv or .parquet file name, got suffix {suffix!r}")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    os.close(fd)
+    try:
+        if suffix == ".csv":
+            df.to_csv(tmp, index=False)
+        else:
+            df.to_parquet(tmp, index=False)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _row_label(df: pd.DataFrame, pos: int) -> str:
+    """Human-readable row number (1-based data row, as in a CSV file without its header)."""
+    return f"row {pos + 1}"
+
+
+def validate_tracks(
+    df: pd.DataFrame,
+    metric_columns: Sequence[str] = METRICS,
+    label_sets: Mapping[str, Sequence[str]] | None = None,
+    source: str = "tracks",
+) -> None:
+    """Check a track table; raise QSRKError naming the column, the row and the problem.
+
+    Checks: required columns, numeric metrics, t strictly increasing per (sequence, subject, object), no
+    duplicate rows, and (when label_sets is given) that every non-empty label is one of its column's labels.
+    """
+    required = ["sequence", "t", "subject", "object", *metric_columns]
+    for col in required:
+        if col not in df.columns:
+            raise QSRKError(f"{source}: missing column {col!r} (have {list(df.columns)})")
+    for col in ["t", *metric_columns]:
+        values = pd.to_numeric(df[col], errors="coerce")
+        bad = values.isna() & df[col].notna()
+        if bad.any():
+            pos = int(np.flatnonzero(bad.to_numpy())[0])
+            raise QSRKError(
+                f"{source}: column {col!r}, {_row_label(df, pos)}: expected a number, got {df[col].iloc[pos]!r}"
+            )
+    t = pd.to_numeric(df["t"], errors="coerce").to_numpy(dtype=float)
+    if np.isnan(t).any():
+        pos = int(np.flatnonzero(np.isnan(t))[0])
+        raise QSRKError(f"{source}: column 't', {_row_label(df, pos)}: missing time")
+    keys = df[list(KEY_COLUMNS)].astype(str)
+    dup = pd.concat([keys, df["t"]], axis=1).duplicated(keep="first").to_numpy()
+    if dup.any():
+        pos = int(np.flatnonzero(dup)[0])
+        raise QSRKError(
+            f"{source}: {_row_label(df, pos)}: duplicate row for (sequence, t, subject, object) = "
+            f"({keys.iloc[pos, 0]}, {t[pos]}, {keys.iloc[pos, 1]}, {keys.iloc[pos, 2]})"
+        )
+    group = keys.groupby(list(KEY_COLUMNS), sort=False).ngroup().to_numpy()
+    order = np.lexsort((np.arange(len(df)), group))
+    same = group[order][1:] == group[order][:-1]
+    decreasing = same & (np.diff(t[order]) <= 0)
+    if decreasing.any():
+        pos = int(order[1:][np.flatnonzero(decreasing)[0]])
+        raise QSRKError(
+            f"{source}: column 't', {_row_label(df, pos)}: expected t strictly increasing within sequence "
+            f"{keys.iloc[pos, 0]!r}, pair ({keys.iloc[pos, 1]}, {keys.iloc[pos, 2]}); got {t[pos]} after a later or "
+            "equal time"
+        )
+    for col, labels in (label_sets or {}).items():
+        if col not in df.columns:
+            continue
+        values = _label_strings(df[col])
+        allowed = set(labels) | {""}
+        bad = ~np.isin(values, list(allowed))
+        if bad.any():
+            pos = int(np.flatnonzero(bad)[0])
+            raise QSRKError(
+                f"{source}: column {col!r}, {_row_label(df, pos)}: unknown label {values[pos]!r}; "
+                f"expected one of {list(labels)}"
+            )
+
+
+def _label_strings(column: pd.Series) -> np.ndarray:
+    """Labels as an object array of str, with NaN/None as "" (unlabelled)."""
+    return column.astype(object).where(column.notna(), "").astype(str).to_numpy(dtype=object)
+
+
+def tracks_to_batch(
+    df: pd.DataFrame,
+    metric_columns: Sequence[str] = METRICS,
+    label_sets: Mapping[str, Sequence[str]] | None = None,
+    source: str = "tracks",
+) -> TrackBatch:
+    """Pad a validated table into a TrackBatch (tracks in order of first appearance, steps sorted by t).
+
+    label_sets maps a label column to its labels, in the order of the variables (missing column = unlabelled).
+    """
+    label_sets = dict(label_sets or {})
+    validate_tracks(df, metric_columns, label_sets, source)
+    keys = df[list(KEY_COLUMNS)].astype(str)
+    group = keys.groupby(list(KEY_COLUMNS), sort=False).ngroup().to_numpy()
+    t = pd.to_numeric(df["t"]).to_numpy(dtype=float)
+    order = np.lexsort((t, group))
+    counts = np.bincount(group)
+    n_tracks, max_len = len(counts), int(counts.max()) if len(counts) else 0
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    step = np.arange(len(df)) - np.repeat(starts, counts)
+    g_sorted = group[order]
+    rows = np.full((n_tracks, max_len), -1, dtype=np.int64)
+    rows[g_sorted, step] = order
+    metrics = np.full((n_tracks, max_len, len(metric_columns)), np.nan, dtype=np.float32)
+    values = df[list(metric_columns)].apply(pd.to_numeric).to_numpy(dtype=np.float32)
+    metrics[g_sorted, step] = values[order]
+    labels = np.full((n_tracks, max_len, len(label_sets)), -1, dtype=np.int32)
+    for v, (col, names) in enumerate(label_sets.items()):
+        if col not in df.columns:
+            continue
+        lookup = {name: i for i, name in enumerate(names)}
+        lookup[""] = -1
+        idx = np.array([lookup[s] for s in _label_strings(df[col])], dtype=np.int32)
+        labels[g_sorted, step, v] = idx[order]
+    first = order[starts]
+    track_keys = keys.iloc[first].reset_index(drop=True)
+    return TrackBatch(metrics, counts.astype(np.int32), labels, rows, track_keys)
