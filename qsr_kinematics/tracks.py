@@ -157,7 +157,7 @@ def tracks_to_batch(
     label_sets: Mapping[str, Sequence[str]] | None = None,
     source: str = "tracks",
 ) -> TrackBatch:
-    """Pad a validated table into a TrackBatch (tracks in order of first appearance, steps sorted by t).
+    """Pad a validated table into a TrackBatch (tracks in order of first appearance, steps in row order).
 
     label_sets maps a label column to its labels, in the order of the variables (missing column = unlabelled).
     """
@@ -165,8 +165,7 @@ def tracks_to_batch(
     validate_tracks(df, metric_columns, label_sets, source)
     keys = df[list(KEY_COLUMNS)].astype(str)
     group = keys.groupby(list(KEY_COLUMNS), sort=False).ngroup().to_numpy()
-    t = pd.to_numeric(df["t"]).to_numpy(dtype=float)
-    order = np.lexsort((t, group))
+    order = np.lexsort((np.arange(len(df)), group))
     counts = np.bincount(group)
     n_tracks, max_len = len(counts), int(counts.max()) if len(counts) else 0
     starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
