@@ -1,0 +1,29 @@
+"""QSRlib-compatible deterministic calculi (RCC-2/4/5/8, QTC_B / QTC_C simplified, argd), 2-D and 3-D.
+
+Vectorised over all frames and ordered pairs; 2-D results reproduce QSRlib (strands_qsr_lib v0.4.1) exactly.
+See docs/qsrlib.md.
+"""
+
+from .argd import argd_codes, argd_pairs, parse_argd, sorted_thresholds
+from .output import to_frame, to_qsrlib_json, to_qsrlib_strings
+from .qtc import Chains, chains, distance_rate_symbols, qtc_pairs, qtc_symbols, state_strings
+from .rcc import RCC8_LABELS, RCC_FROM_RCC8, RCC_LABELS, boxes, rcc8_codes, rcc_labels, rcc_pairs
+from .relations import CALCULI, QSRResult, compute
+from .trace import (
+                    Trace,
+                    from_dataframe,
+                    from_json,
+                    from_qsrlib_csv,
+                    from_records,
+                    load_trace,
+                    pair_indices,
+                    to_records,
+)
+
+__all__ = [
+    "CALCULI", "Chains", "QSRResult", "RCC8_LABELS", "RCC_FROM_RCC8", "RCC_LABELS", "Trace", "argd_codes",
+    "argd_pairs", "boxes", "chains", "compute", "distance_rate_symbols", "from_dataframe", "from_json",
+    "from_qsrlib_csv", "from_records", "load_trace", "pair_indices", "parse_argd", "qtc_pairs", "qtc_symbols",
+    "rcc8_codes", "rcc_labels", "rcc_pairs", "sorted_thresholds", "state_strings", "to_frame",
+    "to_qsrlib_json", "to_qsrlib_strings", "to_records",
+]

@@ -1,0 +1,37 @@
+"""Output of a QSRResult: QSRlib's string format (to diff against QSRlib runs) and a label-column DataFrame."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pandas as pd
+
+from .relations import QSRResult
+
+
+def to_qsrlib_strings(result: QSRResult) -> list[str]:
+    """QSRlib's lines "t,a,b,{'calc': 'relation'}", one per row, in the result's order."""
+    head = result.stamp + "," + result.subject + "," + result.object + ",{'" + result.calculus + "': '"
+    return list(head + result.relation + "'}")
+
+
+def to_qsrlib_json(result: QSRResult) -> str:
+    """The JSON list of QSRlib strings (what `qsrk qsrlib` prints)."""
+    return json.dumps(to_qsrlib_strings(result))
+
+
+def to_frame(result: QSRResult, sequence: str = "qsrlib") -> pd.DataFrame:
+    """Label columns: sequence, t, index, subject, object, <calculus> (QSRlib's labels), one row per result row.
+
+    t is the timestamp of the (later) frame; NaN for QTC states inserted by validation. index is the frame
+    (1-based) or, for QTC, the position in the pair's chain.
+    """
+    return pd.DataFrame({
+        "sequence": np.full(len(result), sequence, dtype=object),
+        "t": result.t.astype(float),
+        "index": result.index.astype(np.int64),
+        "subject": result.subject.astype(str),
+        "object": result.object.astype(str),
+        result.calculus: result.relation.astype(str),
+    })
