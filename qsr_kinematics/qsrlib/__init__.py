@@ -5,6 +5,7 @@ See docs/qsrlib.md.
 """
 
 from .argd import argd_codes, argd_pairs, parse_argd, sorted_thresholds
+from .mapping import RCC_TO_PROJECT, project_qdc_argd, to_project_labels
 from .output import to_frame, to_qsrlib_json, to_qsrlib_strings
 from .qtc import Chains, chains, distance_rate_symbols, qtc_pairs, qtc_symbols, state_strings
 from .rcc import RCC8_LABELS, RCC_FROM_RCC8, RCC_LABELS, boxes, rcc8_codes, rcc_labels, rcc_pairs
@@ -21,9 +22,9 @@ from .trace import (
 )
 
 __all__ = [
-    "CALCULI", "Chains", "QSRResult", "RCC8_LABELS", "RCC_FROM_RCC8", "RCC_LABELS", "Trace", "argd_codes",
+    "CALCULI", "Chains", "QSRResult", "RCC8_LABELS", "RCC_FROM_RCC8", "RCC_LABELS", "RCC_TO_PROJECT", "Trace", "argd_codes",
     "argd_pairs", "boxes", "chains", "compute", "distance_rate_symbols", "from_dataframe", "from_json",
-    "from_qsrlib_csv", "from_records", "load_trace", "pair_indices", "parse_argd", "qtc_pairs", "qtc_symbols",
+    "from_qsrlib_csv", "from_records", "load_trace", "pair_indices", "parse_argd", "project_qdc_argd", "qtc_pairs", "qtc_symbols",
     "rcc8_codes", "rcc_labels", "rcc_pairs", "sorted_thresholds", "state_strings", "to_frame",
-    "to_qsrlib_json", "to_qsrlib_strings", "to_records",
+    "to_project_labels", "to_qsrlib_json", "to_qsrlib_strings", "to_records",
 ]
