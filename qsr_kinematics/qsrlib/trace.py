@@ -58,18 +58,19 @@ class Trace:
             raise QSRKError(f"names: expected {c.shape[1]} distinct object names, got {list(names)}")
         if np.any(np.diff(t) <= 0):
             k = int(np.argmax(np.diff(t) <= 0))
-            raise QSRKError(f"times: expected strictly increasing timestamps, got {t[k]!r} then {t[k + 1]!r}")
+            raise QSRKError(f"times: expected strictly increasing timestamps, got {float(t[k])!r} "
+                            f"then {float(t[k + 1])!r}")
         for arr, what in ((c, "centre"), (s, "size")):
             bad = ~np.isfinite(arr)
             if bad.any():
                 f, o, d = (int(i) for i in np.argwhere(bad)[0])
                 axis = "xyz"[d] if what == "centre" else SIZE_COLUMNS[d]
-                raise QSRKError(f"{axis}: expected a finite number for object {names[o]!r} at t={t[f]!r}, "
-                                f"got {arr[f, o, d]!r}")
+                raise QSRKError(f"{axis}: expected a finite number for object {names[o]!r} at t={float(t[f])!r}, "
+                                f"got {float(arr[f, o, d])!r}")
         if np.any(s < 0):
             f, o, d = (int(i) for i in np.argwhere(s < 0)[0])
-            raise QSRKError(f"{SIZE_COLUMNS[d]}: expected a box size >= 0 for object {names[o]!r} at t={t[f]!r}, "
-                            f"got {s[f, o, d]!r}")
+            raise QSRKError(f"{SIZE_COLUMNS[d]}: expected a box size >= 0 for object {names[o]!r} "
+                            f"at t={float(t[f])!r}, got {float(s[f, o, d])!r}")
         object.__setattr__(self, "times", t)
         object.__setattr__(self, "centres", c)
         object.__setattr__(self, "sizes", s)
