@@ -15,6 +15,7 @@ vertical plane through both previous centres, seen from above (+z up), i.e. comp
 
 from __future__ import annotations
 
+import itertools
 from typing import NamedTuple
 
 import numpy as np
@@ -39,10 +40,11 @@ def _symbol(test, sq_norm, q):
     return np.where(far & (test > 0), -1, np.where(far & (test < 0), 1, 0)).astype(np.int8)
 
 
-def qtc_symbols(k_prev, k_now, l_prev, l_now, quantisation_factor: float = 0.0) -> np.ndarray:
+def qtc_symbols(k_prev, k_now, l_prev, l_now, quantisation_factor: float = 0.0, columns: int = 4) -> np.ndarray:
     """QTC_C 4-tuples [..., 4] int8 (k_dist, l_dist, k_side, l_side) of the pairs' motion between two frames.
 
     k_prev, k_now, l_prev, l_now: [..., D] centres (D = 2 or 3), e.g. [steps, pairs, D].
+    columns: 4 (QTC_C) or 2 (QTC_B: the distance symbols only, [..., 2]).
     """
     q = float(quantisation_factor)
     if not q >= 0:
@@ -70,14 +72,20 @@ def qtc_symbols(k_prev, k_now, l_prev, l_now, quantisation_factor: float = 0.0) 
         nl = nl + dz * dz
     elif kp.shape[-1] != 2:
         raise QSRKError(f"centres: expected 2 or 3 coordinates, got {kp.shape[-1]}")
+    if columns == 2:
+        return np.stack([_symbol(tk, nk, q), _symbol(tl, nl, q)], axis=-1)
+    if columns != 4:
+        raise QSRKError(f"columns: expected 2 (QTC_B) or 4 (QTC_C), got {columns!r}")
     sk, nsk = _line_test(kn[..., 0], kn[..., 1], e0x, e0y, e1x, e1y)
     sl, nsl = _line_test(ln[..., 0], ln[..., 1], e1x, e1y, e0x, e0y)
     # QSRlib inverts the side test's sign to get the QTC side symbol.
     return np.stack([_symbol(tk, nk, q), _symbol(tl, nl, q), -_symbol(sk, nsk, q), -_symbol(sl, nsl, q)], axis=-1)
 
 
-def qtc_pairs(centres: np.ndarray, pairs: np.ndarray, quantisation_factor: float = 0.0) -> np.ndarray:
-    """QTC_C symbols [frames - 1, pairs, 4] for every consecutive pair of frames and every ordered pair.
+def qtc_pairs(centres: np.ndarray, pairs: np.ndarray, quantisation_factor: float = 0.0,
+              columns: int = 4) -> np.ndarray:
+    """QTC_C symbols [frames - 1, pairs, 4] (or QTC_B, [frames - 1, pairs, 2] with columns=2) for every
+    consecutive pair of frames and every ordered pair.
 
     centres: [frames, objects, D]; pairs: [P, 2] (subject, object) indices. Step s uses frames s and s + 1.
     """
@@ -85,7 +93,7 @@ def qtc_pairs(centres: np.ndarray, pairs: np.ndarray, quantisation_factor: float
     if c.shape[0] < 2:
         raise QSRKError(f"frames: expected at least 2 frames for QTC, got {c.shape[0]}")
     i, j = pairs[:, 0], pairs[:, 1]
-    return qtc_symbols(c[:-1, i], c[1:, i], c[:-1, j], c[1:, j], quantisation_factor)
+    return qtc_symbols(c[:-1, i], c[1:, i], c[:-1, j], c[1:, j], quantisation_factor, columns)
 
 
 def distance_rate_symbols(centres: np.ndarray, pairs: np.ndarray, dead_zone: float = 0.0) -> np.ndarray:
@@ -177,13 +185,19 @@ def _intermediate(prev: np.ndarray, cur: np.ndarray) -> np.ndarray:
     return ins.astype(np.int8)
 
 
-def state_strings(states: np.ndarray) -> np.ndarray:
-    """"-,0,+"-style strings [R] of int states [R, C]."""
+def state_table(columns: int) -> tuple[str, ...]:
+    """All 3**columns state strings, in the order of `state_codes` ("-,-", "-,0", ..., "+,+")."""
+    return tuple(",".join(t) for t in itertools.product("-0+", repeat=columns))
+
+
+def state_codes(states: np.ndarray) -> np.ndarray:
+    """Base-3 codes [R] (indices into state_table(C)) of int states [R, C]."""
     st = np.asarray(states, dtype=np.int64)
-    if st.shape[0] == 0:
-        return np.array([], dtype=object)
-    parts = SYMBOLS[st + 1]
-    out = parts[:, 0].copy()
-    for c in range(1, st.shape[1]):
-        out = out + "," + parts[:, c]
-    return out
+    return ((st + 1) * (3 ** np.arange(st.shape[1] - 1, -1, -1))).sum(axis=-1)
+
+
+def state_strings(states: np.ndarray) -> np.ndarray:
+    """"-,0,+"-style strings [R] (object array) of int states [R, C]."""
+    st = np.asarray(states, dtype=np.int64).reshape(len(states), -1)
+    # One lookup table of 3**C strings instead of R string concatenations.
+    return np.asarray(state_table(st.shape[1]), dtype=object)[state_codes(st)]

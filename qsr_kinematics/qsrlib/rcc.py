@@ -53,13 +53,22 @@ def rcc8_codes(lo1: np.ndarray, hi1: np.ndarray, lo2: np.ndarray, hi2: np.ndarra
     q = float(quantisation_factor)
     if not q >= 0:
         raise QSRKError(f"quantisation_factor: expected a number >= 0, got {quantisation_factor!r}")
-    a, b, c, d = (np.asarray(x, dtype=float) for x in (lo1, hi1, lo2, hi2))
-    eq = np.all((a == c) & (b == d), axis=-1)
-    dc = np.any((a - q > d + q) | (b + q < c - q), axis=-1)
-    b_in_a = np.all((a <= c) & (b >= d), axis=-1)
-    a_in_b = np.all((a >= c) & (b <= d), axis=-1)
-    same = np.any((np.abs(a - c) <= q) | (np.abs(a - d) <= q) | (np.abs(b - c) <= q) | (np.abs(b - d) <= q), axis=-1)
-    ec = np.any(((c - q <= b + q) & (c - q >= b)) | ((d + q >= a - q) & (d + q <= a)), axis=-1)
+    # Axis first and contiguous: the per-axis any/all become a few elementwise ops on [...] blocks, which is
+    # much faster than reducing over a trailing axis of length 2 or 3.
+    a, b, c, d = (np.ascontiguousarray(np.moveaxis(np.asarray(x, dtype=float), -1, 0)) for x in (lo1, hi1, lo2, hi2))
+    return _rcc8_axis_first(a, b, c, d, q)
+
+
+def _rcc8_axis_first(a, b, c, d, q: float) -> np.ndarray:
+    """rcc8_codes on corners laid out [D, ...]."""
+    aq, bq, cq, dq = a - q, b + q, c - q, d + q  # QSRlib's a - q, b + q, c - q, d + q (same rounding)
+    eq = np.logical_and.reduce((a == c) & (b == d), axis=0)
+    dc = np.logical_or.reduce((aq > dq) | (bq < cq), axis=0)
+    b_in_a = np.logical_and.reduce((a <= c) & (b >= d), axis=0)
+    a_in_b = np.logical_and.reduce((a >= c) & (b <= d), axis=0)
+    same = np.logical_or.reduce((np.abs(a - c) <= q) | (np.abs(a - d) <= q) | (np.abs(b - c) <= q)
+                                | (np.abs(b - d) <= q), axis=0)
+    ec = np.logical_or.reduce(((cq <= bq) & (cq >= b)) | ((dq >= aq) & (dq <= a)), axis=0)
     # np.select takes the first true condition: the same precedence as QSRlib's chain of early returns.
     return np.select(
         [eq, dc, a_in_b & same, b_in_a & same, a_in_b, b_in_a, ec],
@@ -72,9 +81,12 @@ def rcc_pairs(centres: np.ndarray, sizes: np.ndarray, pairs: np.ndarray,
 
     centres, sizes: [frames, objects, D]; pairs: [P, 2] (subject, object) indices.
     """
-    lo, hi = boxes(centres, sizes)
+    q = float(quantisation_factor)
+    if not q >= 0:
+        raise QSRKError(f"quantisation_factor: expected a number >= 0, got {quantisation_factor!r}")
+    lo, hi = (np.ascontiguousarray(x.transpose(2, 0, 1)) for x in boxes(centres, sizes))  # [D, frames, objects]
     i, j = pairs[:, 0], pairs[:, 1]
-    return rcc8_codes(lo[:, i], hi[:, i], lo[:, j], hi[:, j], quantisation_factor)
+    return _rcc8_axis_first(lo[..., i], hi[..., i], lo[..., j], hi[..., j], q)
 
 
 def rcc_labels(codes: np.ndarray, calculus: str = "rcc8") -> np.ndarray:

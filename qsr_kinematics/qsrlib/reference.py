@@ -93,9 +93,9 @@ def _fmt(state) -> str:
     return ",".join("-0+"[s + 1] for s in state)
 
 
-def reference_strings(trace: Trace, calculus: str, quantisation_factor: float = 0.0, validate: bool = True,
-                      no_collapse: bool = False, pairs=None, argd=None) -> list[str]:
-    """QSRlib's lines for `calculus`, computed with one loop iteration per (frame, pair)."""
+def reference_relations(trace: Trace, calculus: str, quantisation_factor: float = 0.0, validate: bool = True,
+                        no_collapse: bool = False, pairs=None, argd=None) -> list[tuple[str, str, str, str]]:
+    """QSRlib's rows (stamp, subject, object, relation), computed with one loop iteration per (frame, pair)."""
     q = float(quantisation_factor)
     idx = [tuple(p) for p in pair_indices(trace.names, pairs).tolist()]
     names, times = trace.names, trace.times.tolist()
@@ -103,22 +103,23 @@ def reference_strings(trace: Trace, calculus: str, quantisation_factor: float = 
     out = []
     if calculus.startswith("rcc"):
         from .rcc import RCC_FROM_RCC8  # the label maps are data, not logic
+        to_calc = dict(zip(_RCC8, RCC_FROM_RCC8[calculus], strict=True))
         for f, t in enumerate(times):
+            stamp = repr(t)
             for i, j in idx:
                 lo1 = [x - w / 2 for x, w in zip(c[f][i], s[f][i], strict=True)]
                 hi1 = [x + w / 2 for x, w in zip(c[f][i], s[f][i], strict=True)]
                 lo2 = [x - w / 2 for x, w in zip(c[f][j], s[f][j], strict=True)]
                 hi2 = [x + w / 2 for x, w in zip(c[f][j], s[f][j], strict=True)]
-                rel = RCC_FROM_RCC8[calculus][_RCC8.index(rcc8_box(lo1, hi1, lo2, hi2, q))]
-                out.append(f"{t!r},{names[i]},{names[j]},{{'{calculus}': '{rel}'}}")
+                out.append((stamp, names[i], names[j], to_calc[rcc8_box(lo1, hi1, lo2, hi2, q)]))
         return out
     if calculus == "argd":
         items = sorted(argd.items(), key=lambda kv: kv[1])
         for f, t in enumerate(times):
+            stamp = repr(t)
             for i, j in idx:
                 d = math.sqrt(sum((u - v) ** 2 for u, v in zip(c[f][i], c[f][j], strict=True)))
-                rel = next((k for k, v in items if d <= v), items[-1][0])
-                out.append(f"{t!r},{names[i]},{names[j]},{{'argd': '{rel}'}}")
+                out.append((stamp, names[i], names[j], next((k for k, v in items if d <= v), items[-1][0])))
         return out
     ncol = 2 if calculus == "qtcbs" else 4
     per_pair = {}
@@ -127,9 +128,14 @@ def reference_strings(trace: Trace, calculus: str, quantisation_factor: float = 
         per_pair[(i, j)] = chain(states, validate, no_collapse)
     longest = max((len(v) for v in per_pair.values()), default=0)
     for k in range(longest):
+        stamp = repr(times[k + 1]) if (no_collapse and not validate) else str(k + 1)
         for i, j in idx:
             ch = per_pair[(i, j)]
             if k < len(ch):
-                stamp = repr(times[k + 1]) if (no_collapse and not validate) else str(k + 1)
-                out.append(f"{stamp},{names[i]},{names[j]},{{'{calculus}': '{_fmt(ch[k])}'}}")
+                out.append((stamp, names[i], names[j], _fmt(ch[k])))
     return out
+
+
+def reference_strings(trace: Trace, calculus: str, **kw) -> list[str]:
+    """QSRlib's lines "t,a,b,{'calc': 'relation'}" of `reference_relations`."""
+    return [f"{t},{a},{b},{{'{calculus}': '{r}'}}" for t, a, b, r in reference_relations(trace, calculus, **kw)]

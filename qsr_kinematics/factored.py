@@ -1,0 +1,233 @@
+"""Factored transition messages: variable elimination over the spec's parent sets, never a dense K x K matrix.
+
+The predict step  a'(z') = sum_z a(z) prod_v T_v(z'_v | z_pa(v))  (and its transpose for backward messages,
+and its (max, +) form for Viterbi) is a tensor-network contraction. A `Plan` fixes, once per spec, the order
+in which the summed axes are eliminated and which CPT factors join at each stage; consecutive stages may be
+fused into one larger contraction (a Kronecker block, e.g. R (x) D per Q for the qsrnet preset), which runs
+faster on CPU than several tiny ones. Axis names: "p<v>" = variable v at t, "n<v>" = variable v at t+1.
+"""
+
+from __future__ import annotations
+
+import math
+import string
+from dataclasses import dataclass
+
+import jax.numpy as jnp
+
+from .spec import ModelSpec
+
+FUSE_FACTOR_BUDGET = 64  # a fused stage's factor may hold at most this many times K entries
+FUSE_COST_RATIO = 3.0    # ... and cost at most this many times the stages it replaces
+
+
+@dataclass(frozen=True)
+class Stage:
+    eliminate: tuple[str, ...]  # axes summed (or maxed) out in this stage
+    factors: tuple[int, ...]    # CPT indices multiplied in at this stage
+    factor_axes: tuple[str, ...]  # axes of the stage's combined factor
+    result_axes: tuple[str, ...]  # axes of the message after the stage (batch axis excluded)
+
+
+@dataclass(frozen=True)
+class Plan:
+    state_axes: tuple[str, ...]
+    out_axes: tuple[str, ...]
+    stages: tuple[Stage, ...]
+    sizes: tuple[tuple[str, int], ...]
+
+    def size(self, axis: str) -> int:
+        return dict(self.sizes)[axis]
+
+    def cost(self) -> int:
+        """Multiply-adds per sequence and step."""
+        sizes = dict(self.sizes)
+        total = 0
+        state = set(self.state_axes)
+        for st in self.stages:
+            total += math.prod(sizes[a] for a in state | set(st.factor_axes))
+            state = set(st.result_axes)
+        return total
+
+
+def factor_axes(spec: ModelSpec, v: int) -> tuple[str, ...]:
+    var = spec.variables[v]
+    return tuple(f"p{spec.index(p)}" for p in var.parents) + (f"n{v}",)
+
+
+def make_plan(spec: ModelSpec, direction: str, fuse: bool = True) -> Plan:
+    """Greedy elimination order (cheapest stage first), then fusion of neighbouring stages.
+
+    direction "forward": message over z_t -> message over z_{t+1}; "backward": the transpose.
+    """
+    nvar = len(spec.variables)
+    sizes = {f"p{v}": n for v, n in enumerate(spec.sizes)} | {f"n{v}": n for v, n in enumerate(spec.sizes)}
+    prev = tuple(f"p{v}" for v in range(nvar))
+    nxt = tuple(f"n{v}" for v in range(nvar))
+    state_axes, out_axes = (prev, nxt) if direction == "forward" else (nxt, prev)
+    f_axes = {v: factor_axes(spec, v) for v in range(nvar)}
+    remaining = set(range(nvar))
+    state = list(state_axes)
+    to_eliminate = list(state_axes)
+    stages: list[Stage] = []
+    while to_eliminate:
+        best = None
+        for a in to_eliminate:
+            fs = tuple(sorted(v for v in remaining if a in f_axes[v]))
+            union = _union(state, [f_axes[v] for v in fs])
+            cost = math.prod(sizes[x] for x in union)
+            if best is None or cost < best[0]:
+                best = (cost, a, fs, union)
+        _, a, fs, union = best
+        remaining -= set(fs)
+        to_eliminate.remove(a)
+        fa = _union([], [f_axes[v] for v in fs])
+        state = [x for x in union if x != a]
+        stages.append(Stage((a,), fs, tuple(fa), tuple(state)))
+    if remaining:  # factors touching no state axis (variables without parents, forward direction)
+        fs = tuple(sorted(remaining))
+        fa = _union([], [f_axes[v] for v in fs])
+        state = _union(state, [fa])
+        stages.append(Stage((), fs, tuple(fa), tuple(state)))
+    plan = Plan(state_axes, out_axes, tuple(stages), tuple(sorted(sizes.items())))
+    return _fuse(plan, spec.num_states) if fuse else plan
+
+
+def _union(first, more) -> list[str]:
+    out = list(first)
+    for axes in more:
+        out.extend(x for x in axes if x not in out)
+    return out
+
+
+def _fuse(plan: Plan, num_states: int) -> Plan:
+    sizes = dict(plan.sizes)
+    stages = list(plan.stages)
+    changed = True
+    while changed:
+        changed = False
+        state = list(plan.state_axes)
+        for i in range(len(stages) - 1):
+            a, b = stages[i], stages[i + 1]
+            fa = _union(list(a.factor_axes), [b.factor_axes])
+            fused_factor = math.prod(sizes[x] for x in fa)
+            before = set(state)
+            cost_a = math.prod(sizes[x] for x in before | set(a.factor_axes))
+            cost_b = math.prod(sizes[x] for x in set(a.result_axes) | set(b.factor_axes))
+            cost_f = math.prod(sizes[x] for x in before | set(fa))
+            if a.eliminate and b.eliminate and fused_factor <= FUSE_FACTOR_BUDGET * num_states \
+                    and cost_f <= FUSE_COST_RATIO * (cost_a + cost_b):
+                elim = a.eliminate + b.eliminate
+                result = [x for x in _union(state, [fa]) if x not in elim]
+                stages[i:i + 2] = [Stage(elim, a.factors + b.factors, tuple(fa), tuple(result))]
+                changed = True
+                break
+            state = list(a.result_axes)
+    return Plan(plan.state_axes, plan.out_axes, tuple(stages), plan.sizes)
+
+
+def stage_factors(plan: Plan, spec: ModelSpec, transitions: tuple, log: bool = False) -> tuple:
+    """Per stage, the product (or, with log=True, the sum of logs) of its CPTs laid out on factor_axes."""
+    out = []
+    letters = _letters(plan)
+    for st in plan.stages:
+        if not st.factors:
+            out.append(None)
+            continue
+        ops = [jnp.log(transitions[v]) if log else transitions[v] for v in st.factors]
+        if len(ops) == 1 and factor_axes(spec, st.factors[0]) == st.factor_axes:
+            out.append(ops[0])
+            continue
+        if log:
+            total = 0.0
+            for v, op in zip(st.factors, ops, strict=True):
+                total = total + _expand(op, factor_axes(spec, v), st.factor_axes, plan)
+            out.append(total)
+        else:
+            subs = ",".join("".join(letters[x] for x in factor_axes(spec, v)) for v in st.factors)
+            out.append(jnp.einsum(f"{subs}->{''.join(letters[x] for x in st.factor_axes)}", *ops))
+    return tuple(out)
+
+
+def _letters(plan: Plan) -> dict[str, str]:
+    names = [a for a, _ in plan.sizes]
+    return {a: string.ascii_letters[i + 1] for i, a in enumerate(names)}  # "a" is the batch letter
+
+
+def _expand(x, axes, target, plan):
+    """Transpose/broadcast x with named `axes` to the named `target` axes (size-1 for absent ones)."""
+    perm = [axes.index(a) for a in target if a in axes]
+    x = jnp.transpose(x, perm)
+    shape = [plan.size(a) if a in axes else 1 for a in target]
+    return x.reshape(shape)
+
+
+def sum_product(plan: Plan, factors: tuple, message: jnp.ndarray) -> jnp.ndarray:
+    """message [B, *sizes(state_axes)] -> [B, *sizes(out_axes)]."""
+    letters = _letters(plan)
+    axes = list(plan.state_axes)
+    x = message
+    for st, f in zip(plan.stages, factors, strict=True):
+        res = list(st.result_axes)
+        if f is None:
+            x = jnp.sum(x, axis=tuple(1 + axes.index(a) for a in st.eliminate))
+        else:
+            lhs = "a" + "".join(letters[a] for a in axes)
+            rhs = "".join(letters[a] for a in st.factor_axes)
+            out = "a" + "".join(letters[a] for a in res)
+            x = jnp.einsum(f"{lhs},{rhs}->{out}", x, f)
+        axes = res
+    perm = [0] + [1 + axes.index(a) for a in plan.out_axes]
+    return jnp.transpose(x, perm)
+
+
+def max_product(plan: Plan, log_factors: tuple, log_message: jnp.ndarray):
+    """(max, +) predict: log_message [B, *state sizes] -> ([B, *out sizes], backpointers [B, *out sizes]).
+
+    The backpointer is the joint index (C order over the state axes) of the maximising previous state.
+    """
+    axes = list(plan.state_axes)
+    x = log_message
+    pointers = []
+    for st, f in zip(plan.stages, log_factors, strict=True):
+        keep = [a for a in st.result_axes]
+        union = keep + list(st.eliminate)
+        xb = _expand_batched(x, axes, union, plan)
+        if f is not None:
+            xb = xb + _expand(f, st.factor_axes, union, plan)[None]
+        xb = jnp.broadcast_to(xb, (x.shape[0],) + tuple(plan.size(a) for a in union))
+        if st.eliminate:
+            flat = xb.reshape(xb.shape[: 1 + len(keep)] + (-1,))
+            pointers.append(jnp.argmax(flat, axis=-1).astype(jnp.int32))
+            x = jnp.max(flat, axis=-1)
+        else:
+            pointers.append(None)
+            x = xb
+        axes = keep
+    perm = [0] + [1 + axes.index(a) for a in plan.out_axes]
+    x = jnp.transpose(x, perm)
+    # Compose the stage pointers into one joint backpointer per output state.
+    out_shape = tuple(plan.size(a) for a in plan.out_axes)
+    batch = x.shape[0]
+    grids = jnp.meshgrid(*[jnp.arange(n, dtype=jnp.int32) for n in out_shape], indexing="ij")
+    known = {a: jnp.broadcast_to(g, (batch,) + out_shape) for a, g in zip(plan.out_axes, grids, strict=True)}
+    b_idx = jnp.arange(batch, dtype=jnp.int32).reshape((batch,) + (1,) * len(out_shape))
+    for st, ptr in zip(reversed(plan.stages), reversed(pointers), strict=True):
+        if ptr is None:
+            continue
+        flat = ptr[(b_idx,) + tuple(known[a] for a in st.result_axes)]
+        for a in reversed(st.eliminate):
+            n = plan.size(a)
+            known[a] = flat % n
+            flat = flat // n
+    joint = jnp.zeros((batch,) + out_shape, jnp.int32)
+    for a in plan.state_axes:
+        joint = joint * plan.size(a) + known[a]
+    return x, joint
+
+
+def _expand_batched(x, axes, target, plan):
+    perm = [0] + [1 + axes.index(a) for a in target if a in axes]
+    x = jnp.transpose(x, perm)
+    shape = [x.shape[0]] + [plan.size(a) if a in axes else 1 for a in target]
+    return x.reshape(shape)

@@ -1,0 +1,114 @@
+"""An independent brute-force reference: the dense joint HMM of a spec, in numpy float64.
+
+Built by enumerating every joint state and every transition; emissions from scipy's multivariate normal on
+the observed metrics. Only for small specs (K up to a few hundred).
+"""
+
+import itertools
+
+import numpy as np
+from scipy.stats import multivariate_normal
+
+
+def dense_model(spec, params):
+    sizes = spec.sizes
+    states = list(itertools.product(*[range(n) for n in sizes]))
+    k = len(states)
+    parents = [[spec.index(p) for p in var.parents] for var in spec.variables]
+    trans = np.ones((k, k))
+    for i, z in enumerate(states):
+        for j, z2 in enumerate(states):
+            for v in range(len(sizes)):
+                trans[i, j] *= float(np.asarray(params.transitions[v])[tuple(z[u] for u in parents[v]) + (z2[v],)])
+    if spec.initial == "joint":
+        init = np.asarray(params.initial[0], dtype=float).reshape(-1)
+    else:
+        init = np.array([np.prod([float(params.initial[v][z[v]]) for v in range(len(sizes))]) for z in states])
+    allowed = np.ones(k)
+    for zero in spec.state_zeros:
+        for i, z in enumerate(states):
+            if all(spec.variables[spec.index(n)].labels[z[spec.index(n)]] == lab for n, lab in zero.state.items()):
+                allowed[i] = 0.0
+    return states, init * allowed, trans * allowed[None, :]
+
+
+def full_cov(kind, cov, d):
+    cov = np.asarray(cov, dtype=float)
+    if kind == "full":
+        return cov
+    if kind == "diag":
+        return np.eye(d) * cov[..., None, :]
+    if kind == "tied":
+        return cov
+    return np.eye(d) * cov[..., None, None]
+
+
+def emission_loglik(spec, params, states, x):
+    """x [T, M] (NaN missing) -> [T, K]."""
+    cols = spec.metric_columns
+    out = np.zeros((x.shape[0], len(states)))
+    for g, group in enumerate(spec.observations):
+        idx = [cols.index(m) for m in group.metrics]
+        given = [spec.index(n) for n in group.given]
+        d = len(idx)
+        mean = np.asarray(params.observations[g].mean, dtype=float)
+        cov = full_cov(group.covariance, params.observations[g].cov, d)
+        for t in range(x.shape[0]):
+            xo = x[t, idx]
+            o = ~np.isnan(xo)
+            if not o.any():
+                continue
+            for i, z in enumerate(states):
+                cfg = tuple(z[u] for u in given)
+                c = cov if group.covariance == "tied" else cov[cfg]
+                out[t, i] += multivariate_normal.logpdf(xo[o], mean[cfg][o], c[np.ix_(o, o)])
+    return out
+
+
+def forward_backward(init, trans, ll):
+    """Returns (loglik, filtered [T, K], smoothed [T, K]) with scaled messages in float64."""
+    t_len, k = ll.shape
+    shift = ll.max(axis=1, keepdims=True)
+    e = np.exp(ll - shift)
+    alpha = np.zeros((t_len, k))
+    c = np.zeros(t_len)
+    a = init * e[0]
+    c[0] = a.sum()
+    alpha[0] = a / c[0]
+    for t in range(1, t_len):
+        a = (alpha[t - 1] @ trans) * e[t]
+        c[t] = a.sum()
+        alpha[t] = a / c[t]
+    beta = np.ones((t_len, k))
+    for t in range(t_len - 2, -1, -1):
+        b = trans @ (e[t + 1] * beta[t + 1])
+        beta[t] = b / c[t + 1]
+    gamma = alpha * beta
+    gamma /= gamma.sum(axis=1, keepdims=True)
+    return float(np.sum(np.log(c) + shift[:, 0])), alpha, gamma
+
+
+def viterbi(init, trans, ll):
+    """Returns (path [T], its log joint probability)."""
+    with np.errstate(divide="ignore"):
+        lt, li = np.log(trans), np.log(init)
+    t_len, k = ll.shape
+    delta = li + ll[0]
+    ptr = np.zeros((t_len, k), dtype=int)
+    for t in range(1, t_len):
+        s = delta[:, None] + lt
+        ptr[t] = s.argmax(axis=0)
+        delta = s.max(axis=0) + ll[t]
+    path = np.zeros(t_len, dtype=int)
+    path[-1] = delta.argmax()
+    for t in range(t_len - 1, 0, -1):
+        path[t - 1] = ptr[t, path[t]]
+    return path, float(delta.max())
+
+
+def path_log_prob(init, trans, ll, path):
+    with np.errstate(divide="ignore"):
+        lp = np.log(init[path[0]]) + ll[0, path[0]]
+        for t in range(1, len(path)):
+            lp += np.log(trans[path[t - 1], path[t]]) + ll[t, path[t]]
+    return float(lp)
