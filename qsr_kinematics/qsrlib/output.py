@@ -12,8 +12,12 @@ from .relations import QSRResult
 
 def to_qsrlib_strings(result: QSRResult) -> list[str]:
     """QSRlib's lines "t,a,b,{'calc': 'relation'}", one per row, in the result's order."""
-    head = result.stamp + "," + result.subject + "," + result.object + ",{'" + result.calculus + "': '"
-    return list(head + result.relation + "'}")
+    names, calc = result.names, result.calculus
+    # Everything after the stamp depends only on (pair, label): build that table once, then one
+    # concatenation per row.
+    tail = np.array([[f",{names[i]},{names[j]},{{'{calc}': '{lab}'}}" for lab in result.labels]
+                     for i, j in result.pairs.tolist()], dtype=object).reshape(len(result.pairs), len(result.labels))
+    return (result.stamp + tail[result.pair, result.code]).tolist()
 
 
 def to_qsrlib_json(result: QSRResult) -> str:

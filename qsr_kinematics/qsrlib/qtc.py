@@ -15,6 +15,7 @@ vertical plane through both previous centres, seen from above (+z up), i.e. comp
 
 from __future__ import annotations
 
+import functools
 import itertools
 from typing import NamedTuple
 
@@ -110,13 +111,19 @@ class Chains(NamedTuple):
 
     pair: [R] index into the pairs; seq: [R] 1-based position in the pair's chain;
     step: [R] the step (0-based, frames step and step + 1) a state came from, -1 for states inserted by
-    validation; states: [R, C] int8.
+    validation; code: [R] state codes (indices into state_table(columns)); columns: C (2 or 4).
     """
 
     pair: np.ndarray
     seq: np.ndarray
     step: np.ndarray
-    states: np.ndarray
+    code: np.ndarray
+    columns: int
+
+    @property
+    def states(self) -> np.ndarray:
+        """[R, C] int8 symbols of the states."""
+        return _state_array(self.columns)[self.code]
 
 
 def chains(symbols: np.ndarray, validate: bool = True, no_collapse: bool = False) -> Chains:
@@ -127,42 +134,58 @@ def chains(symbols: np.ndarray, validate: bool = True, no_collapse: bool = False
     sym = np.asarray(symbols, dtype=np.int8)
     if sym.ndim != 3:
         raise QSRKError(f"symbols: expected shape [steps, pairs, C], got {list(sym.shape)}")
-    s_n, p_n, _ = sym.shape
-    keep = np.ones((s_n, p_n), dtype=bool)
+    return chain_codes(state_codes(sym), sym.shape[-1], validate, no_collapse)
+
+
+def chain_codes(codes: np.ndarray, columns: int, validate: bool = True, no_collapse: bool = False) -> Chains:
+    """`chains` on state codes [steps, pairs] (see state_codes); the work is on one int per state, and the
+    CND's intermediate state is a lookup in a [3**C, 3**C] transition table."""
+    codes = np.asarray(codes, dtype=np.int64)
+    s_n, p_n = codes.shape
+    keep = np.ones((p_n, s_n), dtype=bool)  # pair-major, so np.nonzero walks each pair's chain in order
     if not no_collapse and s_n > 1:
-        keep[1:] = np.any(sym[1:] != sym[:-1], axis=-1)
-    pair, step = np.nonzero(keep.T)  # pair-major, then step order
-    states = sym[step, pair]
+        keep[:, 1:] = (codes[1:] != codes[:-1]).T
+    pair, step = np.nonzero(keep)
+    cur = codes[step, pair]
+    if not validate:
+        return Chains(pair, _positions(pair, p_n), step, cur, columns)
     first = np.ones(len(pair), dtype=bool)
     first[1:] = pair[1:] != pair[:-1]
-    if not validate:
-        seq = _positions(pair, np.ones(len(pair), dtype=np.int64))
-        return Chains(pair, seq, step, states)
-    insert = _intermediate(np.roll(states, 1, axis=0), states)
-    needs = ~first & np.any(insert != states, axis=-1)
+    prev = np.roll(cur, 1)
+    ins = _transition_table(columns)[prev, cur]
+    needs = ~first & (ins != cur)
     # Each kept state emits [inserted state,] state; interleave them with one scatter.
-    count = 1 + needs.astype(np.int64)
-    end = np.cumsum(count)
+    end = np.cumsum(1 + needs)
     total = int(end[-1]) if len(end) else 0
-    out_pair = np.repeat(pair, count)
+    out_pair = np.repeat(pair, 1 + needs)
     out_step = np.full(total, -1, dtype=np.int64)
-    out_states = np.empty((total, sym.shape[-1]), dtype=np.int8)
+    out_code = np.empty(total, dtype=np.int64)
     out_step[end - 1] = step
-    out_states[end - 1] = states
-    out_states[end[needs] - 2] = insert[needs]
-    seq = _positions(out_pair, np.ones(total, dtype=np.int64))
-    return Chains(out_pair, seq, out_step, out_states)
+    out_code[end - 1] = cur
+    out_code[end[needs] - 2] = ins[needs]
+    return Chains(out_pair, _positions(out_pair, p_n), out_step, out_code, columns)
 
 
-def _positions(group: np.ndarray, ones: np.ndarray) -> np.ndarray:
-    """1-based position of each element within its run of equal `group` values ([R] -> [R])."""
-    if len(group) == 0:
-        return ones
-    csum = np.cumsum(ones)
-    start = np.ones(len(group), dtype=bool)
-    start[1:] = group[1:] != group[:-1]
-    base = np.maximum.accumulate(np.where(start, csum - 1, 0))
-    return csum - base
+def _positions(group: np.ndarray, n_groups: int) -> np.ndarray:
+    """1-based position of each element within its group, for `group` sorted ascending ([R] -> [R])."""
+    counts = np.bincount(group, minlength=n_groups)
+    starts = np.cumsum(counts) - counts
+    return np.arange(len(group)) - np.repeat(starts, counts) + 1
+
+
+@functools.cache
+def _state_array(columns: int) -> np.ndarray:
+    """[3**C, C] int8: the symbols of every state code."""
+    return np.array(list(itertools.product((-1, 0, 1), repeat=columns)), dtype=np.int8).reshape(-1, columns)
+
+
+@functools.cache
+def _transition_table(columns: int) -> np.ndarray:
+    """[3**C, 3**C] code of the state QSRlib inserts between states prev and cur (cur itself if legal)."""
+    states = _state_array(columns)
+    n = len(states)
+    ins = _intermediate(np.repeat(states, n, axis=0), np.tile(states, (n, 1)))
+    return state_codes(ins).reshape(n, n)
 
 
 def _intermediate(prev: np.ndarray, cur: np.ndarray) -> np.ndarray:
@@ -191,9 +214,12 @@ def state_table(columns: int) -> tuple[str, ...]:
 
 
 def state_codes(states: np.ndarray) -> np.ndarray:
-    """Base-3 codes [R] (indices into state_table(C)) of int states [R, C]."""
-    st = np.asarray(states, dtype=np.int64)
-    return ((st + 1) * (3 ** np.arange(st.shape[1] - 1, -1, -1))).sum(axis=-1)
+    """Base-3 codes [...] (indices into state_table(C)) of int states [..., C], first symbol most significant."""
+    st = np.asarray(states)
+    code = np.zeros(st.shape[:-1], dtype=np.int64)
+    for c in range(st.shape[-1]):  # C <= 4 column passes; cheaper than a reduction over a short last axis
+        code = code * 3 + (st[..., c] + 1)
+    return code
 
 
 def state_strings(states: np.ndarray) -> np.ndarray:

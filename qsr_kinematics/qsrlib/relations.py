@@ -10,7 +10,7 @@ import numpy as np
 
 from ..errors import QSRKError
 from .argd import argd_codes, sorted_thresholds
-from .qtc import N_COLUMNS, chains, distance_rate_symbols, qtc_pairs, state_codes, state_table
+from .qtc import N_COLUMNS, chain_codes, distance_rate_symbols, qtc_pairs, state_codes, state_table
 from .rcc import RCC_FROM_RCC8, rcc_pairs
 from .trace import Trace, pair_indices
 
@@ -124,9 +124,9 @@ def _qtc(trace, calculus, q, validate, no_collapse, idx) -> QSRResult:
         raise QSRKError(f"frames: expected at least 2 frames for QTC, got {len(trace.times)}")
     block = max(1, BLOCK_CELLS // max(len(idx), 1))
     s_n = len(trace.times) - 1
-    sym = np.concatenate([qtc_pairs(trace.centres[k:k + block + 1], idx, q, columns=ncol)
-                          for k in range(0, s_n, block)])
-    ch = chains(sym, validate=validate, no_collapse=no_collapse)
+    codes = np.concatenate([state_codes(qtc_pairs(trace.centres[k:k + block + 1], idx, q, columns=ncol))
+                            for k in range(0, s_n, block)])
+    ch = chain_codes(codes, ncol, validate=validate, no_collapse=no_collapse)
     # QSRlib's print order: by stamp (chain position), then pair.
     order = np.lexsort((ch.pair, ch.seq))
     pair, seq, step = ch.pair[order], ch.seq[order], ch.step[order]
@@ -135,5 +135,5 @@ def _qtc(trace, calculus, q, validate, no_collapse, idx) -> QSRResult:
     frame_aligned = no_collapse and not validate
     q3 = distance_rate_symbols(trace.centres, idx, q)[step, pair] if frame_aligned else None
     params = {"quantisation_factor": q, "validate": validate, "no_collapse": no_collapse}
-    return QSRResult(calculus, params, trace.names, idx, pair, seq, t, state_codes(ch.states[order]),
+    return QSRResult(calculus, params, trace.names, idx, pair, seq, t, ch.code[order],
                      state_table(ncol), stamp_is_index=not frame_aligned, q3=q3)
