@@ -54,7 +54,7 @@ def _semantic_mean(spec: ModelSpec, group_metrics, given, config, rng) -> np.nda
         m1 = max(centre - 0.3, 0.08)
     else:
         m1 = 0.0
-    m2 = 0.02 if rcc == "EQ" else (min(centre, 0.3) if rcc in ("PP", "PPi") else centre)
+    m2 = centre  # m1 cannot tell PO, PP, PPi and EQ apart; only the dynamics can
     sym = _qtc_symbols(labels["qtc"]) if "qtc" in labels else None
     rate = {"-": -RATE, "0": 0.0, "+": RATE}
     q1, q2, q3 = sym if sym else ("0", "0", "0")

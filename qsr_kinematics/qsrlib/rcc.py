@@ -8,6 +8,8 @@ QSRlib's rule (2-D), applied per axis and combined with any/all so it holds for 
   ec    on some axis the gap is in [q, 2q] (QSRlib's "quantisation edges overlap, boxes do not");
   po    otherwise.
 The tests are QSRlib's, in its order and with its float expressions, so 2-D results match it bit for bit.
+3-D: when both boxes have no z-extent and the same z (2-D data in a 3-D trace), the z-axis is ignored, so
+the answer is the 2-D one.
 """
 
 from __future__ import annotations
@@ -66,9 +68,16 @@ def _rcc8_axis_first(a, b, c, d, q: float) -> np.ndarray:
     dc = np.logical_or.reduce((aq > dq) | (bq < cq), axis=0)
     b_in_a = np.logical_and.reduce((a <= c) & (b >= d), axis=0)
     a_in_b = np.logical_and.reduce((a >= c) & (b <= d), axis=0)
-    same = np.logical_or.reduce((np.abs(a - c) <= q) | (np.abs(a - d) <= q) | (np.abs(b - c) <= q)
-                                | (np.abs(b - d) <= q), axis=0)
-    ec = np.logical_or.reduce(((cq <= bq) & (cq >= b)) | ((dq >= aq) & (dq <= a)), axis=0)
+    same = (np.abs(a - c) <= q) | (np.abs(a - d) <= q) | (np.abs(b - c) <= q) | (np.abs(b - d) <= q)
+    ec = ((cq <= bq) & (cq >= b)) | ((dq >= aq) & (dq <= a))
+    if len(a) == 3:
+        # Both boxes flat (no z-extent) at the same height: 2-D data placed in a 3-D trace. That z-axis says
+        # nothing, so it must not make the boxes touch (ec) or share a face (tpp); the rest already holds.
+        flat = (a[2] == b[2]) & (c[2] == d[2]) & (a[2] == c[2])
+        same[2] &= ~flat
+        ec[2] &= ~flat
+    same = np.logical_or.reduce(same, axis=0)
+    ec = np.logical_or.reduce(ec, axis=0)
     # np.select takes the first true condition: the same precedence as QSRlib's chain of early returns.
     return np.select(
         [eq, dc, a_in_b & same, b_in_a & same, a_in_b, b_in_a, ec],

@@ -22,13 +22,15 @@ def rcc8_box(lo1, hi1, lo2, hi2, q: float) -> str:
         return "dc"
     b_in_a = all(lo1[i] <= lo2[i] and hi1[i] >= hi2[i] for i in axes)
     a_in_b = all(lo1[i] >= lo2[i] and hi1[i] <= hi2[i] for i in axes)
-    same = any(abs(u - v) <= q for i in axes for u in (lo1[i], hi1[i]) for v in (lo2[i], hi2[i]))
+    # An axis on which both boxes are flat at the same coordinate (z only) cannot make them touch.
+    live = [i for i in axes if not (i == 2 and lo1[i] == hi1[i] and lo2[i] == hi2[i] and lo1[i] == lo2[i])]
+    same = any(abs(u - v) <= q for i in live for u in (lo1[i], hi1[i]) for v in (lo2[i], hi2[i]))
     if a_in_b:
         return "tpp" if same else "ntpp"
     if b_in_a:
         return "tppi" if same else "ntppi"
     if any((lo2[i] - q <= hi1[i] + q and lo2[i] - q >= hi1[i]) or (hi2[i] + q >= lo1[i] - q and hi2[i] + q <= lo1[i])
-           for i in axes):
+           for i in live):
         return "ec"
     return "po"
 

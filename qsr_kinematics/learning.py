@@ -1,0 +1,154 @@
+"""Supervised fitting from labelled sequences: Dirichlet-smoothed counts and shrunk Gaussian moments.
+
+CPT row:  T_v(. | pa) = (N(pa, .) + a) / (N(pa) + a n_v) from steps where the child and its parents are labelled.
+Gaussian for configuration s of a group, from its complete rows (all group metrics observed):
+  mean_s = (n_s xbar_s + k mu0_s) / (n_s + k),   cov_s = (S_s + k_c Sigma_w) / (n_s + k_c) + floor I
+where mu0_s is the additive back-off (global mean plus one main effect per given variable) and Sigma_w the
+pooled within-configuration covariance, so configurations with few or no samples get sensible values.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .errors import QSRKError
+from .params import (
+    Gaussian,
+    Params,
+    group_config_shape,
+    initial_shapes,
+    transition_shape,
+    transition_zero_masks,
+)
+from .spec import ModelSpec
+
+
+@dataclass(frozen=True)
+class SupervisedOptions:
+    pseudo_count: float = 1.0       # Dirichlet pseudo-count a per CPT entry
+    mean_strength: float = 1.0      # k: pseudo-samples of the back-off mean
+    cov_strength: float | None = None  # k_c, default d + 2 pseudo-samples of the pooled covariance
+    covariance_floor: float = 1e-4  # added to every variance (metric units squared)
+
+
+def _labels_for(spec: ModelSpec, labels: np.ndarray) -> np.ndarray:
+    if labels.shape[-1] != len(spec.variables):
+        raise QSRKError(f"labels: expected one label column per variable ({len(spec.variables)}: "
+                        f"{[v.label_column for v in spec.variables]}), got {labels.shape[-1]}")
+    return labels
+
+
+def count_statistics(spec: ModelSpec, labels: np.ndarray, lengths: np.ndarray):
+    """Counts (initial, per-variable transition) from labels [B, T, V] (-1 = unlabelled)."""
+    labels = _labels_for(spec, np.asarray(labels))
+    b, t_len, nvar = labels.shape
+    valid = np.arange(t_len)[None, :] < np.asarray(lengths)[:, None]
+    lab = np.where(valid[..., None], labels, -1)
+    first = lab[:, 0]
+    init_counts = []
+    for shape in initial_shapes(spec):
+        c = np.zeros(shape)
+        if spec.initial == "joint":
+            ok = (first >= 0).all(-1)
+            np.add.at(c, tuple(first[ok].T), 1.0)
+        else:
+            v = len(init_counts)
+            ok = first[:, v] >= 0
+            np.add.at(c, first[ok, v], 1.0)
+        init_counts.append(c)
+    trans_counts = []
+    prev, nxt = lab[:, :-1].reshape(-1, nvar), lab[:, 1:].reshape(-1, nvar)
+    for v, var in enumerate(spec.variables):
+        parents = [spec.index(p) for p in var.parents]
+        c = np.zeros(transition_shape(spec, v))
+        ok = (nxt[:, v] >= 0) & (prev[:, parents] >= 0).all(-1) if parents else nxt[:, v] >= 0
+        np.add.at(c, tuple(prev[ok][:, u] for u in parents) + (nxt[ok, v],), 1.0)
+        trans_counts.append(c)
+    return init_counts, trans_counts
+
+
+def fit_supervised(spec: ModelSpec, labels: np.ndarray, metrics: np.ndarray, lengths: np.ndarray,
+                   options: SupervisedOptions | None = None):
+    """Fit a spec to labelled data. labels [B, T, V] int (-1 unlabelled), metrics [B, T, M] (spec columns).
+
+    Returns (Params, info) where info holds the sample counts per CPT and group.
+    """
+    opt = options or SupervisedOptions()
+    labels = _labels_for(spec, np.asarray(labels))
+    metrics = np.asarray(metrics, dtype=np.float64)
+    lengths = np.asarray(lengths)
+    if metrics.shape[:2] != labels.shape[:2] or metrics.shape[-1] != len(spec.metric_columns):
+        raise QSRKError(f"metrics: expected shape {list(labels.shape[:2]) + [len(spec.metric_columns)]}, "
+                        f"got {list(metrics.shape)}")
+    init_counts, trans_counts = count_statistics(spec, labels, lengths)
+    if sum(c.sum() for c in trans_counts) == 0:
+        raise QSRKError("fit: no labelled transitions (need sequences of at least 2 labelled steps)")
+    zero_masks = transition_zero_masks(spec)
+    initial = tuple(((c + opt.pseudo_count) / (c + opt.pseudo_count).sum()).astype(np.float32) for c in init_counts)
+    transitions = []
+    for c, mask in zip(trans_counts, zero_masks, strict=True):
+        a = (c + opt.pseudo_count) * mask
+        transitions.append((a / a.sum(-1, keepdims=True)).astype(np.float32))
+    t_len = labels.shape[1]
+    valid = np.arange(t_len)[None, :] < lengths[:, None]
+    cols = spec.metric_columns
+    observations, group_counts = [], []
+    for g, group in enumerate(spec.observations):
+        given = [spec.index(x) for x in group.given]
+        x = metrics[..., [cols.index(m) for m in group.metrics]]
+        lab = labels[..., given]
+        ok = valid & ~np.isnan(x).any(-1) & (lab >= 0).all(-1)
+        xs, ls = x[ok], lab[ok]
+        if len(xs) < 2:
+            raise QSRKError(f"fit: observation group {group.name!r} has {len(xs)} complete labelled rows; "
+                            "need at least 2 (are all its metrics NaN?)")
+        gp, n = _gaussian_moments(spec, g, xs, ls, opt)
+        observations.append(gp)
+        group_counts.append(n)
+    info = {"initial_counts": init_counts, "transition_counts": trans_counts, "group_counts": group_counts}
+    return Params(initial, tuple(transitions), tuple(observations)), info
+
+
+def _gaussian_moments(spec: ModelSpec, g: int, xs: np.ndarray, ls: np.ndarray, opt: SupervisedOptions):
+    group = spec.observations[g]
+    cfg_shape = group_config_shape(spec, g)
+    d = xs.shape[1]
+    n_cfg = int(np.prod(cfg_shape))
+    flat = np.ravel_multi_index(tuple(ls.T), cfg_shape) if cfg_shape else np.zeros(len(xs), dtype=int)
+    n = np.bincount(flat, minlength=n_cfg).astype(float)
+    sums = np.zeros((n_cfg, d))
+    np.add.at(sums, flat, xs)
+    mu0 = xs.mean(0)
+    # additive back-off: global mean plus one main effect per given variable
+    backoff = np.broadcast_to(mu0, cfg_shape + (d,)).copy()
+    for i, size in enumerate(cfg_shape):
+        for lab in range(size):
+            sel = ls[:, i] == lab
+            if sel.any():
+                index = [slice(None)] * len(cfg_shape)
+                index[i] = lab
+                backoff[tuple(index)] += xs[sel].mean(0) - mu0
+    backoff = backoff.reshape(n_cfg, d)
+    xbar = np.where(n[:, None] > 0, sums / np.maximum(n, 1)[:, None], backoff)
+    k = opt.mean_strength
+    mean = (n[:, None] * xbar + k * backoff) / (n[:, None] + k)
+    resid = xs - xbar[flat]
+    scatter = np.zeros((n_cfg, d, d))
+    np.add.at(scatter, flat, resid[:, :, None] * resid[:, None, :])
+    pooled = scatter.sum(0) / max(len(xs) - np.count_nonzero(n), 1)
+    pooled = pooled + opt.covariance_floor * np.eye(d)
+    kc = opt.cov_strength if opt.cov_strength is not None else d + 2.0
+    cov = (scatter + kc * pooled) / (n + kc)[:, None, None] + opt.covariance_floor * np.eye(d)
+    kind = group.covariance
+    if kind == "tied":
+        cov_out = pooled + opt.covariance_floor * np.eye(d)
+    elif kind == "diag":
+        cov_out = np.diagonal(cov, axis1=-2, axis2=-1).reshape(cfg_shape + (d,))
+    elif kind == "spherical":
+        cov_out = np.mean(np.diagonal(cov, axis1=-2, axis2=-1), -1).reshape(cfg_shape)
+    else:
+        cov_out = cov.reshape(cfg_shape + (d, d))
+    return Gaussian(mean.reshape(cfg_shape + (d,)).astype(np.float32), np.asarray(cov_out, np.float32)), \
+        n.reshape(cfg_shape)
