@@ -83,6 +83,15 @@ def test_rcc_3d_reduces_to_2d(tr, z, zsize, q):
 
 
 @SETTINGS
+@given(traces_2d(), st.floats(-5, 5, allow_nan=False), qfactor,
+       st.sampled_from(["rcc8", "rcc5", "rcc4", "rcc2"]))
+def test_rcc_2d_data_in_a_3d_trace_is_2d(tr, z, q, calc):
+    # 2-D boxes embedded at one height with no z-extent (z, zsize columns filled with a constant and 0):
+    # the flat z-axis is ignored and every relation, ntpp included, is QSRlib's 2-D one.
+    assert list(compute(tr, calc, q).relation) == list(compute(lift(tr, z, 0.0), calc, q).relation)
+
+
+@SETTINGS
 @given(traces_2d(min_frames=2), st.floats(-5, 5, allow_nan=False), qfactor, _options())
 def test_qtc_3d_reduces_to_2d(tr, z, q, opts):
     pairs = pair_indices(tr.names)
@@ -114,11 +123,11 @@ def test_3d_sees_height():
 
 
 @SETTINGS
-@given(traces_2d(min_frames=2), st.booleans(), st.floats(-3, 3), qfactor, _options(),
-       st.sampled_from(["rcc2", "rcc4", "rcc5", "rcc8", "qtcbs", "qtccs", "argd"]))
-def test_vectorised_equals_loop_reference(tr, three_d, z0, q, opts, calc):
+@given(traces_2d(min_frames=2), st.booleans(), st.floats(-3, 3), st.sampled_from([0.0, 1.5]), qfactor,
+       _options(), st.sampled_from(["rcc2", "rcc4", "rcc5", "rcc8", "qtcbs", "qtccs", "argd"]))
+def test_vectorised_equals_loop_reference(tr, three_d, z0, zsize, q, opts, calc):
     if three_d:
-        tr = lift(tr, 0.0, 1.5, z_per_object=z0 * np.arange(len(tr.names)))
+        tr = lift(tr, 0.0, zsize, z_per_object=z0 * np.arange(len(tr.names)))
     kw = dict(quantisation_factor=q, argd={"a": 1.0, "b": 3.0, "c": 6.0}, **opts)
     assert to_qsrlib_strings(compute(tr, calc, **kw)) == reference_strings(tr, calc, **kw)
 
