@@ -1,0 +1,148 @@
+"""The `qsrk` command line. Errors in user input print one line and exit with status 2."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import sys
+
+from .errors import QSRKError
+
+# Modules that add their own sub-commands: each has register(subparsers) -> sets func=run(args) -> int.
+COMMAND_MODULES: tuple[str, ...] = ()
+
+
+def _cmd_fit(args) -> int:
+    from .model_io import save_model
+    from .pipeline import fit
+    from .spec import load_spec
+    from .tracks import read_tracks
+
+    spec = load_spec(args.spec)
+    model = fit(spec, read_tracks(args.tracks), source=args.tracks)
+    save_model(model, args.out)
+    info = model.info
+    print(f"fitted {spec.name} ({spec.num_states} joint states) on {info['sequences']} tracks, "
+          f"{info['steps']} steps -> {args.out}")
+    return 0
+
+
+def _cmd_predict(args) -> int:
+    from .model_io import load_model
+    from .pipeline import predict
+    from .tracks import read_tracks, write_tracks
+
+    model = load_model(args.model)
+    out = predict(model, read_tracks(args.tracks), args.command, source=args.tracks)
+    write_tracks(out, args.out)
+    print(f"{args.command}: {len(out)} rows -> {args.out}")
+    return 0
+
+
+def _cmd_evaluate(args) -> int:
+    from .pipeline import evaluate
+    from .tracks import read_tracks
+
+    acc = evaluate(read_tracks_loose(args.pred), read_tracks(args.truth))
+    if args.json:
+        print(json.dumps({k: round(v, 4) for k, v in acc.items()}))
+    else:
+        for k, v in acc.items():
+            print(f"{k}: {v:.2f}%")
+    return 0
+
+
+def read_tracks_loose(path):
+    """A prediction table: key columns and labels, metrics not required."""
+    from pathlib import Path
+
+    import pandas as pd
+
+    p = Path(path)
+    if not p.exists():
+        raise QSRKError(f"{p}: no such file")
+    try:
+        return pd.read_parquet(p) if p.suffix.lower() in (".parquet", ".pq") else \
+            pd.read_csv(p, dtype={"sequence": str, "subject": str, "object": str})
+    except Exception as exc:
+        raise QSRKError(f"{p}: cannot read table: {exc}") from exc
+
+
+def _cmd_sample(args) -> int:
+    from .model_io import Model, load_model, save_model
+    from .pipeline import sample_tracks
+    from .sampling import random_params
+    from .spec import load_spec
+    from .tracks import write_tracks
+
+    if (args.model is None) == (args.spec is None):
+        raise QSRKError("sample: give exactly one of --model MODEL or --spec NAME|FILE")
+    if args.model is not None:
+        if args.save_model:
+            raise QSRKError("sample: --save-model goes with --spec (a model drawn from the seed)")
+        model = load_model(args.model)
+    else:
+        spec = load_spec(args.spec)
+        model = Model(spec, random_params(spec, args.seed), {"method": "random_params", "seed": args.seed})
+    if args.sequences < 1 or args.steps < 1:
+        raise QSRKError(f"sample: --sequences and --steps must be >= 1, got {args.sequences}, {args.steps}")
+    df = sample_tracks(model, args.sequences, args.steps, seed=args.seed)
+    write_tracks(df, args.out)
+    if args.save_model:
+        save_model(model, args.save_model)
+    print(f"sampled {args.sequences} sequences x {args.steps} steps -> {args.out}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="qsrk", description="Probabilistic qualitative spatial relations "
+                                 "(RCC, QTC, QDC) from metric tracks with a kinematic DBN.")
+    sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    p = sub.add_parser("fit", help="fit a model spec to a labelled track table (supervised counting)")
+    p.add_argument("--spec", required=True, help="qsrnet, independent, or a spec JSON file")
+    p.add_argument("--tracks", required=True, help="track table (.csv or .parquet) with label columns")
+    p.add_argument("--out", required=True, help="model file to write (.npz)")
+    p.set_defaults(func=_cmd_fit)
+    for name, what in (("filter", "filtered marginals p(z_t | m_1:t) and their MAP labels"),
+                       ("smooth", "smoothed marginals p(z_t | m_1:T) and their MAP labels"),
+                       ("viterbi", "the joint MAP path (labels)")):
+        p = sub.add_parser(name, help=f"per-row {what}")
+        p.add_argument("--model", required=True, help="model file (.npz) from `qsrk fit`")
+        p.add_argument("--tracks", required=True, help="track table (.csv or .parquet)")
+        p.add_argument("--out", required=True, help="output table (.csv or .parquet)")
+        p.set_defaults(func=_cmd_predict)
+    p = sub.add_parser("evaluate", help="per-calculus accuracy: per pair, then averaged over pairs (percent)")
+    p.add_argument("--pred", required=True, help="prediction table (from filter/smooth/viterbi)")
+    p.add_argument("--truth", required=True, help="labelled track table")
+    p.add_argument("--json", action="store_true", help='print {"rcc": .., "qtc": .., "qdc": ..}')
+    p.set_defaults(func=_cmd_evaluate)
+    p = sub.add_parser("sample", help="sample labelled sequences from a model or a random model of a spec")
+    p.add_argument("--model", help="model file to sample from")
+    p.add_argument("--spec", help="qsrnet, independent or a spec JSON: draw a random sensible model from --seed")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--sequences", type=int, required=True)
+    p.add_argument("--steps", type=int, required=True)
+    p.add_argument("--out", required=True, help="track table to write (.csv or .parquet)")
+    p.add_argument("--save-model", help="with --spec: also write the drawn model (.npz)")
+    p.set_defaults(func=_cmd_sample)
+    for module in COMMAND_MODULES:
+        importlib.import_module(module).register(sub)
+    return ap
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except QSRKError as exc:
+        print(f"qsrk {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"qsrk {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
