@@ -43,10 +43,12 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=10_000)
     ap.add_argument("--objects", type=int, default=3)
     ap.add_argument("--dim", type=int, choices=(2, 3), default=3)
-    ap.add_argument("--repeat", type=int, default=3, help="best of N runs for each side")
+    ap.add_argument("--repeat", type=int, default=5, help="best of N runs for each side")
     args = ap.parse_args()
     trace = make_trace(args.frames, args.objects, args.dim)
     kw = {"quantisation_factor": 0.01, "validate": True, "no_collapse": False, "argd": ARGD}
+    for calc in CALCULI:  # warm-up: first-call costs (imports, caches, the CND table) are not the subject
+        to_qsrlib_strings(compute(make_trace(50, args.objects, args.dim), calc, **kw))
     results = {}
     tot = {"vec": 0.0, "loop": 0.0, "vec_str": 0.0, "loop_str": 0.0}
     for calc in CALCULI:
