@@ -1,0 +1,121 @@
+"""Inference speed: this engine against dynamax 1.0.x (GaussianHMM, equivalent dense transition), one run.
+
+    OPENBLAS_NUM_THREADS=1 python benchmarks/inference.py [--batch 1000] [--steps 120] [--repeats 3]
+
+Times, after JIT warm-up (medians): filter end to end (emissions included), smoothed marginals, and one
+OnlineFilter step for 20 pairs. Checks both engines give the same log-likelihood. Last line: one JSON object.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import sys
+import time
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # before numpy/jax load: OpenBLAS threads fight XLA's
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from qsr_kinematics.inference import engine_for  # noqa: E402
+from qsr_kinematics.model_io import Model  # noqa: E402
+from qsr_kinematics.online import OnlineFilter  # noqa: E402
+from qsr_kinematics.params import full_covariance  # noqa: E402
+from qsr_kinematics.sampling import random_params, sample  # noqa: E402
+from qsr_kinematics.spec import qsrnet  # noqa: E402
+
+
+def timed(fn, repeats):
+    jax.block_until_ready(fn())  # warm-up (compile)
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn())
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def dense_transition(spec, params):
+    """The K x K matrix of the factored transition, for the dense peer only."""
+    sizes = spec.sizes
+    r, q, d = (np.asarray(t, dtype=np.float64) for t in params.transitions)
+    # T[(r,q,d),(r',q',d')] = R(r'|r,q) Q(q'|q) D(d'|d,q)
+    t = np.einsum("aqx,qy,bqz->aqbxyz", r, q, d)
+    k = int(np.prod(sizes))
+    return t.reshape(k, k).astype(np.float32)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--batch", type=int, default=1000)
+    ap.add_argument("--steps", type=int, default=120)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--no-dynamax", action="store_true", help="time this engine only")
+    args = ap.parse_args(argv)
+    spec = qsrnet()
+    params = random_params(spec, seed=0)
+    _, metrics, _ = sample(spec, params, args.batch, args.steps, seed=1)
+    engine = engine_for(spec)
+    res = {"batch": args.batch, "steps": args.steps, "states": spec.num_states, "device": jax.devices()[0].platform}
+    res["filter_s"] = timed(lambda: engine.filter(params, metrics).log_likelihood, args.repeats)
+    res["smooth_s"] = timed(lambda: engine.smooth(params, metrics), args.repeats)
+    ll_ours = np.asarray(engine.log_likelihood(params, metrics))
+
+    online = OnlineFilter(Model(spec, params), 20)
+    step_metrics = metrics[:20, 0]
+    online.step(step_metrics)
+    n = 200
+    t0 = time.perf_counter()
+    for _ in range(n):
+        online.step(step_metrics)
+    res["online_step_ms_20_pairs"] = (time.perf_counter() - t0) / n * 1e3
+
+    if not args.no_dynamax:
+        from dynamax.hidden_markov_model import GaussianHMM
+        from dynamax.hidden_markov_model.inference import hmm_two_filter_smoother
+
+        k = spec.num_states
+        hmm = GaussianHMM(k, 5)
+        cov = full_covariance("full", jnp.asarray(params.observations[0].cov), spec.sizes, 5).reshape(k, 5, 5)
+        dparams, _ = hmm.initialize(jax.random.PRNGKey(0), initial_probs=jnp.asarray(params.initial[0]).reshape(k),
+                                    transition_matrix=jnp.asarray(dense_transition(spec, params)),
+                                    emission_means=jnp.asarray(params.observations[0].mean).reshape(k, 5),
+                                    emission_covariances=cov)
+        x = jnp.asarray(metrics)
+        d_filter = jax.jit(jax.vmap(lambda e: hmm.filter(dparams, e).marginal_loglik))
+        d_filter_full = jax.jit(jax.vmap(lambda e: hmm.filter(dparams, e).filtered_probs))
+
+        # dynamax 1.0.3 jits this function without marking compute_trans_probs static, so call the
+        # undecorated function inside our own jit to get smoothed marginals without the K x K pairwise sums.
+        two_filter = hmm_two_filter_smoother.__wrapped__
+
+        def smooth_one(e):
+            post = two_filter(*hmm._inference_args(dparams, e, None), compute_trans_probs=False)
+            return post.smoothed_probs
+
+        d_smooth = jax.jit(jax.vmap(smooth_one))
+        res["dynamax_filter_s"] = timed(lambda: d_filter_full(x), args.repeats)
+        res["dynamax_smooth_s"] = timed(lambda: d_smooth(x), args.repeats)
+        ll_dyn = np.asarray(d_filter(x))
+        res["max_abs_loglik_diff"] = float(np.max(np.abs(ll_dyn - ll_ours)))
+        res["max_rel_loglik_diff"] = float(np.max(np.abs(ll_dyn - ll_ours) / np.maximum(1.0, np.abs(ll_dyn))))
+        res["loglik_match"] = bool(res["max_rel_loglik_diff"] < 1e-4)
+        res["filter_speedup_vs_dynamax"] = res["dynamax_filter_s"] / res["filter_s"]
+        res["smooth_speedup_vs_dynamax"] = res["dynamax_smooth_s"] / res["smooth_s"]
+        print(f"filter   : ours {res['filter_s'] * 1e3:8.1f} ms   dynamax {res['dynamax_filter_s'] * 1e3:8.1f} ms"
+              f"   speed-up {res['filter_speedup_vs_dynamax']:.1f}x")
+        print(f"smoother : ours {res['smooth_s'] * 1e3:8.1f} ms   dynamax {res['dynamax_smooth_s'] * 1e3:8.1f} ms"
+              f"   speed-up {res['smooth_speedup_vs_dynamax']:.1f}x")
+        print(f"log-likelihood: max |diff| {res['max_abs_loglik_diff']:.2e} (relative "
+              f"{res['max_rel_loglik_diff']:.2e}) -> match = {res['loglik_match']}")
+    print(f"online step, 20 pairs: {res['online_step_ms_20_pairs']:.3f} ms")
+    print(json.dumps(res))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
