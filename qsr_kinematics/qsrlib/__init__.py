@@ -7,7 +7,17 @@ See docs/qsrlib.md.
 from .argd import argd_codes, argd_pairs, parse_argd, sorted_thresholds
 from .mapping import RCC_TO_PROJECT, project_qdc_argd, to_project_labels
 from .output import to_frame, to_qsrlib_json, to_qsrlib_strings
-from .qtc import Chains, chains, distance_rate_symbols, qtc_pairs, qtc_symbols, state_strings
+from .qtc import (
+    Chains,
+    chain_codes,
+    chains,
+    distance_rate_symbols,
+    qtc_pairs,
+    qtc_symbols,
+    state_codes,
+    state_strings,
+    state_table,
+)
 from .rcc import RCC8_LABELS, RCC_FROM_RCC8, RCC_LABELS, boxes, rcc8_codes, rcc_labels, rcc_pairs
 from .relations import CALCULI, QSRResult, compute
 from .trace import (
@@ -23,8 +33,8 @@ from .trace import (
 
 __all__ = [
     "CALCULI", "Chains", "QSRResult", "RCC8_LABELS", "RCC_FROM_RCC8", "RCC_LABELS", "RCC_TO_PROJECT", "Trace", "argd_codes",
-    "argd_pairs", "boxes", "chains", "compute", "distance_rate_symbols", "from_dataframe", "from_json",
+    "argd_pairs", "boxes", "chain_codes", "chains", "compute", "distance_rate_symbols", "from_dataframe", "from_json",
     "from_qsrlib_csv", "from_records", "load_trace", "pair_indices", "parse_argd", "project_qdc_argd", "qtc_pairs", "qtc_symbols",
-    "rcc8_codes", "rcc_labels", "rcc_pairs", "sorted_thresholds", "state_strings", "to_frame",
+    "rcc8_codes", "rcc_labels", "rcc_pairs", "sorted_thresholds", "state_codes", "state_strings", "state_table", "to_frame",
     "to_project_labels", "to_qsrlib_json", "to_qsrlib_strings", "to_records",
 ]
