@@ -1,0 +1,216 @@
+"""Writing SimKitchen videos to disk (layout in docs/simkitchen.md).
+
+<out_dir>/
+  dataset.json                     parameters and summary
+  tracks.parquet                   the 20 pairs' tracks of all videos (long format, qsr_kinematics.tracks)
+  <video>/rgb/000000.png ...       RGB (8-bit, 3 channels)
+  <video>/depth/000000.png ...     uint16 millimetres, 0 = no reading
+  <video>/masks/000000.png ...     uint8 instance id, 0 = background
+  <video>/camera.json              intrinsics, extrinsics, depth scale
+  <video>/objects.json             instance ids, names, classes, object set, shapes
+  <video>/activities.json          the activity script (start / end times)
+  <video>/poses.parquet            exact per-frame poses and centroids, visible pixel counts
+  <video>/tracks.parquet           this video's tracks
+Video i is generated from SeedSequence(seed, spawn_key=(i,)): the same whatever the number of videos or workers.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import multiprocessing as mp
+import os
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pandas as pd
+
+from qsr_kinematics.calculi import QDC_LABELS, QTC27, RCC5
+from qsr_kinematics.errors import QSRKError
+from qsr_kinematics.tracks import validate_tracks, write_tracks
+
+from . import scene as S
+from .activities import plan_video, sample
+from .frames import VideoRenderer
+from .groundtruth import PAIRS, centres, tracks_table
+
+LABEL_SETS = {"rcc": RCC5, "qtc": QTC27, "qdc": QDC_LABELS}
+PNG = [cv2.IMWRITE_PNG_COMPRESSION, 1]  # fast; the files are ~1.5x the size of the default level
+
+
+def check_params(videos=20, seed=0, object_set="A", fps=4.0, width=640, height=480, duration=30.0) -> None:
+    """Raise QSRKError naming the field, the expected and the actual value."""
+    def is_int(v):
+        return isinstance(v, (int, np.integer)) and not isinstance(v, bool)
+
+    if not is_int(videos) or videos < 1:
+        raise QSRKError(f"videos: expected an integer >= 1, got {videos!r}")
+    if not is_int(seed) or seed < 0:
+        raise QSRKError(f"seed: expected an integer >= 0, got {seed!r}")
+    if object_set not in S.OBJECT_SETS:
+        raise QSRKError(f"object_set: expected one of {list(S.OBJECT_SETS)}, got {object_set!r}")
+    if not isinstance(fps, (int, float)) or not math.isfinite(fps) or fps <= 0:
+        raise QSRKError(f"fps: expected a number > 0, got {fps!r}")
+    for name, v in (("width", width), ("height", height)):
+        if not is_int(v) or v < 16 or v > 4096:
+            raise QSRKError(f"{name}: expected an integer in [16, 4096], got {v!r}")
+    if not isinstance(duration, (int, float)) or not math.isfinite(duration) or duration <= 0:
+        raise QSRKError(f"duration: expected seconds > 0, got {duration!r}")
+    if int(round(duration * fps)) < 2:
+        raise QSRKError(f"duration * fps: expected at least 2 frames, got {duration} s * {fps} Hz")
+
+
+def video_name(object_set: str, seed: int, index: int) -> str:
+    return f"simkitchen_{object_set}_s{seed}_{index:03d}"
+
+
+def video_rngs(seed: int, index: int) -> tuple[np.random.Generator, np.random.Generator]:
+    """(script rng, rendering rng) of video `index`."""
+    ss = np.random.SeedSequence(seed, spawn_key=(index,))
+    a, b = ss.spawn(2)
+    return np.random.default_rng(a), np.random.default_rng(b)
+
+
+def simulate_video(seed: int, index: int, object_set: str = "A", fps: float = 4.0, duration: float = 30.0):
+    """The script, the frame times t [T] and the sampled states of one video (no rendering)."""
+    rng_plan, _ = video_rngs(seed, index)
+    script = plan_video(rng_plan, object_set, duration)
+    t = np.arange(int(round(duration * fps))) / float(fps)
+    return script, t, sample(script, t)
+
+
+def _objects_json(object_set: str, parts: dict) -> dict:
+    inst = []
+    for name, iid in S.INSTANCES.items():
+        entry = {"id": iid, "name": name, "class": S.CLASSES[name], "tracked": name != "body"}
+        if name in parts:
+            entry["parts"] = [p._asdict() for p in parts[name]]
+        inst.append(entry)
+    return {"object_set": object_set, "background_id": 0, "instances": inst,
+            "pairs": [list(p) for p in PAIRS], "note": "'human' is the torso; 'body' is head, neck, legs and arms"}
+
+
+def _poses_table(states: dict, parts: dict, pixels: np.ndarray, in_view: np.ndarray) -> pd.DataFrame:
+    """Per frame and tracked instance: pose (x, y, z, yaw; door angle), exact centroid, visibility."""
+    T = len(states["t"])
+    cen = centres(states, parts)
+    rows = []
+    fx, fy = (S.FRIDGE_X[0] + S.FRIDGE_X[1]) / 2, (S.FRIDGE_Y[0] + S.FRIDGE_Y[1]) / 2
+    tx, ty = (S.TABLE_X[0] + S.TABLE_X[1]) / 2, (S.TABLE_Y[0] + S.TABLE_Y[1]) / 2
+    zero, nan = np.zeros(T), np.full(T, np.nan)
+    poses = {
+        "human": (states["torso"][:, 0], states["torso"][:, 1], zero, states["torso"][:, 2], nan),
+        "hand": (states["hand"][:, 0], states["hand"][:, 1], states["hand"][:, 2], zero, nan),
+        "refrigerator": (zero + fx, zero + fy, zero, zero, states["door"]),
+        "dining_table": (zero + tx, zero + ty, zero, zero, nan),
+    }
+    for name in S.ITEMS:
+        x, y, z, yaw = states[name].T
+        poses[name] = (x, y, z, yaw, nan)
+    for name, (x, y, z, yaw, ang) in poses.items():
+        iid = S.INSTANCES[name]
+        rows.append(pd.DataFrame({
+            "frame": np.arange(T), "t": states["t"], "name": name, "instance_id": iid, "x": x, "y": y, "z": z,
+            "yaw": yaw, "door_angle": ang, "cx": cen[name][:, 0], "cy": cen[name][:, 1], "cz": cen[name][:, 2],
+            "pixels": pixels[:, iid], "in_view": in_view[name]}))
+    return pd.concat(rows, ignore_index=True).sort_values(["frame", "instance_id"], kind="stable")
+
+
+def _in_view(cen: np.ndarray, cam: S.Camera) -> np.ndarray:
+    """Whether centroids [T, 3] project inside the image in front of the camera [T]."""
+    pc = (cen - cam.C) @ cam.R_wc
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = cam.cx + cam.fx * pc[:, 0] / pc[:, 2]
+        v = cam.cy + cam.fy * pc[:, 1] / pc[:, 2]
+    return (pc[:, 2] > 0.1) & (u >= 0) & (u <= cam.width - 1) & (v >= 0) & (v <= cam.height - 1)
+
+
+def generate_video(out_dir, index: int, seed: int = 0, object_set: str = "A", fps: float = 4.0, width: int = 640,
+                   height: int = 480, duration: float = 30.0, progress=None) -> dict:
+    """Render and write one video; returns {"name", "frames", "tracks" (DataFrame)}.
+
+    progress: optional callable(n_frames_done) for a progress bar."""
+    name = video_name(object_set, seed, index)
+    vdir = Path(out_dir) / name
+    for sub in ("rgb", "depth", "masks"):
+        (vdir / sub).mkdir(parents=True, exist_ok=True)
+    script, t, states = simulate_video(seed, index, object_set, fps, duration)
+    _, rng_render = video_rngs(seed, index)
+    renderer = VideoRenderer(width, height, rng_render)
+    cam = renderer.cam
+    T = len(t)
+    pixels = np.zeros((T, 16), np.int64)
+    for k in range(T):
+        fr = renderer.render_state(states, k, script.parts)
+        stem = f"{k:06d}.png"
+        cv2.imwrite(str(vdir / "rgb" / stem), cv2.cvtColor(fr.rgb, cv2.COLOR_RGB2BGR), PNG)
+        cv2.imwrite(str(vdir / "depth" / stem), fr.depth, PNG)
+        cv2.imwrite(str(vdir / "masks" / stem), fr.mask, PNG)
+        pixels[k] = np.bincount(fr.mask.ravel(), minlength=16)[:16]
+        if progress is not None:
+            progress(1)
+    tracks = tracks_table(name, states, script.parts)
+    validate_tracks(tracks, label_sets=LABEL_SETS, source=name)
+    write_tracks(tracks, vdir / "tracks.parquet")
+    in_view = {k: _in_view(c, cam) for k, c in centres(states, script.parts).items()}
+    write_tracks(_poses_table(states, script.parts, pixels, in_view), vdir / "poses.parquet")
+    cam_json = {**cam.to_dict(), "fps": float(fps), "frames": T, "duration": float(duration)}
+    (vdir / "camera.json").write_text(json.dumps(cam_json, indent=1))
+    (vdir / "objects.json").write_text(json.dumps(_objects_json(object_set, script.parts), indent=1))
+    (vdir / "activities.json").write_text(json.dumps([a.to_dict() for a in script.activities], indent=1))
+    return {"name": name, "frames": T, "tracks": tracks}
+
+
+def _worker(job: dict) -> dict:
+    out = generate_video(**job)
+    out["tracks"] = out["tracks"].to_dict("list")  # cheap to pickle back
+    return out
+
+
+def generate_dataset(out_dir, videos: int = 20, seed: int = 0, object_set: str = "A", fps: float = 4.0,
+                     width: int = 640, height: int = 480, duration: float = 30.0, progress: bool = True,
+                     workers: int | None = None) -> dict:
+    """Generate `videos` videos into out_dir (see the module docstring) and return a summary dict:
+    out_dir, names, frames, rows, seconds, tracks (path), and the parameters.
+
+    workers: processes (None = min(cpu count, videos)); the output does not depend on it."""
+    check_params(videos, seed, object_set, fps, width, height, duration)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    n_frames = int(round(duration * fps))
+    workers = min(os.cpu_count() or 1, videos) if workers is None else int(workers)
+    if workers < 1:
+        raise QSRKError(f"workers: expected an integer >= 1, got {workers}")
+    jobs = [dict(out_dir=str(out), index=i, seed=seed, object_set=object_set, fps=float(fps), width=width,
+                 height=height, duration=float(duration)) for i in range(videos)]
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=videos * n_frames, unit="frame", desc=f"simkitchen {object_set}")
+    t0 = time.perf_counter()
+    results = []
+    if workers == 1:
+        for job in jobs:
+            results.append(generate_video(**job, progress=bar.update if bar else None))
+    else:
+        with mp.get_context("spawn").Pool(workers) as pool:
+            for res in pool.imap(_worker, jobs):
+                res["tracks"] = pd.DataFrame(res["tracks"])
+                results.append(res)
+                if bar:
+                    bar.update(res["frames"])
+    if bar:
+        bar.close()
+    tracks = pd.concat([r["tracks"] for r in results], ignore_index=True)
+    validate_tracks(tracks, label_sets=LABEL_SETS, source=str(out / "tracks.parquet"))
+    write_tracks(tracks, out / "tracks.parquet")
+    seconds = time.perf_counter() - t0
+    summary = {"out_dir": str(out), "names": [r["name"] for r in results], "videos": videos, "seed": seed,
+               "object_set": object_set, "fps": float(fps), "width": width, "height": height,
+               "duration": float(duration), "frames": int(sum(r["frames"] for r in results)), "rows": len(tracks),
+               "tracks": str(out / "tracks.parquet"), "seconds": round(seconds, 2), "workers": workers}
+    (out / "dataset.json").write_text(json.dumps(summary, indent=1))
+    return summary
