@@ -215,11 +215,13 @@ class Planner:
             plan = self._pick_plan(name) if self.loc.get(name) else None
             if plan:
                 out.append(("pick", (name, plan), 3.0))
+        origin = self._slot(self.picked_from).place if self.holding else ""
         if self.holding:
             for slot in S.SLOTS:
                 plan = self._place_plan(slot)
-                if plan:  # putting it straight back is allowed but unlikely
-                    out.append(("place", plan, 0.3 if slot.name == self.picked_from else 2.0))
+                if plan:  # putting it straight back is allowed but unlikely; carrying it elsewhere is likely
+                    w = 0.3 if slot.name == self.picked_from else (1.0 if slot.place == origin else 3.0)
+                    out.append(("place", plan, w))
         at_fridge = self.spot == "refrigerator" and not self.holding
         if at_fridge and self.door_angle == 0.0:
             out.append(("open", None, 2.5))
@@ -227,7 +229,6 @@ class Planner:
             out.append(("close", None, 1.5))
         busy = sum(w for _, _, w in out)
         last = self.activities[-1].name if self.activities else ""
-        origin = self._slot(self.picked_from).place if self.holding else ""
         for spot in ("refrigerator", "table_left", "table_right"):
             if spot == self.spot or (spot == "refrigerator" and self.holding and self.door_angle == 0.0):
                 continue  # with the hand full the door cannot be opened: nowhere to put the item there

@@ -37,7 +37,7 @@ from .frames import VideoRenderer
 from .groundtruth import PAIRS, centres, tracks_table
 
 LABEL_SETS = {"rcc": RCC5, "qtc": QTC27, "qdc": QDC_LABELS}
-PNG = [cv2.IMWRITE_PNG_COMPRESSION, 1]  # fast; the files are ~1.5x the size of the default level
+PNG = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_SUB]  # fast, ~same size as default
 
 
 def check_params(videos=20, seed=0, object_set="A", fps=4.0, width=640, height=480, duration=30.0) -> None:

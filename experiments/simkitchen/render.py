@@ -189,20 +189,33 @@ def camera_rays(cam: S.Camera) -> np.ndarray:
     return (dc @ cam.R_wc.T).astype(np.float32)
 
 
-def screen_rect(prim: Prim, cam: S.Camera) -> tuple[int, int, int, int] | None:
-    """Pixel rectangle (v0, v1, u0, u1) containing the projection of the primitive's bounding sphere.
+def _local_box(prim: Prim) -> np.ndarray:
+    """Half extents [3] of a local box that contains the primitive."""
+    d = prim.dims
+    if prim.kind == "box":
+        return np.asarray(d, dtype=float)
+    if prim.kind == "sphere":
+        return np.full(3, d[0])
+    r, hz = (d[0], d[2]) if prim.kind == "cup" else d
+    return np.array([r, r, hz])
 
-    With camera-frame centre (x, y, z) and radius b, X/Z over the box [x - b, x + b] x [z - b, z + b] takes its
-    extremes at the corners, which bounds the projection conservatively."""
-    pc = cam.R_wc.T @ (prim.p - cam.C)
-    b = prim.bound * 1.02 + 1e-3
-    if pc[2] - b < 0.05:
+
+_CORNERS = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=float)
+
+
+def screen_rect(prim: Prim, cam: S.Camera) -> tuple[int, int, int, int] | None:
+    """Pixel rectangle (v0, v1, u0, u1) containing the projection of the primitive's local bounding box.
+
+    A convex solid inside the box projects inside the convex hull of the 8 projected corners (all in front of
+    the camera), hence inside their bounding rectangle; with a corner behind the near plane the whole image."""
+    corners = prim.p + (_CORNERS * (_local_box(prim) * 1.01 + 1e-3)) @ prim.R.T
+    pc = (corners - cam.C) @ cam.R_wc
+    if pc[:, 2].min() < 0.05:
         return 0, cam.height, 0, cam.width
-    zs = np.array([pc[2] - b, pc[2] + b])
-    us = cam.cx + cam.fx * np.concatenate([(pc[0] - b) / zs, (pc[0] + b) / zs])
-    vs = cam.cy + cam.fy * np.concatenate([(pc[1] - b) / zs, (pc[1] + b) / zs])
-    u0, u1 = max(int(np.floor(us.min())), 0), min(int(np.ceil(us.max())) + 1, cam.width)
-    v0, v1 = max(int(np.floor(vs.min())), 0), min(int(np.ceil(vs.max())) + 1, cam.height)
+    u = cam.cx + cam.fx * pc[:, 0] / pc[:, 2]
+    v = cam.cy + cam.fy * pc[:, 1] / pc[:, 2]
+    u0, u1 = max(int(np.floor(u.min())), 0), min(int(np.ceil(u.max())) + 1, cam.width)
+    v0, v1 = max(int(np.floor(v.min())), 0), min(int(np.ceil(v.max())) + 1, cam.height)
     if u0 >= u1 or v0 >= v1:
         return None
     return v0, v1, u0, u1
