@@ -177,6 +177,16 @@ def sum_product(plan: Plan, factors: tuple, message: jnp.ndarray) -> jnp.ndarray
             out = "a" + "".join(letters[a] for a in res)
             x = jnp.einsum(f"{lhs},{rhs}->{out}", x, f)
         axes = res
+    return _to_out_axes(x, axes, plan)
+
+
+def _to_out_axes(x, axes, plan):
+    """Transpose the message to out_axes; an axis no factor touches (the message is constant along it,
+    e.g. a variable that is nobody's parent, in the backward direction) is broadcast."""
+    for a in plan.out_axes:
+        if a not in axes:
+            x = jnp.broadcast_to(x[..., None], x.shape + (plan.size(a),))
+            axes = list(axes) + [a]
     perm = [0] + [1 + axes.index(a) for a in plan.out_axes]
     return jnp.transpose(x, perm)
 
@@ -204,8 +214,7 @@ def max_product(plan: Plan, log_factors: tuple, log_message: jnp.ndarray):
             pointers.append(None)
             x = xb
         axes = keep
-    perm = [0] + [1 + axes.index(a) for a in plan.out_axes]
-    x = jnp.transpose(x, perm)
+    x = _to_out_axes(x, axes, plan)
     # Compose the stage pointers into one joint backpointer per output state.
     out_shape = tuple(plan.size(a) for a in plan.out_axes)
     batch = x.shape[0]

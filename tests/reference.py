@@ -112,3 +112,23 @@ def path_log_prob(init, trans, ll, path):
         for t in range(1, len(path)):
             lp += np.log(trans[path[t - 1], path[t]]) + ll[t, path[t]]
     return float(lp)
+
+
+def emission_loglik_fast(spec, params, states, x):
+    """Same as emission_loglik for fully observed x [T, M], vectorised over time (for long sequences)."""
+    cols = spec.metric_columns
+    out = np.zeros((x.shape[0], len(states)))
+    for g, group in enumerate(spec.observations):
+        idx = [cols.index(m) for m in group.metrics]
+        given = [spec.index(n) for n in group.given]
+        d = len(idx)
+        mean = np.asarray(params.observations[g].mean, dtype=float)
+        cov = full_cov(group.covariance, params.observations[g].cov, d)
+        cache = {}
+        for i, z in enumerate(states):
+            cfg = tuple(z[u] for u in given)
+            if cfg not in cache:
+                c = cov if group.covariance == "tied" else cov[cfg]
+                cache[cfg] = multivariate_normal.logpdf(x[:, idx], mean[cfg], c).reshape(-1)
+            out[:, i] += cache[cfg]
+    return out
