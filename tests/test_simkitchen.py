@@ -16,7 +16,7 @@ from experiments.simkitchen import dataset as D
 from experiments.simkitchen import groundtruth as G
 from experiments.simkitchen import scene as S
 from experiments.simkitchen.frames import VideoRenderer
-from experiments.simkitchen.geometry import Ball, Prism, piece_distance, prism_distance
+from experiments.simkitchen.geometry import Ball, Prism, piece_distance, prism_distance, solid_distance
 from experiments.simkitchen.render import depth_sigma
 from qsr_kinematics.calculi import QDC_LABELS, QTC27, RCC5, Thresholds
 from qsr_kinematics.errors import QSRKError
@@ -216,6 +216,12 @@ def test_scripts_are_physically_valid():
         df = G.tracks_table("v", states, script.parts)
         human = df[df["subject"] == "human"]
         assert (human["rcc"] == "DC").all()  # the torso never bumps into furniture or items
+        hand_table = df[(df["subject"] == "hand") & (df["object"] == "dining_table")]
+        assert (hand_table["rcc"] == "DC").all()  # items are held clear of the table top
+        solids = G.solids_at(states, script.parts)
+        for i, a in enumerate(S.ITEMS):  # items never run into each other
+            for b in S.ITEMS[i + 1:]:
+                assert (solid_distance(solids[a], solids[b]) > 0).all(), (index, a, b)
         door = np.repeat(states["door"], len(G.PAIRS))
         inside_motion = df["rcc"].isin(["PO"]) & (df["subject"] == "refrigerator")
         assert (door[inside_motion.to_numpy()] > np.radians(45)).all()  # items pass the front only when open

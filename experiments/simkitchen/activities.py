@@ -305,8 +305,8 @@ class Planner:
         t0 = self.t
         a = np.r_[self._approach_dir(), 0.0]
         inside = slot.place == "refrigerator"
-        pre = grasp - a * (0.30 if inside else 0.12) + np.r_[0, 0, 0.0 if inside else 0.04]
-        lift = grasp + np.r_[0, 0, 0.025 if inside else 0.07]
+        pre = grasp - a * (0.34 if inside else 0.12) + np.r_[0, 0, 0.0 if inside else 0.04]
+        lift = grasp + np.r_[0, 0, 0.025 if inside else S.CLEAR_Z - pose[2]]  # up first, clear of the others
         t = self._hand_moves([(pre, self._dur(0.6, 1.1)), (grasp, self._dur(0.3, 0.6))])
         t_grasp = t
         t += self._dur(0.15, 0.4)
@@ -323,9 +323,9 @@ class Planner:
 
         self.attach_seg = self.items[name].add(t_grasp, np.inf, carried)
         self.t = t
-        moves = [(lift, self._dur(0.3, 0.6))]
+        moves = [(lift, self._dur(0.3, 0.6) if inside else self._dur(0.5, 0.9))]
         if inside:
-            moves.append((lift - a * 0.30, self._dur(0.4, 0.8)))
+            moves.append((lift - a * 0.34, self._dur(0.4, 0.8)))
         self.holding, self.picked_from = name, slot.name
         del self.loc[name]
         moves.append((self._body_point(t, S.HAND_CARRY), self._dur(0.5, 1.0)))
@@ -338,18 +338,18 @@ class Planner:
         t0 = self.t
         a = np.r_[self._approach_dir(), 0.0]
         inside = slot.place == "refrigerator"
-        if inside:
-            moves = [(hand_target - a * 0.30 + np.r_[0, 0, 0.025], self._dur(0.6, 1.1)),
+        if inside:  # in front of the slot, in, down
+            moves = [(hand_target - a * 0.34 + np.r_[0, 0, 0.025], self._dur(0.6, 1.1)),
                      (hand_target + np.r_[0, 0, 0.025], self._dur(0.4, 0.7)), (hand_target, self._dur(0.25, 0.4))]
-        else:
-            moves = [(hand_target + np.r_[0, 0, 0.08] - a * 0.04, self._dur(0.6, 1.1)),
-                     (hand_target, self._dur(0.3, 0.6))]
+        else:  # over the slot, clear of the other items, then straight down
+            moves = [(hand_target + np.r_[0, 0, S.CLEAR_Z + 0.01 - slot.z], self._dur(0.6, 1.1)),
+                     (hand_target, self._dur(0.5, 0.9))]
         t_rel = self._hand_moves(moves)
         self.attach_seg[1] = t_rel  # from here the item rests where the hand left it
         rest_pose = np.array(target, dtype=float)
         self.items[name].add(t_rel, t_rel + 1.0, lambda tt: np.broadcast_to(rest_pose, (len(tt), 4)))
         self.t = t_rel + self._dur(0.15, 0.35)
-        back = [(hand_target - a * (0.30 if inside else 0.10) + np.r_[0, 0, 0.03], self._dur(0.3, 0.6))]
+        back = [(hand_target - a * (0.34 if inside else 0.10) + np.r_[0, 0, 0.03], self._dur(0.3, 0.6))]
         self.holding, self.attach_seg = None, None
         self.loc[name] = slot.name
         back.append((self._body_point(self.t, S.HAND_REST), self._dur(0.5, 0.9)))

@@ -12,7 +12,7 @@ from . import scene as S
 from .render import Prim, capsule_prims, part_prims
 
 ID = S.INSTANCES
-LEFT_HAND_REST = (0.05, 0.24, 0.74)
+LEFT_HAND_REST = (0.05, 0.24, 0.84)
 
 
 def static_prims() -> list[Prim]:

@@ -109,6 +109,7 @@ HANDLE_A, HANDLE_B = 0.54, 0.085  # handle bar: distance from the hinge along th
 TABLE_X = (-0.70, 0.25)
 TABLE_Y = (1.35, 2.05)
 TABLE_TOP = 0.76
+CLEAR_Z = 1.05  # a carried item's bottom above this clears every item standing on the table
 
 
 def _box(x0, x1, y0, y1, z0, z1, material) -> Part:
@@ -174,8 +175,8 @@ LEFT_SHOULDER = (0.0, 0.205, 1.36)
 UPPER_ARM, FOREARM = 0.32, 0.40  # shoulder-elbow, elbow-hand centre
 REACH = UPPER_ARM + FOREARM
 HAND_R = 0.045
-HAND_REST = (0.06, -0.24, 0.74)  # hand centre of the hanging right arm (human frame)
-HAND_CARRY = (0.22, -0.06, 1.00)  # hand centre while carrying
+HAND_REST = (0.06, -0.24, 0.84)  # hand centre of the hanging right arm (human frame), above table height
+HAND_CARRY = (0.22, -0.06, 1.15)  # hand centre while carrying: the item clears those on the table
 
 TORSO_GT = [Part("box", TORSO_HALF, TORSO_Z[0], TORSO_Z[1], "shirt")]
 HAND_GT = [Part("ball", (HAND_R,), -HAND_R, HAND_R, "skin")]
@@ -260,9 +261,12 @@ SPOTS = {
     "refrigerator": Spot("refrigerator", 0.75, 1.90, np.pi / 2, "refrigerator"),
     "table_left": Spot("table_left", -0.45, 2.22, -np.pi / 2, "dining_table"),
     "table_right": Spot("table_right", 0.10, 2.22, -np.pi / 2, "dining_table"),
+    "behind_left": Spot("behind_left", -0.45, 2.50, -np.pi / 2, ""),  # step back from the table before turning
+    "behind_right": Spot("behind_right", 0.10, 2.50, -np.pi / 2, ""),
 }
 WALKWAYS = (("home", "corridor_s"), ("corridor_s", "refrigerator"), ("corridor_s", "corridor_n"),
-            ("corridor_n", "refrigerator"), ("corridor_n", "table_right"), ("table_right", "table_left"))
+            ("corridor_n", "refrigerator"), ("corridor_n", "behind_right"), ("behind_right", "table_right"),
+            ("behind_left", "table_left"), ("behind_left", "behind_right"), ("table_right", "table_left"))
 
 
 def human_to_world(x, y, yaw, local) -> np.ndarray:
