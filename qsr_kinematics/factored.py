@@ -126,26 +126,30 @@ def _fuse(plan: Plan, num_states: int) -> Plan:
     return Plan(plan.state_axes, plan.out_axes, tuple(stages), plan.sizes)
 
 
-def stage_factors(plan: Plan, spec: ModelSpec, transitions: tuple, log: bool = False) -> tuple:
-    """Per stage, the product (or, with log=True, the sum of logs) of its CPTs laid out on factor_axes."""
+def stage_factors(plan: Plan, spec: ModelSpec, transitions: tuple, log: bool = False,
+                  schedule: Schedule | None = None) -> tuple:
+    """Per stage, the product (or, with log=True, the sum of logs) of its CPTs laid out on factor_axes,
+    or, given a schedule, on the axis order that schedule's contraction wants (arranged once, outside scans)."""
     out = []
     letters = _letters(plan)
-    for st in plan.stages:
+    for i, st in enumerate(plan.stages):
         if not st.factors:
             out.append(None)
             continue
         ops = [jnp.log(transitions[v]) if log else transitions[v] for v in st.factors]
         if len(ops) == 1 and factor_axes(spec, st.factors[0]) == st.factor_axes:
-            out.append(ops[0])
-            continue
-        if log:
-            total = 0.0
+            f = ops[0]
+        elif log:
+            f = 0.0
             for v, op in zip(st.factors, ops, strict=True):
-                total = total + _expand(op, factor_axes(spec, v), st.factor_axes, plan)
-            out.append(total)
+                f = f + _expand(op, factor_axes(spec, v), st.factor_axes, plan)
         else:
             subs = ",".join("".join(letters[x] for x in factor_axes(spec, v)) for v in st.factors)
-            out.append(jnp.einsum(f"{subs}->{''.join(letters[x] for x in st.factor_axes)}", *ops))
+            f = jnp.einsum(f"{subs}->{''.join(letters[x] for x in st.factor_axes)}", *ops)
+        if schedule is not None:
+            order = schedule.stages[i].factor_order
+            f = jnp.transpose(f, [st.factor_axes.index(x) for x in order])
+        out.append(f)
     return tuple(out)
 
 
@@ -162,27 +166,125 @@ def _expand(x, axes, target, plan):
     return x.reshape(shape)
 
 
-def sum_product(plan: Plan, factors: tuple, message: jnp.ndarray) -> jnp.ndarray:
-    """message [B, *sizes(state_axes)] -> [B, *sizes(out_axes)]."""
-    letters = _letters(plan)
-    axes = list(plan.state_axes)
+@dataclass(frozen=True)
+class StageLayout:
+    x_first: bool                   # operand order of the stage's contraction
+    factor_order: tuple[str, ...]   # axis order of the arranged factor
+    out_layout: tuple[str, ...]     # axis order of the result ("a" = batch)
+
+
+@dataclass(frozen=True)
+class Schedule:
+    """Axis layouts for one plan: the message enters as `carry` and leaves as `target` (both with "a").
+
+    Each contraction's output keeps XLA's natural dot order (batch dims, lhs free, rhs free), so no
+    transpose is needed when the layouts line up; `transposes` counts those that remain per step.
+    """
+
+    carry: tuple[str, ...]
+    target: tuple[str, ...]
+    stages: tuple[StageLayout | None, ...]
+    transposes: int
+
+
+def _stage_roles(layout, st: Stage):
+    shared = [x for x in layout if x in st.factor_axes and x not in st.eliminate]
+    contracted = [x for x in layout if x in st.eliminate]
+    free = [x for x in layout if x not in shared and x not in contracted]
+    new = [x for x in st.factor_axes if x not in layout and x not in st.eliminate]
+    return shared, contracted, free, new
+
+
+def _matmul_ready(layout, shared, contracted, free) -> bool:
+    """x can enter a batched matmul without a copy: shared axes first, then two contiguous blocks."""
+    k = len(shared)
+    if set(layout[:k]) != set(shared):
+        return False
+    rest = list(layout[k:])
+    return rest in (free + contracted, contracted + free) or not free or not contracted
+
+
+def make_schedule(plan: Plan, carry: tuple[str, ...]) -> Schedule:
+    """The cheapest operand orders for a given carry layout (all 2^stages choices are tried)."""
+    rename = dict(zip(plan.state_axes, plan.out_axes, strict=True))
+    target = tuple(rename.get(x, x) for x in carry)
+    best = None
+    n = len(plan.stages)
+    for choice in range(2**n):
+        layout = list(carry)
+        stages, transposes = [], 0
+        for i, st in enumerate(plan.stages):
+            shared, contracted, free, new = _stage_roles(layout, st)
+            if not st.factors:
+                stages.append(None)
+                layout = [x for x in layout if x not in st.eliminate]
+                continue
+            x_first = not (choice >> i) & 1
+            if st.eliminate and not _matmul_ready(layout, shared, contracted, free):
+                transposes += 1
+            with_factor = [x for x in contracted if x in st.factor_axes]  # others are plain sums over x
+            if x_first:
+                order, out = shared + with_factor + new, shared + free + new
+            else:
+                order, out = shared + new + with_factor, shared + new + free
+            stages.append(StageLayout(x_first, tuple(order), tuple(out)))
+            layout = out
+        missing = [x for x in target if x not in layout]
+        if layout + missing != list(target):
+            transposes += 1
+        if best is None or transposes < best.transposes:
+            best = Schedule(tuple(carry), target, tuple(stages), transposes)
+    return best
+
+
+def sum_product(plan: Plan, schedule: Schedule, factors: tuple, message: jnp.ndarray) -> jnp.ndarray:
+    """message laid out as schedule.carry -> the predicted message laid out as schedule.target.
+
+    factors: from stage_factors(..., schedule=schedule).
+    """
+    letters = _letters(plan) | {"a": "a"}
+    layout = list(schedule.carry)
     x = message
-    for st, f in zip(plan.stages, factors, strict=True):
-        res = list(st.result_axes)
+    for st, sl, f in zip(plan.stages, schedule.stages, factors, strict=True):
         if f is None:
-            x = jnp.sum(x, axis=tuple(1 + axes.index(a) for a in st.eliminate))
-        else:
-            lhs = "a" + "".join(letters[a] for a in axes)
-            rhs = "".join(letters[a] for a in st.factor_axes)
-            out = "a" + "".join(letters[a] for a in res)
-            x = jnp.einsum(f"{lhs},{rhs}->{out}", x, f)
-        axes = res
-    return _to_out_axes(x, axes, plan)
+            x = jnp.sum(x, axis=tuple(layout.index(a) for a in st.eliminate))
+            layout = [a for a in layout if a not in st.eliminate]
+            continue
+        xs = "".join(letters[a] for a in layout)
+        fs = "".join(letters[a] for a in sl.factor_order)
+        out = "".join(letters[a] for a in sl.out_layout)
+        x = jnp.einsum(f"{xs},{fs}->{out}", x, f) if sl.x_first else jnp.einsum(f"{fs},{xs}->{out}", f, x)
+        layout = list(sl.out_layout)
+    for a in schedule.target:  # an axis no factor touches: the message is constant along it
+        if a not in layout:
+            x = jnp.broadcast_to(x[..., None], x.shape + (plan.size(a),))
+            layout.append(a)
+    return jnp.transpose(x, [layout.index(a) for a in schedule.target])
+
+
+def canonical_carry(plan: Plan) -> tuple[str, ...]:
+    return ("a",) + plan.state_axes
+
+
+def best_carry(forward: Plan, backward: Plan, nvar: int) -> tuple[int | str, ...]:
+    """A layout of (batch "a", variables 0..V-1) that lets both directions run with fewest transposes.
+
+    Returned in neutral tokens: "a" and variable indices; ties prefer the batch axis first.
+    """
+    import itertools
+
+    best = None
+    for perm in itertools.permutations(["a", *range(nvar)]):
+        f = make_schedule(forward, tuple(x if x == "a" else f"p{x}" for x in perm))
+        b = make_schedule(backward, tuple(x if x == "a" else f"n{x}" for x in perm))
+        key = (f.transposes + b.transposes, perm.index("a"))
+        if best is None or key < best[0]:
+            best = (key, perm)
+    return best[1]
 
 
 def _to_out_axes(x, axes, plan):
-    """Transpose the message to out_axes; an axis no factor touches (the message is constant along it,
-    e.g. a variable that is nobody's parent, in the backward direction) is broadcast."""
+    """[B, *axes] -> [B, *out_axes]; an axis no factor touches is broadcast (the message is constant on it)."""
     for a in plan.out_axes:
         if a not in axes:
             x = jnp.broadcast_to(x[..., None], x.shape + (plan.size(a),))

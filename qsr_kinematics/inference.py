@@ -20,7 +20,7 @@ import numpy as np
 
 from . import emissions
 from .errors import QSRKError
-from .factored import make_plan, max_product, stage_factors, sum_product
+from .factored import best_carry, make_plan, make_schedule, max_product, stage_factors, sum_product
 from .params import Params, full_covariance, group_config_shape, state_zero_mask
 from .spec import ModelSpec
 
@@ -36,6 +36,8 @@ class Engine:
     """The compiled form of a spec: static structure plus jitted pure functions of (params, data).
 
     Holds no parameters. Build once per spec (`engine_for(spec)` caches) and call with any Params.
+    Inside the scans the message lives in a "carry" layout (an order of the batch axis and the variables)
+    chosen so that every factored contraction is a plain batched matmul with no transposes.
     """
 
     def __init__(self, spec: ModelSpec, fuse: bool = True):
@@ -45,15 +47,25 @@ class Engine:
         self.metric_columns = spec.metric_columns
         self.forward_plan = make_plan(spec, "forward", fuse)
         self.backward_plan = make_plan(spec, "backward", fuse)
+        tokens = best_carry(self.forward_plan, self.backward_plan, len(self.sizes))
+        self.carry_tokens = tokens
+        self.forward_schedule = make_schedule(self.forward_plan, tuple(x if x == "a" else f"p{x}" for x in tokens))
+        self.backward_schedule = make_schedule(self.backward_plan, tuple(x if x == "a" else f"n{x}" for x in tokens))
+        # canonical order of a message is (batch, variable 0, ..., variable V-1)
+        self._to_carry = tuple(0 if x == "a" else 1 + x for x in tokens)
+        self._from_carry = tuple(int(i) for i in np.argsort(self._to_carry))
+        self._batch_axis = tokens.index("a")
+        self._state_axes = tuple(i for i in range(len(tokens)) if i != self._batch_axis)
         self.group_metric_index = tuple(
             np.array([self.metric_columns.index(m) for m in g.metrics], dtype=np.int32) for g in spec.observations
         )
         self.group_given_index = tuple(tuple(spec.index(x) for x in g.given) for g in spec.observations)
         mask = state_zero_mask(spec) if spec.state_zeros else None
         self.state_mask = None if mask is None else mask.reshape(-1)
-        self._log_likelihood = jax.jit(self._log_likelihood_impl, static_argnames="patterns")
-        self._filter = jax.jit(self._filter_impl, static_argnames="patterns")
-        self._smooth = jax.jit(self._smooth_impl, static_argnames="patterns")
+        static = ("patterns", "robust")
+        self._log_likelihood = jax.jit(self._log_likelihood_impl, static_argnames=static)
+        self._filter = jax.jit(self._filter_impl, static_argnames=static)
+        self._smooth = jax.jit(self._smooth_impl, static_argnames=static)
         self._viterbi = jax.jit(self._viterbi_impl, static_argnames="patterns")
         self._emissions = jax.jit(self._emissions_impl, static_argnames="patterns")
 
@@ -81,26 +93,32 @@ class Engine:
         patterns = tuple(emissions.present_patterns(m[..., idx]) for idx in self.group_metric_index)
         return jnp.asarray(m), jnp.asarray(lengths), patterns
 
+    def _run(self, fn, params, metrics, lengths):
+        """Fast (linear-space) pass; if any step underflowed, the same computation in log space."""
+        m, lengths, patterns = self.prepare(metrics, lengths)
+        out, underflow = fn(params, m, lengths, patterns=patterns, robust=False)
+        if bool(underflow):
+            out, _ = fn(params, m, lengths, patterns=patterns, robust=True)
+        return out
+
     # ---- public API -------------------------------------------------------------------------------------
     def emission_log_likelihoods(self, params: Params, metrics, lengths=None) -> jnp.ndarray:
         """log p(m_t | z_t = k) for every joint state: [B, T, K]."""
         m, lengths, patterns = self.prepare(metrics, lengths)
-        return jnp.swapaxes(self._emissions(params, m, patterns=patterns), 0, 1)
+        le = self._emissions(params, m, patterns=patterns)
+        return jnp.swapaxes(le, 0, 1).reshape(m.shape[0], m.shape[1], self.num_states)
 
     def log_likelihood(self, params: Params, metrics, lengths=None) -> jnp.ndarray:
         """log p(m_1:T_b) per sequence: [B]."""
-        m, lengths, patterns = self.prepare(metrics, lengths)
-        return self._log_likelihood(params, m, lengths, patterns=patterns)
+        return self._run(self._log_likelihood, params, metrics, lengths)
 
     def filter(self, params: Params, metrics, lengths=None) -> FilterResult:
         """Filtered joint marginals p(z_t | m_1:t) [B, T, K] and the log-likelihood [B]."""
-        m, lengths, patterns = self.prepare(metrics, lengths)
-        return self._filter(params, m, lengths, patterns=patterns)
+        return self._run(self._filter, params, metrics, lengths)
 
     def smooth(self, params: Params, metrics, lengths=None) -> jnp.ndarray:
         """Smoothed joint marginals p(z_t | m_1:T) [B, T, K]."""
-        m, lengths, patterns = self.prepare(metrics, lengths)
-        return self._smooth(params, m, lengths, patterns=patterns)
+        return self._run(self._smooth, params, metrics, lengths)
 
     def viterbi(self, params: Params, metrics, lengths=None) -> jnp.ndarray:
         """The joint MAP path argmax_z p(z_1:T | m_1:T) as joint state indices [B, T]."""
@@ -129,8 +147,28 @@ class Engine:
                 p = (p[:, None] * q[None, :]).reshape(-1)
         return p if self.state_mask is None else p * self.state_mask
 
+    def to_carry(self, x, lead: int = 0):
+        """[*lead, B, n_1..n_V] (canonical) -> [*lead, *carry layout]."""
+        return jnp.transpose(x, tuple(range(lead)) + tuple(lead + i for i in self._to_carry))
+
+    def from_carry(self, x, lead: int = 0):
+        return jnp.transpose(x, tuple(range(lead)) + tuple(lead + i for i in self._from_carry))
+
+    def _states_in_carry(self, flat_states, batch: int):
+        """[K] -> carry-shaped [.., 1 (batch), ..] broadcastable array."""
+        return self.to_carry(flat_states.reshape((1,) + self.sizes))
+
+    def _sum_states(self, x):
+        return jnp.sum(x, axis=self._state_axes)
+
+    def _per_sequence(self, v):
+        """[B] -> broadcastable against a carry-laid message."""
+        shape = [1] * (len(self._state_axes) + 1)
+        shape[self._batch_axis] = v.shape[0]
+        return v.reshape(shape)
+
     def _emissions_impl(self, params: Params, metrics_bt, patterns):
-        """metrics [B, T, M] -> log-likelihoods [T, B, K] (time-major for the scans)."""
+        """metrics [B, T, M] -> log-likelihoods [T, B, n_1, ..., n_V] (time-major for the scans)."""
         m = jnp.swapaxes(metrics_bt, 0, 1)
         t, b = m.shape[:2]
         nvar = len(self.sizes)
@@ -148,95 +186,121 @@ class Engine:
             ll = jnp.transpose(ll, (0, 1) + tuple(2 + i for i in order))
             shape = [self.sizes[v] if v in given else 1 for v in range(nvar)]
             total = total + ll.reshape((t, b) + tuple(shape))
-        return jnp.broadcast_to(total, (t, b) + self.sizes).reshape(t, b, self.num_states)
+        return jnp.broadcast_to(total, (t, b) + self.sizes)
 
-    def _normalise(self, weights, loglik, shift):
-        """u = weights * exp(loglik - shift), normalised: returns (u / sum u, log sum(weights * exp(loglik))).
+    def _evidence(self, le_carry, robust: bool):
+        """Per-step evidence for the scans: (exp(le - shift), shift) in the fast path, (le,) in log space."""
+        if robust:
+            return (le_carry,)
+        shift = jnp.max(le_carry, axis=tuple(1 + i for i in self._state_axes))
+        return jnp.exp(le_carry - self._per_sequence_t(shift)), shift
 
-        weights [B, K] >= 0, loglik [B, K], shift [B] = max_k loglik. If some row underflows (every state
-        with weight has a tiny scaled likelihood), the whole step is redone in log space.
+    def _per_sequence_t(self, v):
+        """[T, B] -> broadcastable against [T, *carry]."""
+        shape = [v.shape[0]] + [1] * (len(self._state_axes) + 1)
+        shape[1 + self._batch_axis] = v.shape[1]
+        return v.reshape(shape)
+
+    def _normalise(self, weights, evidence):
+        """u = weights * p(m_t | z), normalised: returns (u / sum u, log sum u, underflowed [B]).
+
+        weights >= 0 in carry layout; evidence is one step of `_evidence` (fast or log space).
         """
-        u = weights * jnp.exp(loglik - shift[:, None])
-        s = jnp.sum(u, axis=-1)
-
-        def linear(_):
-            return u / s[:, None], jnp.log(s) + shift
-
-        def log_space(_):
-            lu = jnp.log(weights) + loglik
-            mx = jnp.max(lu, axis=-1)
-            mx = jnp.where(jnp.isfinite(mx), mx, 0.0)
-            u2 = jnp.exp(lu - mx[:, None])
-            s2 = jnp.sum(u2, axis=-1)
-            return u2 / s2[:, None], jnp.log(s2) + mx
-
-        return jax.lax.cond(jnp.any(s < UNDERFLOW), log_space, linear, None)
+        if len(evidence) == 2:
+            e, shift = evidence
+            u = weights * e
+            s = self._sum_states(u)
+            return u / self._per_sequence(s), jnp.log(s) + shift, s < UNDERFLOW
+        (le,) = evidence
+        lu = jnp.log(weights) + le
+        mx = jnp.max(lu, axis=self._state_axes)
+        mx = jnp.where(jnp.isfinite(mx), mx, 0.0)
+        u = jnp.exp(lu - self._per_sequence(mx))
+        s = self._sum_states(u)
+        return u / self._per_sequence(s), jnp.log(s) + mx, jnp.zeros_like(s, dtype=bool)
 
     def _predict(self, factors, alpha):
-        b = alpha.shape[0]
-        pred = sum_product(self.forward_plan, factors, alpha.reshape((b,) + self.sizes)).reshape(b, -1)
-        return pred if self.state_mask is None else pred * self.state_mask
+        """alpha in carry layout -> sum_z alpha(z) p(z' | z), in carry layout."""
+        pred = sum_product(self.forward_plan, self.forward_schedule, factors, alpha)
+        return pred if self.state_mask is None else pred * self._mask_carry
 
-    def _forward(self, params, le, lengths, keep: bool):
-        """Scan over time. le [T, B, K]. Returns (alphas [T, B, K] or None, log c [T, B])."""
-        t_len, b, k = le.shape
-        factors = stage_factors(self.forward_plan, self.spec, params.transitions)
-        shift = jnp.max(le, axis=-1)
+    @property
+    def _mask_carry(self):
+        return self._states_in_carry(jnp.asarray(self.state_mask), 1)
+
+    def _forward(self, params, le, lengths, keep: bool, robust: bool):
+        """Scan over time. le [T, B, *sizes]. Returns (alphas [T, *carry] or None, log c [T, B], underflow)."""
+        t_len, b = le.shape[:2]
+        le_c = self.to_carry(le, lead=1)
+        evidence = self._evidence(le_c, robust)
+        factors = stage_factors(self.forward_plan, self.spec, params.transitions, schedule=self.forward_schedule)
         valid = jnp.arange(t_len)[:, None] < lengths[None, :]
-        init = jnp.broadcast_to(self.initial_joint(params), (b, k))
-        alpha0, logc0 = self._normalise(init, le[0], shift[0])
+        init = jnp.broadcast_to(self._states_in_carry(self.initial_joint(params), b), le_c.shape[1:])
+        alpha0, logc0, under0 = self._normalise(init, tuple(x[0] for x in evidence))
 
-        def step(alpha, xs):
-            le_t, shift_t, valid_t = xs
-            new, logc = self._normalise(self._predict(factors, alpha), le_t, shift_t)
-            alpha = jnp.where(valid_t[:, None], new, alpha)
+        def step(carry, xs):
+            alpha, under = carry
+            *ev, valid_t = xs
+            new, logc, u = self._normalise(self._predict(factors, alpha), tuple(ev))
+            alpha = jnp.where(self._per_sequence(valid_t), new, alpha)
             logc = jnp.where(valid_t, logc, 0.0)
-            return alpha, ((alpha if keep else None), logc)
+            return (alpha, under | jnp.any(u & valid_t)), ((alpha if keep else None), logc)
 
-        _, (alphas, logcs) = jax.lax.scan(step, alpha0, (le[1:], shift[1:], valid[1:]))
+        xs = tuple(x[1:] for x in evidence) + (valid[1:],)
+        (_, under), (alphas, logcs) = jax.lax.scan(step, (alpha0, jnp.any(under0)), xs)
         logcs = jnp.concatenate([logc0[None], logcs], axis=0)
         if keep:
             alphas = jnp.concatenate([alpha0[None], alphas], axis=0)
-        return alphas, logcs
+        return alphas, logcs, under
 
-    def _log_likelihood_impl(self, params, metrics, lengths, patterns):
-        le = self._emissions_impl(params, metrics, patterns)
-        _, logcs = self._forward(params, le, lengths, keep=False)
-        return jnp.sum(logcs, axis=0)
+    def _carry_to_bt(self, x):
+        """[T, *carry] -> [B, T, K]."""
+        x = self.from_carry(x, lead=1)
+        return jnp.swapaxes(x, 0, 1).reshape(x.shape[1], x.shape[0], self.num_states)
 
-    def _filter_impl(self, params, metrics, lengths, patterns):
+    def _log_likelihood_impl(self, params, metrics, lengths, patterns, robust):
         le = self._emissions_impl(params, metrics, patterns)
-        alphas, logcs = self._forward(params, le, lengths, keep=True)
-        return FilterResult(jnp.swapaxes(alphas, 0, 1), jnp.sum(logcs, axis=0))
+        _, logcs, under = self._forward(params, le, lengths, keep=False, robust=robust)
+        return jnp.sum(logcs, axis=0), under
 
-    def _smooth_impl(self, params, metrics, lengths, patterns):
+    def _filter_impl(self, params, metrics, lengths, patterns, robust):
         le = self._emissions_impl(params, metrics, patterns)
-        alphas, _ = self._forward(params, le, lengths, keep=True)
-        t_len, b, k = le.shape
-        factors = stage_factors(self.backward_plan, self.spec, params.transitions)
-        shift = jnp.max(le, axis=-1)
+        alphas, logcs, under = self._forward(params, le, lengths, keep=True, robust=robust)
+        return FilterResult(self._carry_to_bt(alphas), jnp.sum(logcs, axis=0)), under
+
+    def _smooth_impl(self, params, metrics, lengths, patterns, robust):
+        le = self._emissions_impl(params, metrics, patterns)
+        alphas, _, under = self._forward(params, le, lengths, keep=True, robust=robust)
+        t_len, b = le.shape[:2]
+        le_c = self.to_carry(le, lead=1)
+        evidence = self._evidence(le_c, robust)
+        factors = stage_factors(self.backward_plan, self.spec, params.transitions, schedule=self.backward_schedule)
         valid = jnp.arange(t_len)[:, None] < lengths[None, :]
-        mask = 1.0 if self.state_mask is None else self.state_mask
-        uniform = jnp.full((b, k), 1.0 / k, le.dtype)
+        mask = 1.0 if self.state_mask is None else self._mask_carry
+        uniform = jnp.full(le_c.shape[1:], 1.0 / self.num_states, le.dtype)
 
-        def step(beta_next, xs):
-            # beta_next = p(m_{t+2:T} | z_{t+1}) up to a constant; xs are the quantities at t+1 and at t.
-            le_n, shift_n, valid_n, alpha_t = xs
-            v, _ = self._normalise(beta_next * mask, le_n, shift_n)
-            beta = sum_product(self.backward_plan, factors, v.reshape((b,) + self.sizes)).reshape(b, k)
-            beta = beta / jnp.sum(beta, axis=-1, keepdims=True)
-            beta = jnp.where(valid_n[:, None], beta, uniform)
+        def step(carry, xs):
+            # beta_next = p(m_{t+2:T} | z_{t+1}) up to a constant; evidence is at t+1, alpha at t.
+            beta_next, under = carry
+            *ev, valid_n, alpha_t = xs
+            v, _, u = self._normalise(beta_next * mask, tuple(ev))
+            beta = sum_product(self.backward_plan, self.backward_schedule, factors, v)
+            beta = beta / self._per_sequence(self._sum_states(beta))
+            beta = jnp.where(self._per_sequence(valid_n), beta, uniform)
             gamma = alpha_t * beta
-            return beta, gamma / jnp.sum(gamma, axis=-1, keepdims=True)
+            gamma = gamma / self._per_sequence(self._sum_states(gamma))
+            return (beta, under | jnp.any(u & valid_n)), gamma
 
-        xs = (le[1:], shift[1:], valid[1:], alphas[:-1])
-        _, gammas = jax.lax.scan(step, uniform, xs, reverse=True)
+        xs = tuple(x[1:] for x in evidence) + (valid[1:], alphas[:-1])
+        (_, under_b), gammas = jax.lax.scan(step, (uniform, under), xs, reverse=True)
         gammas = jnp.concatenate([gammas, alphas[-1:]], axis=0)
-        return jnp.swapaxes(gammas, 0, 1)
+        return self._carry_to_bt(gammas), under_b
 
     def _viterbi_impl(self, params, metrics, lengths, patterns):
         le = self._emissions_impl(params, metrics, patterns)
-        t_len, b, k = le.shape
+        t_len, b = le.shape[:2]
+        k = self.num_states
+        le = le.reshape(t_len, b, k)
         log_factors = stage_factors(self.forward_plan, self.spec, params.transitions, log=True)
         log_mask = 0.0 if self.state_mask is None else jnp.log(self.state_mask)
         valid = jnp.arange(t_len)[:, None] < lengths[None, :]

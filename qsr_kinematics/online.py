@@ -42,7 +42,8 @@ class OnlineFilter:
         self.num_pairs = int(num_pairs)
         self.engine = engine = engine_for(model.spec)
         spec, params = model.spec, model.params
-        self._factors = stage_factors(engine.forward_plan, spec, tuple(jnp.asarray(t) for t in params.transitions))
+        self._factors = stage_factors(engine.forward_plan, spec, tuple(jnp.asarray(t) for t in params.transitions),
+                                      schedule=engine.forward_schedule)
         coefs = []
         for g, group in enumerate(spec.observations):
             d = len(group.metrics)
@@ -51,16 +52,21 @@ class OnlineFilter:
             cov = full_covariance(group.covariance, jnp.asarray(params.observations[g].cov), cfg, d).reshape(-1, d, d)
             coefs.append(emissions.group_coefficients(mean, cov, emissions.all_patterns(d)))
         self._coefs = tuple(coefs)
-        self._initial = engine.initial_joint(params)
-        self._step = jax.jit(self._step_impl)
+        initial = engine.initial_joint(params)
+        self._initial = engine.to_carry(jnp.broadcast_to((initial / jnp.sum(initial)).reshape(engine.sizes),
+                                                         (self.num_pairs,) + engine.sizes))
+        # Compiled ahead of time for these shapes: a step can never trigger a recompilation.
+        example = (self._initial, jnp.asarray(False), jnp.zeros((self.num_pairs, len(engine.metric_columns)),
+                                                                 jnp.float32))
+        self._step_fast = jax.jit(self._step_impl, static_argnames="robust").lower(*example, robust=False).compile()
+        self._step_robust = jax.jit(self._step_impl, static_argnames="robust").lower(*example, robust=True).compile()
         self._names = [v.label_column or v.name for v in spec.variables]
         self._labels = [np.asarray(v.labels, dtype=object) for v in spec.variables]
         self.reset()
 
     def reset(self) -> None:
         """Forget the past: the next step starts from the initial distribution."""
-        self._alpha = jnp.broadcast_to(self._initial / jnp.sum(self._initial),
-                                       (self.num_pairs, self.engine.num_states))
+        self._alpha = self._initial
         self._started = jnp.asarray(False)
 
     def _emissions(self, x):
@@ -76,14 +82,16 @@ class OnlineFilter:
             ll = jnp.transpose(ll, (0,) + tuple(1 + i for i in order))
             shape = [engine.sizes[v] if v in given else 1 for v in range(nvar)]
             total = total + ll.reshape((x.shape[0],) + tuple(shape))
-        return jnp.broadcast_to(total, (x.shape[0],) + engine.sizes).reshape(x.shape[0], -1)
+        return engine.to_carry(jnp.broadcast_to(total, (x.shape[0],) + engine.sizes))
 
-    def _step_impl(self, alpha, started, x):
+    def _step_impl(self, alpha, started, x, robust):
         engine = self.engine
         le = self._emissions(x)
-        prior = jnp.where(started, engine._predict(self._factors, alpha), self._initial[None, :])
-        new, logc = engine._normalise(prior, le, jnp.max(le, axis=-1))
-        return new, logc, engine.variable_marginals(new)
+        prior = jnp.where(started, engine._predict(self._factors, alpha), self._initial)
+        evidence = engine._evidence(le[None], robust)
+        new, logc, under = engine._normalise(prior, tuple(e[0] for e in evidence))
+        joint = engine.from_carry(new).reshape(x.shape[0], -1)
+        return new, logc, jnp.any(under), engine.variable_marginals(joint)
 
     def step(self, metrics) -> OnlineResult:
         """Advance every pair by one time step. metrics [pairs, M] in the spec's metric column order."""
@@ -94,7 +102,10 @@ class OnlineFilter:
                             f"{list(self.engine.metric_columns)}), got {list(x.shape)}")
         if np.isinf(x).any():
             raise QSRKError("metrics: contains inf; use NaN for a missing metric")
-        self._alpha, logc, marg = self._step(self._alpha, self._started, x)
+        alpha, logc, under, marg = self._step_fast(self._alpha, self._started, x)
+        if bool(under):  # every reachable state's scaled likelihood underflowed: redo the step in log space
+            alpha, logc, _, marg = self._step_robust(self._alpha, self._started, x)
+        self._alpha = alpha
         self._started = jnp.asarray(True)
         marg = [np.asarray(p) for p in marg]
         names = self.model.spec.variable_names
