@@ -61,8 +61,13 @@ def main(argv=None):
     _, metrics, _ = sample(spec, params, args.batch, args.steps, seed=1)
     engine = engine_for(spec)
     res = {"batch": args.batch, "steps": args.steps, "states": spec.num_states, "device": jax.devices()[0].platform}
-    res["filter_s"] = timed(lambda: engine.filter(params, metrics).log_likelihood, args.repeats)
+    # filter / smooth: per-variable marginals (what the library returns by default); *_joint: the full joint
+    # [B, T, K] array, the same output as dynamax's filtered_probs / smoothed_probs.
+    res["filter_s"] = timed(lambda: engine.filter(params, metrics), args.repeats)
+    res["filter_joint_s"] = timed(lambda: engine.filter_joint(params, metrics), args.repeats)
     res["smooth_s"] = timed(lambda: engine.smooth(params, metrics), args.repeats)
+    res["smooth_joint_s"] = timed(lambda: engine.smooth_joint(params, metrics), args.repeats)
+    res["log_likelihood_s"] = timed(lambda: engine.log_likelihood(params, metrics), args.repeats)
     ll_ours = np.asarray(engine.log_likelihood(params, metrics))
 
     online = OnlineFilter(Model(spec, params), 20)
@@ -104,12 +109,14 @@ def main(argv=None):
         res["max_abs_loglik_diff"] = float(np.max(np.abs(ll_dyn - ll_ours)))
         res["max_rel_loglik_diff"] = float(np.max(np.abs(ll_dyn - ll_ours) / np.maximum(1.0, np.abs(ll_dyn))))
         res["loglik_match"] = bool(res["max_rel_loglik_diff"] < 1e-4)
-        res["filter_speedup_vs_dynamax"] = res["dynamax_filter_s"] / res["filter_s"]
-        res["smooth_speedup_vs_dynamax"] = res["dynamax_smooth_s"] / res["smooth_s"]
-        print(f"filter   : ours {res['filter_s'] * 1e3:8.1f} ms   dynamax {res['dynamax_filter_s'] * 1e3:8.1f} ms"
-              f"   speed-up {res['filter_speedup_vs_dynamax']:.1f}x")
-        print(f"smoother : ours {res['smooth_s'] * 1e3:8.1f} ms   dynamax {res['dynamax_smooth_s'] * 1e3:8.1f} ms"
-              f"   speed-up {res['smooth_speedup_vs_dynamax']:.1f}x")
+        for name in ("filter", "smooth"):
+            peer = res[f"dynamax_{name}_s"]
+            res[f"{name}_speedup_vs_dynamax"] = peer / res[f"{name}_s"]
+            res[f"{name}_joint_speedup_vs_dynamax"] = peer / res[f"{name}_joint_s"]
+            print(f"{name:<7}: ours {res[f'{name}_s'] * 1e3:8.1f} ms (per-variable marginals), "
+                  f"{res[f'{name}_joint_s'] * 1e3:8.1f} ms (joint [B,T,K]); dynamax {peer * 1e3:8.1f} ms (joint) "
+                  f"-> speed-up {res[f'{name}_speedup_vs_dynamax']:.1f}x / "
+                  f"{res[f'{name}_joint_speedup_vs_dynamax']:.1f}x")
         print(f"log-likelihood: max |diff| {res['max_abs_loglik_diff']:.2e} (relative "
               f"{res['max_rel_loglik_diff']:.2e}) -> match = {res['loglik_match']}")
     print(f"online step, 20 pairs: {res['online_step_ms_20_pairs']:.3f} ms")

@@ -81,20 +81,33 @@ def group_coefficients(mean: jnp.ndarray, cov: jnp.ndarray, patterns: tuple[int,
     return centre, jnp.stack(ws)
 
 
-def loglik_selected(x: jnp.ndarray, centre: jnp.ndarray, coefs: jnp.ndarray, patterns: tuple[int, ...]):
-    """log p(x_observed | s) [N, S] for x [N, d], one matrix product per listed pattern.
+def loglik_selected(x: jnp.ndarray, centre: jnp.ndarray, coefs: jnp.ndarray, patterns: tuple[int, ...],
+                    batch_last: bool = False):
+    """log p(x_observed | s) for x [T, B, d]: [T, B, S], or [T, S, B] with batch_last.
 
-    Suits large N with few patterns present; rows whose pattern is not listed are scored 0.
+    One matrix product per listed pattern (suits large inputs with few patterns present); rows whose
+    pattern is not listed are scored 0. batch_last produces the layout directly from a batched (over T)
+    matrix product, with no transpose.
     """
-    phi = features(x, centre)
+    phi = features(x, centre)  # [T, B, F]
+    t = x.shape[0]
+
+    def product(w):  # w [F, S]
+        if not batch_last:
+            return phi @ w
+        wb = jnp.broadcast_to(w.T, (t,) + w.T.shape)  # [T, S, F]
+        return jax.lax.dot_general(wb, phi, (((2,), (2,)), ((0,), (0,))))
+
     if len(patterns) == 1:  # a single pattern covers every row: no selection needed
-        return phi @ coefs[0]
-    pat = pattern_index(~jnp.isnan(x))
-    out = jnp.zeros((x.shape[0], coefs.shape[-1]), x.dtype)
+        return product(coefs[0])
+    pat = pattern_index(~jnp.isnan(x))  # [T, B]
+    pat = pat[:, None, :] if batch_last else pat[..., None]
+    out = None
     for i, p in enumerate(patterns):
         if p != 0:
-            out = jnp.where((pat == p)[:, None], phi @ coefs[i], out)
-    return out
+            ll = product(coefs[i])
+            out = jnp.where(pat == p, ll, 0.0 if out is None else out)
+    return jnp.zeros_like(product(coefs[0])) if out is None else out
 
 
 def loglik_gathered(x: jnp.ndarray, centre: jnp.ndarray, coefs_all: jnp.ndarray) -> jnp.ndarray:
@@ -107,13 +120,14 @@ def loglik_gathered(x: jnp.ndarray, centre: jnp.ndarray, coefs_all: jnp.ndarray)
     return jnp.einsum("nf,nfs->ns", phi, w)
 
 
-def group_loglik(x: jnp.ndarray, mean: jnp.ndarray, cov: jnp.ndarray, patterns: tuple[int, ...]) -> jnp.ndarray:
-    """log p(x_observed | s) for every configuration s: x [N, d] (NaN = missing) -> [N, S].
+def group_loglik(x: jnp.ndarray, mean: jnp.ndarray, cov: jnp.ndarray, patterns: tuple[int, ...],
+                 batch_last: bool = False) -> jnp.ndarray:
+    """log p(x_observed | s) for every configuration s: x [T, B, d] (NaN = missing) -> [T, B, S] ([T, S, B]).
 
     mean [S, d], cov [S, d, d]; patterns: the missingness patterns present in x (see `present_patterns`).
     """
     centre, coefs = group_coefficients(mean, cov, patterns)
-    return loglik_selected(x, centre, coefs, patterns)
+    return loglik_selected(x, centre, coefs, patterns, batch_last)
 
 
 def present_patterns(x: np.ndarray) -> tuple[int, ...]:

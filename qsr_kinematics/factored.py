@@ -269,7 +269,8 @@ def canonical_carry(plan: Plan) -> tuple[str, ...]:
 def best_carry(forward: Plan, backward: Plan, nvar: int) -> tuple[int | str, ...]:
     """A layout of (batch "a", variables 0..V-1) that lets both directions run with fewest transposes.
 
-    Returned in neutral tokens: "a" and variable indices; ties prefer the batch axis first.
+    Returned in neutral tokens: "a" and variable indices; ties prefer the batch axis last (minor), where
+    emissions land without a transpose and per-sequence reductions vectorise.
     """
     import itertools
 
@@ -277,7 +278,7 @@ def best_carry(forward: Plan, backward: Plan, nvar: int) -> tuple[int | str, ...
     for perm in itertools.permutations(["a", *range(nvar)]):
         f = make_schedule(forward, tuple(x if x == "a" else f"p{x}" for x in perm))
         b = make_schedule(backward, tuple(x if x == "a" else f"n{x}" for x in perm))
-        key = (f.transposes + b.transposes, perm.index("a"))
+        key = (f.transposes + b.transposes, -perm.index("a"))
         if best is None or key < best[0]:
             best = (key, perm)
     return best[1]

@@ -28,8 +28,8 @@ UNDERFLOW = 1e-30
 
 
 class FilterResult(NamedTuple):
-    marginals: jnp.ndarray       # [B, T, K] p(z_t | m_1:t)
-    log_likelihood: jnp.ndarray  # [B]
+    marginals: tuple | jnp.ndarray  # per variable [B, T, n_v] (filter) or joint [B, T, K] (filter_joint)
+    log_likelihood: jnp.ndarray     # [B]
 
 
 class Engine:
@@ -62,8 +62,8 @@ class Engine:
         self.group_given_index = tuple(tuple(spec.index(x) for x in g.given) for g in spec.observations)
         mask = state_zero_mask(spec) if spec.state_zeros else None
         self.state_mask = None if mask is None else mask.reshape(-1)
-        static = ("patterns", "robust")
-        self._log_likelihood = jax.jit(self._log_likelihood_impl, static_argnames=static)
+        static = ("patterns", "robust", "output")
+        self._log_likelihood = jax.jit(self._log_likelihood_impl, static_argnames=static[:2])
         self._filter = jax.jit(self._filter_impl, static_argnames=static)
         self._smooth = jax.jit(self._smooth_impl, static_argnames=static)
         self._viterbi = jax.jit(self._viterbi_impl, static_argnames="patterns")
@@ -105,20 +105,28 @@ class Engine:
     def emission_log_likelihoods(self, params: Params, metrics, lengths=None) -> jnp.ndarray:
         """log p(m_t | z_t = k) for every joint state: [B, T, K]."""
         m, lengths, patterns = self.prepare(metrics, lengths)
-        le = self._emissions(params, m, patterns=patterns)
-        return jnp.swapaxes(le, 0, 1).reshape(m.shape[0], m.shape[1], self.num_states)
+        return self._carry_to_bt(self._emissions(params, m, patterns=patterns))
 
     def log_likelihood(self, params: Params, metrics, lengths=None) -> jnp.ndarray:
         """log p(m_1:T_b) per sequence: [B]."""
         return self._run(self._log_likelihood, params, metrics, lengths)
 
     def filter(self, params: Params, metrics, lengths=None) -> FilterResult:
-        """Filtered joint marginals p(z_t | m_1:t) [B, T, K] and the log-likelihood [B]."""
-        return self._run(self._filter, params, metrics, lengths)
+        """Filtered marginals of each variable p(v_t | m_1:t), one [B, T, n_v] per variable, and the
+        log-likelihood [B]. Exact: reduced from the joint filter inside the scan."""
+        return self._run(functools.partial(self._filter, output="variables"), params, metrics, lengths)
 
-    def smooth(self, params: Params, metrics, lengths=None) -> jnp.ndarray:
+    def filter_joint(self, params: Params, metrics, lengths=None) -> FilterResult:
+        """Filtered joint marginals p(z_t | m_1:t) [B, T, K] (K in C order over the variables) and [B]."""
+        return self._run(functools.partial(self._filter, output="joint"), params, metrics, lengths)
+
+    def smooth(self, params: Params, metrics, lengths=None) -> tuple:
+        """Smoothed marginals of each variable p(v_t | m_1:T), one [B, T, n_v] per variable."""
+        return self._run(functools.partial(self._smooth, output="variables"), params, metrics, lengths)
+
+    def smooth_joint(self, params: Params, metrics, lengths=None) -> jnp.ndarray:
         """Smoothed joint marginals p(z_t | m_1:T) [B, T, K]."""
-        return self._run(self._smooth, params, metrics, lengths)
+        return self._run(functools.partial(self._smooth, output="joint"), params, metrics, lengths)
 
     def viterbi(self, params: Params, metrics, lengths=None) -> jnp.ndarray:
         """The joint MAP path argmax_z p(z_1:T | m_1:T) as joint state indices [B, T]."""
@@ -168,38 +176,49 @@ class Engine:
         return v.reshape(shape)
 
     def _emissions_impl(self, params: Params, metrics_bt, patterns):
-        """metrics [B, T, M] -> log-likelihoods [T, B, n_1, ..., n_V] (time-major for the scans)."""
+        """metrics [B, T, M] -> log-likelihoods [T, *carry layout] (time-major for the scans).
+
+        Each group's configurations are ordered as the carry orders its variables, so the result lands in
+        the carry layout without a transpose when the batch axis is minor.
+        """
         m = jnp.swapaxes(metrics_bt, 0, 1)
         t, b = m.shape[:2]
-        nvar = len(self.sizes)
-        total = jnp.zeros((t, b) + (1,) * nvar, m.dtype)
+        tokens = self.carry_tokens
+        total = 0.0
         for g, group in enumerate(self.spec.observations):
             gp = params.observations[g]
             cfg = group_config_shape(self.spec, g)
             d = len(group.metrics)
-            mean = gp.mean.reshape(-1, d)
-            cov = full_covariance(group.covariance, gp.cov, cfg, d).reshape(-1, d, d)
-            x = m[..., self.group_metric_index[g]].reshape(t * b, d)
-            ll = emissions.group_loglik(x, mean, cov, patterns[g]).reshape((t, b) + cfg)
             given = self.group_given_index[g]
-            order = sorted(range(len(given)), key=lambda i: given[i])
-            ll = jnp.transpose(ll, (0, 1) + tuple(2 + i for i in order))
-            shape = [self.sizes[v] if v in given else 1 for v in range(nvar)]
-            total = total + ll.reshape((t, b) + tuple(shape))
-        return jnp.broadcast_to(total, (t, b) + self.sizes)
+            # configurations re-ordered to the carry's order of the group's variables
+            in_carry = [x for x in tokens if x == "a" or x in given]
+            order = [given.index(x) for x in in_carry if x != "a"]
+            mean = jnp.transpose(gp.mean, order + [len(cfg)]).reshape(-1, d)
+            cov = full_covariance(group.covariance, gp.cov, cfg, d)
+            cov = (jnp.transpose(cov, order + [len(cfg), len(cfg) + 1]) if cov.ndim > 2 else cov).reshape(-1, d, d)
+            batch_last = in_carry[-1] == "a"
+            ll = emissions.group_loglik(m[..., self.group_metric_index[g]], mean, cov, patterns[g], batch_last)
+            vars_sorted = [x for x in in_carry if x != "a"]
+            if batch_last:
+                ll = ll.reshape((t,) + tuple(self.sizes[v] for v in vars_sorted) + (b,))
+                laid = vars_sorted + ["a"]
+            else:
+                ll = ll.reshape((t, b) + tuple(self.sizes[v] for v in vars_sorted))
+                laid = ["a"] + vars_sorted
+            ll = jnp.transpose(ll, (0,) + tuple(1 + laid.index(x) for x in in_carry))
+            shape = [b if x == "a" else (self.sizes[x] if x in given else 1) for x in tokens]
+            total = total + ll.reshape((t,) + tuple(shape))
+        full = tuple(b if x == "a" else self.sizes[x] for x in tokens)
+        return jnp.broadcast_to(total, (t,) + full)
 
     def _evidence(self, le_carry, robust: bool):
-        """Per-step evidence for the scans: (exp(le - shift), shift) in the fast path, (le,) in log space."""
+        """Per-step evidence for the scans: (le, shift = max_z le) in the fast path, (le,) in log space.
+
+        The exponential is taken inside the scan, fused with the product, so no exp(le) array is stored.
+        """
         if robust:
             return (le_carry,)
-        shift = jnp.max(le_carry, axis=tuple(1 + i for i in self._state_axes))
-        return jnp.exp(le_carry - self._per_sequence_t(shift)), shift
-
-    def _per_sequence_t(self, v):
-        """[T, B] -> broadcastable against [T, *carry]."""
-        shape = [v.shape[0]] + [1] * (len(self._state_axes) + 1)
-        shape[1 + self._batch_axis] = v.shape[1]
-        return v.reshape(shape)
+        return le_carry, jnp.max(le_carry, axis=tuple(1 + i for i in self._state_axes))
 
     def _normalise(self, weights, evidence):
         """u = weights * p(m_t | z), normalised: returns (u / sum u, log sum u, underflowed [B]).
@@ -207,8 +226,8 @@ class Engine:
         weights >= 0 in carry layout; evidence is one step of `_evidence` (fast or log space).
         """
         if len(evidence) == 2:
-            e, shift = evidence
-            u = weights * e
+            le, shift = evidence
+            u = weights * jnp.exp(le - self._per_sequence(shift))
             s = self._sum_states(u)
             return u / self._per_sequence(s), jnp.log(s) + shift, s < UNDERFLOW
         (le,) = evidence
@@ -228,10 +247,26 @@ class Engine:
     def _mask_carry(self):
         return self._states_in_carry(jnp.asarray(self.state_mask), 1)
 
-    def _forward(self, params, le, lengths, keep: bool, robust: bool):
-        """Scan over time. le [T, B, *sizes]. Returns (alphas [T, *carry] or None, log c [T, B], underflow)."""
-        t_len, b = le.shape[:2]
-        le_c = self.to_carry(le, lead=1)
+    def _variables_in_carry(self, x):
+        """A carry-laid joint -> per variable, its marginal with axes (variable, batch) in carry order."""
+        return tuple(jnp.sum(x, axis=tuple(i for i in self._state_axes if self.carry_tokens[i] != v))
+                     for v in range(len(self.sizes)))
+
+    def _variables_to_bt(self, ys):
+        """Per variable [T, (n_v, B) in carry order] -> [B, T, n_v]."""
+        out = []
+        for v, y in enumerate(ys):
+            v_first = self.carry_tokens.index(v) < self._batch_axis
+            out.append(jnp.transpose(y, (2, 0, 1)) if v_first else jnp.swapaxes(y, 0, 1))
+        return tuple(out)
+
+    def _forward(self, params, le, lengths, keep: str, robust: bool):
+        """Scan over time. le [T, *carry]. keep: "none", "joint" or "variables".
+
+        Returns (kept [T, *carry] or per-variable [T, ...] or None, log c [T, B], underflow).
+        """
+        t_len, b = le.shape[0], lengths.shape[0]
+        le_c = le
         evidence = self._evidence(le_c, robust)
         factors = stage_factors(self.forward_plan, self.spec, params.transitions, schedule=self.forward_schedule)
         valid = jnp.arange(t_len)[:, None] < lengths[None, :]
@@ -244,14 +279,18 @@ class Engine:
             new, logc, u = self._normalise(self._predict(factors, alpha), tuple(ev))
             alpha = jnp.where(self._per_sequence(valid_t), new, alpha)
             logc = jnp.where(valid_t, logc, 0.0)
-            return (alpha, under | jnp.any(u & valid_t)), ((alpha if keep else None), logc)
+            return (alpha, under | jnp.any(u & valid_t)), (self._kept(alpha, keep), logc)
 
         xs = tuple(x[1:] for x in evidence) + (valid[1:],)
-        (_, under), (alphas, logcs) = jax.lax.scan(step, (alpha0, jnp.any(under0)), xs)
+        (_, under), (kept, logcs) = jax.lax.scan(step, (alpha0, jnp.any(under0)), xs)
         logcs = jnp.concatenate([logc0[None], logcs], axis=0)
-        if keep:
-            alphas = jnp.concatenate([alpha0[None], alphas], axis=0)
-        return alphas, logcs, under
+        if keep != "none":
+            kept = jax.tree.map(lambda first, rest: jnp.concatenate([first[None], rest], axis=0),
+                                self._kept(alpha0, keep), kept)
+        return kept, logcs, under
+
+    def _kept(self, x, keep: str):
+        return {"none": None, "joint": x, "variables": self._variables_in_carry(x)}[keep]
 
     def _carry_to_bt(self, x):
         """[T, *carry] -> [B, T, K]."""
@@ -260,19 +299,20 @@ class Engine:
 
     def _log_likelihood_impl(self, params, metrics, lengths, patterns, robust):
         le = self._emissions_impl(params, metrics, patterns)
-        _, logcs, under = self._forward(params, le, lengths, keep=False, robust=robust)
+        _, logcs, under = self._forward(params, le, lengths, keep="none", robust=robust)
         return jnp.sum(logcs, axis=0), under
 
-    def _filter_impl(self, params, metrics, lengths, patterns, robust):
+    def _filter_impl(self, params, metrics, lengths, patterns, robust, output):
         le = self._emissions_impl(params, metrics, patterns)
-        alphas, logcs, under = self._forward(params, le, lengths, keep=True, robust=robust)
-        return FilterResult(self._carry_to_bt(alphas), jnp.sum(logcs, axis=0)), under
+        kept, logcs, under = self._forward(params, le, lengths, keep=output, robust=robust)
+        marg = self._carry_to_bt(kept) if output == "joint" else self._variables_to_bt(kept)
+        return FilterResult(marg, jnp.sum(logcs, axis=0)), under
 
-    def _smooth_impl(self, params, metrics, lengths, patterns, robust):
+    def _smooth_impl(self, params, metrics, lengths, patterns, robust, output):
         le = self._emissions_impl(params, metrics, patterns)
-        alphas, _, under = self._forward(params, le, lengths, keep=True, robust=robust)
-        t_len, b = le.shape[:2]
-        le_c = self.to_carry(le, lead=1)
+        alphas, _, under = self._forward(params, le, lengths, keep="joint", robust=robust)
+        t_len = le.shape[0]
+        le_c = le
         evidence = self._evidence(le_c, robust)
         factors = stage_factors(self.backward_plan, self.spec, params.transitions, schedule=self.backward_schedule)
         valid = jnp.arange(t_len)[:, None] < lengths[None, :]
@@ -289,15 +329,16 @@ class Engine:
             beta = jnp.where(self._per_sequence(valid_n), beta, uniform)
             gamma = alpha_t * beta
             gamma = gamma / self._per_sequence(self._sum_states(gamma))
-            return (beta, under | jnp.any(u & valid_n)), gamma
+            return (beta, under | jnp.any(u & valid_n)), self._kept(gamma, output)
 
         xs = tuple(x[1:] for x in evidence) + (valid[1:], alphas[:-1])
         (_, under_b), gammas = jax.lax.scan(step, (uniform, under), xs, reverse=True)
-        gammas = jnp.concatenate([gammas, alphas[-1:]], axis=0)
-        return self._carry_to_bt(gammas), under_b
+        gammas = jax.tree.map(lambda rest, last: jnp.concatenate([rest, last[None]], axis=0), gammas,
+                              self._kept(alphas[-1], output))
+        return (self._carry_to_bt(gammas) if output == "joint" else self._variables_to_bt(gammas)), under_b
 
     def _viterbi_impl(self, params, metrics, lengths, patterns):
-        le = self._emissions_impl(params, metrics, patterns)
+        le = self.from_carry(self._emissions_impl(params, metrics, patterns), lead=1)
         t_len, b = le.shape[:2]
         k = self.num_states
         le = le.reshape(t_len, b, k)

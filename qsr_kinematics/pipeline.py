@@ -67,9 +67,9 @@ def predict(model: Model, tracks: pd.DataFrame, mode: str = "filter", source: st
             lab[rows] = np.asarray(var.labels, dtype=object)[path[..., v][valid]]
             out[cols[v]] = lab
         return out
-    joint = (engine.filter(model.params, batch.metrics, batch.lengths).marginals if mode == "filter"
-             else engine.smooth(model.params, batch.metrics, batch.lengths))
-    for v, (var, marg) in enumerate(zip(spec.variables, engine.variable_marginals(joint), strict=True)):
+    marginals = (engine.filter(model.params, batch.metrics, batch.lengths).marginals if mode == "filter"
+                 else engine.smooth(model.params, batch.metrics, batch.lengths))
+    for v, (var, marg) in enumerate(zip(spec.variables, marginals, strict=True)):
         p = np.zeros((len(tracks), len(var.labels)), dtype=np.float32)
         p[rows] = np.asarray(marg)[valid]
         lab = np.asarray(var.labels, dtype=object)[p.argmax(-1)]

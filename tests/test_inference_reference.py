@@ -37,8 +37,13 @@ CASES = [(s, i) for i, s in enumerate(ALL_SMALL)] + [(qsrnet(), 11), (independen
 def test_engine_matches_brute_force(spec, seed):
     params, x, lengths = _data(spec, seed)
     engine = engine_for(spec)
-    filt = engine.filter(params, x, lengths)
-    smooth = np.asarray(engine.smooth(params, x, lengths))
+    filt = engine.filter_joint(params, x, lengths)
+    smooth = np.asarray(engine.smooth_joint(params, x, lengths))
+    filt_vars = engine.filter(params, x, lengths).marginals
+    smooth_vars = engine.smooth(params, x, lengths)
+    for joint, per_var in ((np.asarray(filt.marginals), filt_vars), (smooth, smooth_vars)):
+        for v, reduced in enumerate(engine.variable_marginals(joint)):
+            np.testing.assert_allclose(np.asarray(per_var[v]), np.asarray(reduced), atol=1e-5)
     path = np.asarray(engine.viterbi(params, x, lengths))
     loglik = np.asarray(engine.log_likelihood(params, x, lengths))
     states, init, trans = ref.dense_model(spec, params)
@@ -75,14 +80,14 @@ def test_long_sequence_is_finite_and_correct():
     params = random_params(spec, 5)
     _, x, _ = sample(spec, params, 1, 100_000, seed=9)
     engine = engine_for(spec)
-    filt = engine.filter(params, x)
+    filt = engine.filter_joint(params, x)
     states, init, trans = ref.dense_model(spec, params)
     ll = ref.emission_loglik_fast(spec, params, states, x[0].astype(np.float64))
     lik, alpha, _ = ref.forward_backward(init, trans, ll)
     assert np.isfinite(np.asarray(filt.marginals)).all()
     np.testing.assert_allclose(float(filt.log_likelihood[0]), lik, rtol=1e-4)
     np.testing.assert_allclose(np.asarray(filt.marginals[0, -50:]), alpha[-50:], atol=1e-4)
-    smooth = np.asarray(engine.smooth(params, x))
+    smooth = np.asarray(engine.smooth_joint(params, x))
     assert np.isfinite(smooth).all()
     np.testing.assert_allclose(smooth.sum(-1), 1.0, atol=1e-4)
 
@@ -95,7 +100,7 @@ def test_underflowing_step_falls_back_to_log_space():
     x = np.full((1, 5, 3), np.nan, dtype=np.float32)
     x[0, :, 0] = [0.1, 0.1, 40.0, 0.1, 0.1]  # 40 m: hundreds of nats below the mode of any state
     x[0, :, 1] = 0.5
-    filt = engine.filter(params, x)
+    filt = engine.filter_joint(params, x)
     assert np.isfinite(np.asarray(filt.marginals)).all()
     states, init, trans = ref.dense_model(spec, params)
     ll = ref.emission_loglik(spec, params, states, x[0].astype(np.float64))
