@@ -211,6 +211,11 @@ class Engine:
         full = tuple(b if x == "a" else self.sizes[x] for x in tokens)
         return jnp.broadcast_to(total, (t,) + full)
 
+    def _scan_emissions(self, params, metrics, patterns):
+        # The barrier keeps XLA from re-laying-out or fusing the emission product into the scan's
+        # consumers, which measured 10-20% slower on CPU.
+        return jax.lax.optimization_barrier(self._emissions_impl(params, metrics, patterns))
+
     def _evidence(self, le_carry, robust: bool):
         """Per-step evidence for the scans: (le, shift = max_z le) in the fast path, (le,) in log space.
 
@@ -298,18 +303,18 @@ class Engine:
         return jnp.swapaxes(x, 0, 1).reshape(x.shape[1], x.shape[0], self.num_states)
 
     def _log_likelihood_impl(self, params, metrics, lengths, patterns, robust):
-        le = self._emissions_impl(params, metrics, patterns)
+        le = self._scan_emissions(params, metrics, patterns)
         _, logcs, under = self._forward(params, le, lengths, keep="none", robust=robust)
         return jnp.sum(logcs, axis=0), under
 
     def _filter_impl(self, params, metrics, lengths, patterns, robust, output):
-        le = self._emissions_impl(params, metrics, patterns)
+        le = self._scan_emissions(params, metrics, patterns)
         kept, logcs, under = self._forward(params, le, lengths, keep=output, robust=robust)
         marg = self._carry_to_bt(kept) if output == "joint" else self._variables_to_bt(kept)
         return FilterResult(marg, jnp.sum(logcs, axis=0)), under
 
     def _smooth_impl(self, params, metrics, lengths, patterns, robust, output):
-        le = self._emissions_impl(params, metrics, patterns)
+        le = self._scan_emissions(params, metrics, patterns)
         alphas, _, under = self._forward(params, le, lengths, keep="joint", robust=robust)
         t_len = le.shape[0]
         le_c = le
