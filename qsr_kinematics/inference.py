@@ -93,12 +93,27 @@ class Engine:
         patterns = tuple(emissions.present_patterns(m[..., idx]) for idx in self.group_metric_index)
         return jnp.asarray(m), jnp.asarray(lengths), patterns
 
-    def _run(self, fn, params, metrics, lengths):
+    def prepare_labels(self, labels, shape):
+        """Validate clamped labels [B, T, V] (int, -1 = free) against the metrics' [B, T]."""
+        if labels is None:
+            return None
+        lab = np.asarray(labels)
+        if lab.shape != tuple(shape) + (len(self.sizes),) or not np.issubdtype(lab.dtype, np.integer):
+            raise QSRKError(f"labels: expected integers of shape {list(shape) + [len(self.sizes)]} (-1 = free), "
+                            f"got {lab.dtype} {list(lab.shape)}")
+        high = np.asarray(self.sizes)
+        if (lab < -1).any() or (lab >= high).any():
+            v = int(np.argwhere((lab < -1) | (lab >= high))[0, -1])
+            raise QSRKError(f"labels: variable {self.spec.variables[v].name} takes indices -1..{high[v] - 1}")
+        return jnp.asarray(lab, dtype=jnp.int32)
+
+    def _run(self, fn, params, metrics, lengths, labels=None):
         """Fast (linear-space) pass; if any step underflowed, the same computation in log space."""
         m, lengths, patterns = self.prepare(metrics, lengths)
-        out, underflow = fn(params, m, lengths, patterns=patterns, robust=False)
+        labels = self.prepare_labels(labels, m.shape[:2])
+        out, underflow = fn(params, m, lengths, labels, patterns=patterns, robust=False)
         if bool(underflow):
-            out, _ = fn(params, m, lengths, patterns=patterns, robust=True)
+            out, _ = fn(params, m, lengths, labels, patterns=patterns, robust=True)
         return out
 
     # ---- public API -------------------------------------------------------------------------------------
@@ -107,31 +122,31 @@ class Engine:
         m, lengths, patterns = self.prepare(metrics, lengths)
         return self._carry_to_bt(self._emissions(params, m, patterns=patterns))
 
-    def log_likelihood(self, params: Params, metrics, lengths=None) -> jnp.ndarray:
+    def log_likelihood(self, params: Params, metrics, lengths=None, labels=None) -> jnp.ndarray:
         """log p(m_1:T_b) per sequence: [B]."""
-        return self._run(self._log_likelihood, params, metrics, lengths)
+        return self._run(self._log_likelihood, params, metrics, lengths, labels)
 
-    def filter(self, params: Params, metrics, lengths=None) -> FilterResult:
+    def filter(self, params: Params, metrics, lengths=None, labels=None) -> FilterResult:
         """Filtered marginals of each variable p(v_t | m_1:t), one [B, T, n_v] per variable, and the
         log-likelihood [B]. Exact: reduced from the joint filter inside the scan."""
-        return self._run(functools.partial(self._filter, output="variables"), params, metrics, lengths)
+        return self._run(functools.partial(self._filter, output="variables"), params, metrics, lengths, labels)
 
-    def filter_joint(self, params: Params, metrics, lengths=None) -> FilterResult:
+    def filter_joint(self, params: Params, metrics, lengths=None, labels=None) -> FilterResult:
         """Filtered joint marginals p(z_t | m_1:t) [B, T, K] (K in C order over the variables) and [B]."""
-        return self._run(functools.partial(self._filter, output="joint"), params, metrics, lengths)
+        return self._run(functools.partial(self._filter, output="joint"), params, metrics, lengths, labels)
 
-    def smooth(self, params: Params, metrics, lengths=None) -> tuple:
+    def smooth(self, params: Params, metrics, lengths=None, labels=None) -> tuple:
         """Smoothed marginals of each variable p(v_t | m_1:T), one [B, T, n_v] per variable."""
-        return self._run(functools.partial(self._smooth, output="variables"), params, metrics, lengths)
+        return self._run(functools.partial(self._smooth, output="variables"), params, metrics, lengths, labels)
 
-    def smooth_joint(self, params: Params, metrics, lengths=None) -> jnp.ndarray:
+    def smooth_joint(self, params: Params, metrics, lengths=None, labels=None) -> jnp.ndarray:
         """Smoothed joint marginals p(z_t | m_1:T) [B, T, K]."""
-        return self._run(functools.partial(self._smooth, output="joint"), params, metrics, lengths)
+        return self._run(functools.partial(self._smooth, output="joint"), params, metrics, lengths, labels)
 
-    def viterbi(self, params: Params, metrics, lengths=None) -> jnp.ndarray:
+    def viterbi(self, params: Params, metrics, lengths=None, labels=None) -> jnp.ndarray:
         """The joint MAP path argmax_z p(z_1:T | m_1:T) as joint state indices [B, T]."""
         m, lengths, patterns = self.prepare(metrics, lengths)
-        return self._viterbi(params, m, lengths, patterns=patterns)
+        return self._viterbi(params, m, lengths, self.prepare_labels(labels, m.shape[:2]), patterns=patterns)
 
     def variable_marginals(self, joint: jnp.ndarray) -> tuple[jnp.ndarray, ...]:
         """Joint marginals [..., K] -> per-variable marginals, one [..., n_v] per variable."""
@@ -211,10 +226,26 @@ class Engine:
         full = tuple(b if x == "a" else self.sizes[x] for x in tokens)
         return jnp.broadcast_to(total, (t,) + full)
 
-    def _scan_emissions(self, params, metrics, patterns):
+    def _scan_emissions(self, params, metrics, patterns, labels=None):
+        """Emissions [T, *carry] plus, where labels clamp a variable, log 1[z_v = label] (evidence)."""
         # The barrier keeps XLA from re-laying-out or fusing the emission product into the scan's
         # consumers, which measured 10-20% slower on CPU.
-        return jax.lax.optimization_barrier(self._emissions_impl(params, metrics, patterns))
+        le = jax.lax.optimization_barrier(self._emissions_impl(params, metrics, patterns))
+        return le if labels is None else le + self._clamp_potentials(labels)
+
+    def _clamp_potentials(self, labels):
+        """labels [B, T, V] (-1 = free) -> [T, *carry] with 0 where allowed and -inf elsewhere."""
+        lab = jnp.swapaxes(labels, 0, 1)
+        t, b = lab.shape[:2]
+        total = 0.0
+        for v, n in enumerate(self.sizes):
+            lv = lab[..., v][..., None]
+            pot = jnp.where((lv < 0) | (lv == jnp.arange(n)), 0.0, -jnp.inf)  # [T, B, n]
+            if self.carry_tokens.index(v) < self._batch_axis:
+                pot = jnp.swapaxes(pot, 1, 2)
+            shape = [t] + [b if x == "a" else (n if x == v else 1) for x in self.carry_tokens]
+            total = total + pot.reshape(shape)
+        return total
 
     def _evidence(self, le_carry, robust: bool):
         """Per-step evidence for the scans: (le, shift = max_z le) in the fast path, (le,) in log space.
@@ -302,19 +333,19 @@ class Engine:
         x = self.from_carry(x, lead=1)
         return jnp.swapaxes(x, 0, 1).reshape(x.shape[1], x.shape[0], self.num_states)
 
-    def _log_likelihood_impl(self, params, metrics, lengths, patterns, robust):
-        le = self._scan_emissions(params, metrics, patterns)
+    def _log_likelihood_impl(self, params, metrics, lengths, labels, patterns, robust):
+        le = self._scan_emissions(params, metrics, patterns, labels)
         _, logcs, under = self._forward(params, le, lengths, keep="none", robust=robust)
         return jnp.sum(logcs, axis=0), under
 
-    def _filter_impl(self, params, metrics, lengths, patterns, robust, output):
-        le = self._scan_emissions(params, metrics, patterns)
+    def _filter_impl(self, params, metrics, lengths, labels, patterns, robust, output):
+        le = self._scan_emissions(params, metrics, patterns, labels)
         kept, logcs, under = self._forward(params, le, lengths, keep=output, robust=robust)
         marg = self._carry_to_bt(kept) if output == "joint" else self._variables_to_bt(kept)
         return FilterResult(marg, jnp.sum(logcs, axis=0)), under
 
-    def _smooth_impl(self, params, metrics, lengths, patterns, robust, output):
-        le = self._scan_emissions(params, metrics, patterns)
+    def _smooth_impl(self, params, metrics, lengths, labels, patterns, robust, output):
+        le = self._scan_emissions(params, metrics, patterns, labels)
         alphas, _, under = self._forward(params, le, lengths, keep="joint", robust=robust)
         t_len = le.shape[0]
         le_c = le
@@ -342,8 +373,8 @@ class Engine:
                               self._kept(alphas[-1], output))
         return (self._carry_to_bt(gammas) if output == "joint" else self._variables_to_bt(gammas)), under_b
 
-    def _viterbi_impl(self, params, metrics, lengths, patterns):
-        le = self.from_carry(self._emissions_impl(params, metrics, patterns), lead=1)
+    def _viterbi_impl(self, params, metrics, lengths, labels, patterns):
+        le = self.from_carry(self._scan_emissions(params, metrics, patterns, labels), lead=1)
         t_len, b = le.shape[:2]
         k = self.num_states
         le = le.reshape(t_len, b, k)

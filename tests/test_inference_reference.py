@@ -107,3 +107,27 @@ def test_underflowing_step_falls_back_to_log_space():
     lik, alpha, _ = ref.forward_backward(init, trans, ll)
     np.testing.assert_allclose(float(filt.log_likelihood[0]), lik, rtol=1e-4)
     np.testing.assert_allclose(np.asarray(filt.marginals[0]), alpha, atol=1e-4)
+
+
+def test_clamped_labels_are_evidence():
+    """labels clamp variables: log p(m, clamped labels) and the conditioned marginals match brute force."""
+    spec = ALL_SMALL[0]
+    params, x, lengths = _data(spec, 21, b=2, t=7)
+    rng = np.random.default_rng(3)
+    labels = np.where(rng.random((2, 7, 3)) < 0.4, rng.integers(0, 2, size=(2, 7, 3)), -1).astype(np.int32)
+    engine = engine_for(spec)
+    loglik = np.asarray(engine.log_likelihood(params, x, lengths, labels=labels))
+    smooth = np.asarray(engine.smooth_joint(params, x, lengths, labels=labels))
+    path = np.asarray(engine.viterbi(params, x, lengths, labels=labels))
+    states, init, trans = ref.dense_model(spec, params)
+    for b in range(2):
+        n = lengths[b]
+        ll = ref.emission_loglik(spec, params, states, x[b, :n].astype(np.float64))
+        allowed = np.array([[all(lab[v] < 0 or lab[v] == z[v] for v in range(3)) for z in states]
+                            for lab in labels[b, :n]])
+        with np.errstate(divide="ignore"):
+            ll = ll + np.log(allowed)
+        lik, _, gamma = ref.forward_backward(init, trans, ll)
+        np.testing.assert_allclose(loglik[b], lik, rtol=1e-5, atol=1e-3)
+        np.testing.assert_allclose(smooth[b, :n], gamma, atol=1e-4)
+        assert allowed[np.arange(n), path[b, :n]].all()
