@@ -1,0 +1,39 @@
+import numpy as np
+import pytest
+from specs import ALL_SMALL
+
+from qsr_kinematics.errors import QSRKError
+from qsr_kinematics.model_io import Model, load_model, save_model
+from qsr_kinematics.sampling import random_params
+from qsr_kinematics.spec import qsrnet
+
+
+@pytest.mark.parametrize("spec", ALL_SMALL + [qsrnet()], ids=lambda s: s.name)
+def test_round_trip_is_bit_identical(tmp_path, spec):
+    params = random_params(spec, 7)
+    save_model(Model(spec, params, {"method": "test", "n": np.int64(3)}), tmp_path / "m.npz")
+    back = load_model(tmp_path / "m.npz")
+    assert back.spec == spec and back.info == {"method": "test", "n": 3}
+    import jax
+
+    for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(back.params), strict=True):
+        assert np.asarray(a).dtype == np.asarray(b).dtype
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no temporary left behind
+
+
+def test_bad_model_files(tmp_path):
+    with pytest.raises(QSRKError, match="no such model file"):
+        load_model(tmp_path / "none.npz")
+    (tmp_path / "junk.npz").write_bytes(b"not a zip")
+    with pytest.raises(QSRKError, match="not a qsr-kinematics model file"):
+        load_model(tmp_path / "junk.npz")
+    np.savez(tmp_path / "other.npz", a=np.zeros(3))
+    with pytest.raises(QSRKError, match="no format/spec"):
+        load_model(tmp_path / "other.npz")
+    spec = qsrnet()
+    params = random_params(spec, 1)
+    bad = params._replace(transitions=(np.asarray(params.transitions[0]) * 2,) + tuple(params.transitions[1:]))
+    save_model(Model(spec, bad), tmp_path / "bad.npz")
+    with pytest.raises(QSRKError, match="rows summing to 1"):
+        load_model(tmp_path / "bad.npz")
