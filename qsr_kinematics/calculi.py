@@ -12,7 +12,7 @@ QTC symbols: q1 <- m5 (subject's motion w.r.t. the fixed object), q2 <- m4, q3 <
 from __future__ import annotations
 
 import itertools
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -43,7 +43,6 @@ class Thresholds:
     qdc_boundaries: tuple[float, ...] = QDC_BOUNDARIES
     qdc_labels: tuple[str, ...] = QDC_LABELS
     containment: float = 0.9
-    extra: dict = field(default_factory=dict, compare=False)
 
     def __post_init__(self):
         b = tuple(float(x) for x in self.qdc_boundaries)

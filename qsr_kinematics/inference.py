@@ -28,6 +28,8 @@ UNDERFLOW = 1e-30
 
 
 class FilterResult(NamedTuple):
+    """Filtering output: marginals (per variable [B, T, n_v], or the joint [B, T, K]) and log p(m) [B]."""
+
     marginals: tuple | jnp.ndarray  # per variable [B, T, n_v] (filter) or joint [B, T, K] (filter_joint)
     log_likelihood: jnp.ndarray     # [B]
 

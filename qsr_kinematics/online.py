@@ -23,6 +23,8 @@ from .params import full_covariance, group_config_shape
 
 
 class OnlineResult(NamedTuple):
+    """One online step: per-variable marginals, MAP labels per label column, log p(m_t | m_1:t-1)."""
+
     marginals: dict      # variable name -> [pairs, n_v] float
     labels: dict         # label column (or variable name) -> [pairs] str, argmax of the marginal
     log_likelihood: np.ndarray  # [pairs] log p(m_t | m_1:t-1) of this step

@@ -18,11 +18,15 @@ from .spec import ModelSpec
 
 
 class Gaussian(NamedTuple):
+    """One observation group's parameters: mean [*given, d] and cov (shape by covariance kind)."""
+
     mean: jnp.ndarray
     cov: jnp.ndarray
 
 
 class Params(NamedTuple):
+    """All parameters of a spec (a pytree): initial tables, one CPT per variable, one Gaussian per group."""
+
     initial: tuple
     transitions: tuple
     observations: tuple

@@ -1,0 +1,20 @@
+"""The documentation covers the public API and the pages the README links to exist."""
+
+import pathlib
+import re
+
+import qsr_kinematics
+
+DOCS = pathlib.Path(__file__).parent.parent / "docs"
+
+
+def test_api_md_lists_every_public_name():
+    text = (DOCS / "api.md").read_text()
+    missing = [n for n in qsr_kinematics.__all__ if f"`{n}" not in text]
+    assert not missing, f"docs/api.md lacks {missing}"
+
+
+def test_readme_links_resolve():
+    readme = (DOCS.parent / "README.md").read_text()
+    for link in re.findall(r"\]\((docs/[^)]+)\)", readme):
+        assert (DOCS.parent / link).exists(), link
