@@ -64,6 +64,10 @@ class OnlineFilter:
         self._step_robust = jax.jit(self._step_impl, static_argnames="robust").lower(*example, robust=True).compile()
         self._names = [v.label_column or v.name for v in spec.variables]
         self._labels = [np.asarray(v.labels, dtype=object) for v in spec.variables]
+        ends = np.cumsum(engine.sizes)
+        self._slices = [(v.name, int(e - n), int(e)) for v, n, e in zip(spec.variables, engine.sizes, ends,
+                                                                          strict=True)]
+        self._true = jnp.asarray(True)
         self.reset()
 
     def reset(self) -> None:
@@ -93,7 +97,10 @@ class OnlineFilter:
         evidence = engine._evidence(le[None], robust)
         new, logc, under = engine._normalise(prior, tuple(e[0] for e in evidence))
         joint = engine.from_carry(new).reshape(x.shape[0], -1)
-        return new, logc, jnp.any(under), engine.variable_marginals(joint)
+        marg = engine.variable_marginals(joint)
+        # one packed array and the MAP indices: a single device-to-host transfer per step
+        best = jnp.stack([jnp.argmax(m, axis=-1) for m in marg], axis=-1)
+        return new, logc, jnp.any(under), jnp.concatenate(marg, axis=-1), best
 
     def step(self, metrics) -> OnlineResult:
         """Advance every pair by one time step. metrics [pairs, M] in the spec's metric column order."""
@@ -104,15 +111,14 @@ class OnlineFilter:
                             f"{list(self.engine.metric_columns)}), got {list(x.shape)}")
         if np.isinf(x).any():
             raise QSRKError("metrics: contains inf; use NaN for a missing metric")
-        alpha, logc, under, marg = self._step_fast(self._alpha, self._started, x)
+        alpha, logc, under, packed, best = self._step_fast(self._alpha, self._started, x)
         if bool(under):  # every reachable state's scaled likelihood underflowed: redo the step in log space
-            alpha, logc, _, marg = self._step_robust(self._alpha, self._started, x)
+            alpha, logc, _, packed, best = self._step_robust(self._alpha, self._started, x)
         self._alpha = alpha
-        self._started = jnp.asarray(True)
-        marg = [np.asarray(p) for p in marg]
-        names = self.model.spec.variable_names
+        self._started = self._true
+        packed, best, logc = jax.device_get((packed, best, logc))
         return OnlineResult(
-            {n: p for n, p in zip(names, marg, strict=True)},
-            {c: lab[p.argmax(-1)] for c, lab, p in zip(self._names, self._labels, marg, strict=True)},
-            np.asarray(logc),
+            {n: packed[:, a:b] for n, a, b in self._slices},
+            {c: lab[best[:, v]] for v, (c, lab) in enumerate(zip(self._names, self._labels, strict=True))},
+            logc,
         )
