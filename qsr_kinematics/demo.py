@@ -1,7 +1,12 @@
-"""The main job end to end on generated data: sample labelled sequences from the qsrnet preset, fit the
-kinematic DBN and the independent-HMM comparison model, filter held-out sequences, print accuracies.
+"""The main job end to end on generated data.
+
+Part 1: sample labelled sequences from the qsrnet preset, fit the kinematic DBN and the independent-HMM
+comparison model, filter held-out sequences online, print accuracies.
+Part 2: the paper's kitchen scenario (SimKitchen, exact metrics from the geometry; perception is not yet in
+the loop): fit both models on set-A videos, filter held-out set-A and set-B videos, print accuracies.
 
     python -m qsr_kinematics.demo [--train 200] [--test 100] [--steps 120] [--seed 0] [--out out/demo]
+                                  [--kitchen-videos 12] [--no-kitchen]
 """
 
 from __future__ import annotations
@@ -25,6 +30,8 @@ def main(argv=None) -> int:
     ap.add_argument("--steps", type=int, default=120, help="steps per sequence (default 120 = 30 s at 4 Hz)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default="out/demo", help="folder for the tables and fitted models")
+    ap.add_argument("--kitchen-videos", type=int, default=12, help="SimKitchen videos per object set (default 12)")
+    ap.add_argument("--no-kitchen", action="store_true", help="skip part 2 (SimKitchen)")
     args = ap.parse_args(argv)
     out = Path(args.out)
     t0 = time.perf_counter()
@@ -48,13 +55,46 @@ def main(argv=None) -> int:
         rows[name] = evaluate(predict(m, test, "filter"), test)
     rows["thresholds baseline"] = evaluate(thresholds_predict(test), test)
     say("filtered the held-out sequences online (p(z_t | m_1:t), MAP of each marginal)")
-    print()
-    print(f"{'estimator':<28} {'RCC':>8} {'QTC':>8} {'QDC':>8}")
-    for name, acc in rows.items():
-        print(f"{name:<28} {acc['rcc']:7.2f}% {acc['qtc']:7.2f}% {acc['qdc']:7.2f}%")
-    print()
+    _table("Part 1: sequences sampled from a random qsrnet model", rows)
+    if not args.no_kitchen:
+        _kitchen(args, out, say)
     say("done")
     return 0
+
+
+def _table(title, rows):
+    print(f"\n{title}\n{'estimator':<30} {'RCC':>8} {'QTC':>8} {'QDC':>8}")
+    for name, acc in rows.items():
+        print(f"{name:<30} {acc['rcc']:7.2f}% {acc['qtc']:7.2f}% {acc['qdc']:7.2f}%")
+    print()
+
+
+def _kitchen(args, out, say):
+    import pandas as pd
+
+    from experiments.simkitchen import generate_dataset
+
+    tables = {}
+    for object_set in ("A", "B"):
+        summary = generate_dataset(out / f"simkitchen_{object_set}", videos=args.kitchen_videos, seed=args.seed,
+                                   object_set=object_set, width=160, height=120, progress=False)
+        tables[object_set] = pd.read_parquet(summary["tracks"])
+    say(f"generated {args.kitchen_videos} SimKitchen videos per object set (30 s at 4 Hz, 20 pairs) -> {out}")
+    a = tables["A"]
+    names = sorted(a["sequence"].unique())
+    n_train = max(1, (2 * len(names)) // 3)
+    train, test_a = a[a["sequence"].isin(names[:n_train])], a[a["sequence"].isin(names[n_train:])]
+    models = {"qsrnet (fitted DBN)": fit(qsrnet(), train), "independent HMMs (fitted)": fit(independent_hmms(),
+                                                                                             train)}
+    say(f"fitted both models on {n_train} set-A videos")
+    for label, test in ((f"held-out set A ({len(names) - n_train} videos)", test_a),
+                        (f"set B, new object shapes ({args.kitchen_videos} videos)", tables["B"])):
+        rows = {name: evaluate(predict(m, test, "filter"), test) for name, m in models.items()}
+        rows["thresholds baseline"] = evaluate(thresholds_predict(test), test)
+        _table(f"Part 2: SimKitchen exact metrics, {label}", rows)
+    print("QTC and QDC ground truth are the calculi's thresholds applied to these exact metrics, so the baseline\n"
+          "is exact there by construction; the models earn their keep on RCC (PPi/PP from m1 = 0 contacts) and on\n"
+          "noisy perceived metrics (the perception issue).\n")
 
 
 if __name__ == "__main__":
