@@ -1,0 +1,373 @@
+"""Batched EM (MAP) for any spec: exact E-step from the engine by differentiation, conjugate M-step.
+
+E-step. With L(T, pi, le) = sum_b w_b log p(m_b) computed by the engine's forward pass from the CPTs T_v, the
+initial table pi and the per-step emission log-likelihoods le [T, *carry]:
+    E[N_v(pa, v')] = T_v[pa, v'] dL/dT_v[pa, v']     (expected transition counts of each factor family)
+    E[N_1(z)]      = pi(z) dL/dpi(z)                  (expected initial counts)
+    gamma_t(z)     = dL/dle_t(z)                      (smoothed joint marginals, never stored as K x K)
+One forward scan and its reverse-mode adjoint; nothing K x K is formed. Per group, gamma is summed to the
+group's configurations and, per missingness pattern, turned into sums N, sum x, sum x x^T by one matrix product.
+Missing metrics: the exact conditional-expectation M-step (E[x_mis | x_obs, s] and its covariance under the
+current parameters), so EM is exact and monotone also with the NaN rates at a track's first step.
+Labels [B, T, V] (-1 = free) clamp variables as evidence: full labels reduce EM to counting, none to plain EM.
+M-step: the conjugate MAP of priors.py. The log-posterior log p(m | theta) + log p(theta) never decreases.
+"""
+
+from __future__ import annotations
+
+import functools
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import emissions
+from .errors import QSRKError
+from .inference import Engine, engine_for
+from .params import Params, full_covariance, group_config_shape
+from .priors import (
+    GroupHyper,
+    PriorOptions,
+    as_params,
+    check_moments,
+    hyper_for,
+    log_prior,
+    map_gaussian,
+    map_initial,
+    map_transitions,
+    metric_moments,
+)
+from .spec import ModelSpec
+
+ROBUST_FLOOR = 1e-30  # probabilities floored in the log-space rerun so its adjoint stays finite
+
+
+class Chunk(NamedTuple):
+    """A batch of sequences: metrics [B, T, M] (NaN missing), lengths [B], labels [B, T, V] or None."""
+
+    metrics: np.ndarray
+    lengths: np.ndarray
+    labels: np.ndarray | None = None
+
+
+class Stats(NamedTuple):
+    """Expected sufficient statistics summed over sequences (float64, host).
+
+    initial: per initial table, expected counts; transitions: per variable [*parents, n_v];
+    groups: per group, {pattern: (N [S], S1 [S, d], S2 [S, d, d])} of centred, zero-filled metrics;
+    log_likelihood: sum_b log p(m_b); sequences, steps: how much data.
+    """
+
+    initial: tuple
+    transitions: tuple
+    groups: tuple
+    log_likelihood: float
+    sequences: int
+    steps: int
+
+
+@dataclass(frozen=True)
+class EMOptions:
+    """max_iters: M-steps at most; tol: stop when the log-posterior gains less than tol per observed step;
+    batch_size: sequences per E-step call (memory ~ batch_size x T x K floats); shard: split each call's
+    batch over all JAX devices; progress: tqdm bar showing the log-posterior."""
+
+    max_iters: int = 100
+    tol: float = 1e-5
+    batch_size: int = 256
+    prior: PriorOptions = field(default_factory=PriorOptions)
+    shard: bool = True
+    progress: bool = True
+
+    def __post_init__(self):
+        if self.max_iters < 0:
+            raise QSRKError(f"max_iters: expected >= 0, got {self.max_iters}")
+        if not self.tol >= 0:
+            raise QSRKError(f"tol: expected >= 0, got {self.tol}")
+        if self.batch_size < 1:
+            raise QSRKError(f"batch_size: expected >= 1, got {self.batch_size}")
+
+
+# ---- data sources -----------------------------------------------------------------------------------------
+def array_source(metrics, lengths=None, labels=None, batch_size: int = 256) -> Callable[[], Iterable[Chunk]]:
+    """An in-memory data set as a re-iterable source of chunks of at most batch_size sequences."""
+    metrics = np.asarray(metrics, dtype=np.float32)
+    if metrics.ndim != 3:
+        raise QSRKError(f"metrics: expected [batch, time, metrics], got shape {list(metrics.shape)}")
+    b, t_len = metrics.shape[:2]
+    lengths = np.full(b, t_len, np.int32) if lengths is None else np.asarray(lengths, np.int32)
+    if labels is not None:
+        labels = np.asarray(labels, np.int32)
+
+    def chunks():
+        for i in range(0, b, batch_size):
+            sl = slice(i, i + batch_size)
+            t_max = int(lengths[sl].max())
+            yield Chunk(metrics[sl, :t_max], lengths[sl], None if labels is None else labels[sl, :t_max])
+
+    return chunks
+
+
+# ---- devices ----------------------------------------------------------------------------------------------
+def _mesh(shard: bool):
+    devices = jax.devices()
+    if not shard or len(devices) == 1:
+        return None
+    return jax.sharding.Mesh(np.array(devices), ("batch",))
+
+
+def _pad_batch(chunk: Chunk, multiple: int, nvar: int):
+    """Pad the batch to a multiple of `multiple` with length-1, all-NaN, weight-0 sequences."""
+    b, t_len, m = chunk.metrics.shape
+    pad = (-b) % multiple
+    labels = chunk.labels if chunk.labels is not None else np.full((b, t_len, nvar), -1, np.int32)
+    weights = np.ones(b + pad, np.float32)
+    if pad:
+        weights[b:] = 0.0
+        metrics = np.concatenate([chunk.metrics, np.full((pad, t_len, m), np.nan, np.float32)])
+        lengths = np.concatenate([chunk.lengths, np.ones(pad, np.int32)])
+        labels = np.concatenate([labels, np.full((pad, t_len, nvar), -1, np.int32)])
+        return Chunk(metrics, lengths, labels), weights
+    return Chunk(chunk.metrics, chunk.lengths, labels), weights
+
+
+# ---- the E-step -------------------------------------------------------------------------------------------
+def _floor(x):
+    return jnp.maximum(x, ROBUST_FLOOR)
+
+
+def _estep_impl(engine: Engine, params: Params, metrics, lengths, labels, weights, centres, patterns, robust):
+    """Weighted expected statistics of one chunk (device arrays; see Stats)."""
+    spec = engine.spec
+    le = engine._scan_emissions(params, metrics, patterns, labels)
+
+    def objective(transitions, initial, le):
+        if robust:
+            transitions = tuple(_floor(t) for t in transitions)
+            initial = tuple(_floor(p) for p in initial)
+        p = params._replace(transitions=transitions, initial=initial)
+        _, logcs, under = engine._forward(p, le, lengths, keep="none", robust=robust)
+        ll = jnp.sum(logcs, axis=0)
+        return jnp.sum(weights * ll), (jnp.sum(weights * ll), under)
+
+    grads, (ll, under) = jax.grad(objective, argnums=(0, 1, 2), has_aux=True)(
+        tuple(params.transitions), tuple(params.initial), le)
+    g_trans, g_init, gamma = grads
+    trans_counts = tuple(t * g for t, g in zip(params.transitions, g_trans, strict=True))
+    init_counts = tuple(p * g for p, g in zip(params.initial, g_init, strict=True))
+    gamma = engine.from_carry(gamma, lead=1)  # [T, B, n_1..n_V]
+    t_len, b = gamma.shape[:2]
+    nvar = len(spec.variables)
+    x_tb = jnp.swapaxes(metrics, 0, 1)
+    groups = []
+    for g in range(len(spec.observations)):
+        given = engine.group_given_index[g]
+        others = tuple(2 + v for v in range(nvar) if v not in given)
+        gam = jnp.sum(gamma, axis=others) if others else gamma
+        kept = sorted(given)
+        gam = jnp.transpose(gam, (0, 1) + tuple(2 + kept.index(v) for v in given))
+        gam = gam.reshape(t_len * b, -1)
+        x = x_tb[..., engine.group_metric_index[g]].reshape(t_len * b, -1)
+        d = x.shape[-1]
+        observed = ~jnp.isnan(x)
+        xc = jnp.where(observed, x - centres[g], 0.0)
+        feats = jnp.concatenate([jnp.ones((x.shape[0], 1), x.dtype), xc,
+                                 (xc[:, :, None] * xc[:, None, :]).reshape(-1, d * d)], axis=-1)
+        pat = emissions.pattern_index(observed)
+        per = {}
+        for p in patterns[g]:
+            if p == 0:
+                continue
+            w = jnp.where((pat == p)[:, None], gam, 0.0)
+            s = w.T @ feats  # [S, 1 + d + d^2]
+            per[p] = (s[:, 0], s[:, 1:1 + d], s[:, 1 + d:].reshape(-1, d, d))
+        groups.append(per)
+    return init_counts, trans_counts, tuple(groups), ll, under
+
+
+@functools.lru_cache(maxsize=16)
+def _estep_jit(engine: Engine):
+    return jax.jit(functools.partial(_estep_impl, engine), static_argnames=("patterns", "robust"))
+
+
+def _as_host(tree):
+    return jax.tree.map(lambda a: np.asarray(a, dtype=np.float64), tree)
+
+
+def estep(spec: ModelSpec, params: Params, source: Callable[[], Iterable[Chunk]], centres, shard: bool = True,
+          engine: Engine | None = None) -> Stats:
+    """Expected sufficient statistics summed over all chunks of `source` (memory: one chunk at a time)."""
+    engine = engine or engine_for(spec)
+    fn = _estep_jit(engine)
+    mesh = _mesh(shard)
+    ndev = 1 if mesh is None else mesh.size
+    nvar = len(spec.variables)
+    total = None
+    ll_total, seqs, steps = 0.0, 0, 0
+    centres = tuple(jnp.asarray(c, jnp.float32) for c in centres)
+    for chunk in source():
+        n_real = len(chunk.lengths)
+        chunk, weights = _pad_batch(chunk, ndev, nvar)
+        m, lengths, patterns = engine.prepare(chunk.metrics, chunk.lengths)
+        labels = engine.prepare_labels(chunk.labels, m.shape[:2])
+        w = jnp.asarray(weights)
+        if mesh is not None:
+            sh = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("batch"))
+            m, lengths, labels, w = (jax.device_put(a, sh) for a in (m, lengths, labels, w))
+        out = fn(params, m, lengths, labels, w, centres, patterns=patterns, robust=False)
+        if bool(out[-1]):
+            out = fn(params, m, lengths, labels, w, centres, patterns=patterns, robust=True)
+        init_c, trans_c, groups, ll = _as_host(out[:-1])
+        if not np.isfinite(ll):
+            raise QSRKError("E-step: the log-likelihood of a chunk is not finite (data impossible under the "
+                            "model: e.g. labels that contradict structural zeros)")
+        if total is None:
+            total = (init_c, trans_c, [dict(gr) for gr in groups])
+        else:
+            total = (jax.tree.map(np.add, total[0], init_c), jax.tree.map(np.add, total[1], trans_c),
+                     [_merge(a, b) for a, b in zip(total[2], groups, strict=True)])
+        ll_total += float(ll)
+        seqs += n_real
+        steps += int(np.asarray(chunk.lengths[:n_real]).sum())
+    if total is None:
+        raise QSRKError("E-step: the data source yielded no sequences")
+    return Stats(total[0], total[1], tuple(total[2]), ll_total, seqs, steps)
+
+
+def _merge(acc: dict, new: dict) -> dict:
+    out = dict(acc)
+    for p, v in new.items():
+        out[p] = v if p not in out else tuple(a + b for a, b in zip(out[p], v, strict=True))
+    return out
+
+
+# ---- the M-step -------------------------------------------------------------------------------------------
+def expected_moments(kind: str, mean_c: np.ndarray, cov_full: np.ndarray, per_pattern: dict, d: int):
+    """Per-pattern sums -> (N [S], E-sum x [S, d], E-sum x x^T [S, d, d]) with missing entries filled by their
+    conditional expectation under the current Gaussians: mean_c [S, d] centred, cov_full [S, d, d]."""
+    s = mean_c.shape[0]
+    n_tot = np.zeros(s)
+    ex = np.zeros((s, d))
+    exx = np.zeros((s, d, d))
+    for p, (n, s1, s2) in per_pattern.items():
+        o = np.array(emissions.pattern_members(p, d))
+        mis = np.array([i for i in range(d) if i not in o], dtype=int)
+        n_tot += n
+        if len(mis) == 0:
+            ex += s1
+            exx += s2
+            continue
+        s_oo = cov_full[:, o[:, None], o[None, :]]
+        s_mo = cov_full[:, mis[:, None], o[None, :]]
+        k = np.linalg.solve(s_oo, np.swapaxes(s_mo, -1, -2)).swapaxes(-1, -2)  # [S, |m|, |o|]
+        a = np.zeros((s, d, d))
+        a[:, o, o] = 1.0
+        a[:, mis[:, None], o[None, :]] = k
+        b = np.zeros((s, d))
+        b[:, mis] = mean_c[:, mis] - np.einsum("smo,so->sm", k, mean_c[:, o])
+        c = np.zeros((s, d, d))
+        c[:, mis[:, None], mis[None, :]] = (cov_full[:, mis[:, None], mis[None, :]]
+                                             - np.einsum("smo,sno->smn", k, s_mo))
+        as1 = np.einsum("sij,sj->si", a, s1)
+        ex += as1 + b * n[:, None]
+        exx += (np.einsum("sij,sjk,slk->sil", a, s2, a) + as1[:, :, None] * b[:, None, :]
+                + b[:, :, None] * as1[:, None, :] + n[:, None, None] * (b[:, :, None] * b[:, None, :] + c))
+    return n_tot, ex, exx
+
+
+def mstep(spec: ModelSpec, params: Params, stats: Stats, hyper: tuple[GroupHyper, ...], centres,
+          prior: PriorOptions) -> Params:
+    """The MAP parameters given expected statistics (the current params give the missing-data expectations)."""
+    initial = map_initial(spec, stats.initial, prior)
+    transitions = map_transitions(spec, stats.transitions, prior)
+    observations = []
+    for g, group in enumerate(spec.observations):
+        d = len(group.metrics)
+        cfg = group_config_shape(spec, g)
+        gp = params.observations[g]
+        mean_c = np.asarray(gp.mean, np.float64).reshape(-1, d) - centres[g]
+        cov_full = np.asarray(full_covariance(group.covariance, jnp.asarray(gp.cov), cfg, d),
+                              np.float64).reshape(-1, d, d)
+        n, ex, exx = expected_moments(group.covariance, mean_c, cov_full, stats.groups[g], d)
+        mean, cov = map_gaussian(group.covariance, n, ex, exx, hyper[g], prior, np.asarray(centres[g]))
+        shape = {"full": cfg + (d, d), "diag": cfg + (d,), "tied": (d, d), "spherical": cfg}[group.covariance]
+        observations.append((mean, cov.reshape(shape)))
+    return as_params(spec, initial, transitions, observations)
+
+
+# ---- the loop ---------------------------------------------------------------------------------------------
+class Prepared(NamedTuple):
+    """Fixed per data set: prior hyperparameters and the centres of the statistics."""
+
+    hyper: tuple
+    centres: tuple
+
+
+def prepare_source(spec: ModelSpec, source: Callable[[], Iterable[Chunk]], source_name: str = "metrics",
+                   need_transitions: bool = True) -> Prepared:
+    """One pass over the data: per-group metric moments (hyperparameters, centres) and input checks."""
+    moments = None
+    longest = 0
+    for chunk in source():
+        m = metric_moments(spec, chunk.metrics)
+        moments = m if moments is None else jax.tree.map(np.add, moments, m)
+        longest = max(longest, int(np.max(chunk.lengths)))
+    if moments is None:
+        raise QSRKError(f"{source_name}: no sequences")
+    check_moments(spec, moments, source_name)
+    if need_transitions and longest < 2:
+        raise QSRKError(f"{source_name}: every sequence has fewer than 2 steps; learning transitions needs "
+                        "sequences of at least 2 steps")
+    hyper = hyper_for(spec, moments)
+    return Prepared(hyper, tuple(h.mu0.astype(np.float32) for h in hyper))
+
+
+def log_posterior_parts(spec: ModelSpec, params: Params, stats: Stats, prepared: Prepared, prior: PriorOptions):
+    lp = float(log_prior(spec, params, prepared.hyper, prior))
+    return stats.log_likelihood + lp, stats.log_likelihood, lp
+
+
+def fit_em(spec: ModelSpec, source: Callable[[], Iterable[Chunk]], init: Params, options: EMOptions | None = None,
+           prepared: Prepared | None = None, desc: str = "EM"):
+    """MAP-EM from `init`. Returns (params, history) with history = {"log_posterior": [...] (one entry per
+    evaluated parameter set, the last for the returned params), "log_likelihood", "log_prior", "iterations",
+    "converged", "seconds", "sequences", "steps"}."""
+    opt = options or EMOptions()
+    engine = engine_for(spec)
+    prepared = prepared or prepare_source(spec, source)
+    hist = {"log_posterior": [], "log_likelihood": [], "log_prior": [], "iterations": 0, "converged": False}
+    t0 = time.perf_counter()
+    params = jax.tree.map(lambda a: np.asarray(a, np.float32), init)
+    bar = None
+    if opt.progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=opt.max_iters, desc=desc, leave=False)
+    try:
+        for it in range(opt.max_iters + 1):
+            stats = estep(spec, params, source, prepared.centres, opt.shard, engine)
+            lpost, ll, lp = log_posterior_parts(spec, params, stats, prepared, opt.prior)
+            hist["log_posterior"].append(lpost)
+            hist["log_likelihood"].append(ll)
+            hist["log_prior"].append(lp)
+            hist["sequences"], hist["steps"] = stats.sequences, stats.steps
+            if bar is not None:
+                bar.set_postfix(log_posterior=f"{lpost:.6g}")
+            if it > 0 and (lpost - hist["log_posterior"][-2]) <= opt.tol * max(stats.steps, 1):
+                hist["converged"] = True
+                break
+            if it == opt.max_iters:
+                break
+            params = mstep(spec, params, stats, prepared.hyper, prepared.centres, opt.prior)
+            hist["iterations"] = it + 1
+            if bar is not None:
+                bar.update(1)
+    finally:
+        if bar is not None:
+            bar.close()
+    hist["seconds"] = time.perf_counter() - t0
+    return params, hist

@@ -1,0 +1,246 @@
+"""EM: E-step statistics against brute force, monotone log-posterior, full labels = counting, priors."""
+
+import itertools
+
+import numpy as np
+import pytest
+import reference as ref
+from specs import ALL_SMALL, small_dbn
+
+from qsr_kinematics import emissions
+from qsr_kinematics.em import EMOptions, array_source, estep, expected_moments, fit_em, mstep, prepare_source
+from qsr_kinematics.errors import QSRKError
+from qsr_kinematics.learning import SupervisedOptions, fit_supervised
+from qsr_kinematics.params import full_covariance, group_config_shape, transition_zero_masks, validate_params
+from qsr_kinematics.priors import PriorOptions
+from qsr_kinematics.sampling import random_params, sample
+
+GENERATIVE = [s for s in ALL_SMALL if s.name != "custom"]  # custom scores no metric twice but has 'contain'
+
+
+def _data(spec, seed, b=4, t=7, missing=True):
+    params = random_params(spec, seed)
+    labels, m, _ = sample(spec, params, b, t, seed=seed + 100)
+    if missing:
+        rng = np.random.default_rng(seed)
+        m[rng.random(m.shape) < 0.15] = np.nan
+    return params, labels, m
+
+
+def _brute_stats(spec, params, metrics, lengths, centres):
+    """Dense float64: log-likelihood, initial counts, transition counts per variable, group pattern sums."""
+    states, init, trans = ref.dense_model(spec, params)
+    k = len(states)
+    sizes = spec.sizes
+    parents = [[spec.index(p) for p in var.parents] for var in spec.variables]
+    trans_counts = [np.zeros(tuple(sizes[u] for u in pa) + (sizes[v],)) for v, pa in enumerate(parents)]
+    init_counts = np.zeros(k)
+    groups = [dict() for _ in spec.observations]
+    ll_total = 0.0
+    cols = spec.metric_columns
+    for b in range(metrics.shape[0]):
+        x = metrics[b, : lengths[b]].astype(float)
+        ll = ref.emission_loglik(spec, params, states, x)
+        t_len = len(x)
+        e = np.exp(ll - ll.max(1, keepdims=True))
+        alpha = np.zeros((t_len, k))
+        c = np.zeros(t_len)
+        a = init * e[0]
+        c[0] = a.sum()
+        alpha[0] = a / c[0]
+        for t in range(1, t_len):
+            a = (alpha[t - 1] @ trans) * e[t]
+            c[t] = a.sum()
+            alpha[t] = a / c[t]
+        beta = np.ones((t_len, k))
+        for t in range(t_len - 2, -1, -1):
+            beta[t] = trans @ (e[t + 1] * beta[t + 1]) / c[t + 1]
+        ll_total += np.sum(np.log(c) + ll.max(1))
+        gamma = alpha * beta
+        init_counts += gamma[0]
+        for t in range(t_len - 1):
+            xi = alpha[t][:, None] * trans * (e[t + 1] * beta[t + 1])[None, :] / c[t + 1]
+            for i, j in itertools.product(range(k), range(k)):
+                if xi[i, j] == 0:
+                    continue
+                for v, pa in enumerate(parents):
+                    trans_counts[v][tuple(states[i][u] for u in pa) + (states[j][v],)] += xi[i, j]
+        for g, group in enumerate(spec.observations):
+            given = [spec.index(n) for n in group.given]
+            cfg_shape = group_config_shape(spec, g)
+            xs = x[:, [cols.index(m) for m in group.metrics]]
+            d = xs.shape[1]
+            for t in range(t_len):
+                obs = ~np.isnan(xs[t])
+                p = int(np.sum(obs * 2 ** np.arange(d)))
+                if p == 0:
+                    continue
+                xc = np.where(obs, xs[t] - centres[g], 0.0)
+                n0, s1, s2 = groups[g].setdefault(p, (np.zeros(int(np.prod(cfg_shape))), np.zeros((int(
+                    np.prod(cfg_shape)), d)), np.zeros((int(np.prod(cfg_shape)), d, d))))
+                for i, z in enumerate(states):
+                    s = np.ravel_multi_index(tuple(z[u] for u in given), cfg_shape)
+                    n0[s] += gamma[t, i]
+                    s1[s] += gamma[t, i] * xc
+                    s2[s] += gamma[t, i] * np.outer(xc, xc)
+    if spec.initial == "joint":
+        init_out = [init_counts.reshape(sizes)]
+    else:
+        full = init_counts.reshape(sizes)
+        init_out = [full.sum(axis=tuple(u for u in range(len(sizes)) if u != v)) for v in range(len(sizes))]
+    return ll_total, init_out, trans_counts, groups
+
+
+@pytest.mark.parametrize("spec", GENERATIVE, ids=lambda s: f"{s.name}-{s.observations[0].covariance}-{s.initial}")
+def test_estep_matches_brute_force(spec):
+    params, _, m = _data(spec, 3)
+    lengths = np.array([7, 5, 2, 7], np.int32)
+    src = array_source(m, lengths, batch_size=3)
+    prep = prepare_source(spec, src)
+    st = estep(spec, params, src, prep.centres, shard=False)
+    ll, init_c, trans_c, groups = _brute_stats(spec, params, m, lengths, prep.centres)
+    assert st.log_likelihood == pytest.approx(ll, rel=1e-5, abs=1e-3)
+    for a, b in zip(st.initial, init_c, strict=True):
+        np.testing.assert_allclose(a, b, atol=2e-4)
+    for a, b in zip(st.transitions, trans_c, strict=True):
+        np.testing.assert_allclose(a, b, atol=2e-4)
+    for ours, theirs in zip(st.groups, groups, strict=True):
+        assert set(ours) == set(theirs)
+        for p in theirs:
+            for a, b in zip(ours[p], theirs[p], strict=True):
+                np.testing.assert_allclose(a, b, atol=5e-4)
+    assert st.sequences == 4 and st.steps == int(lengths.sum())
+
+
+def test_expected_moments_conditional_gaussian():
+    """Missing entries are filled by E[x_m | x_o] and its covariance: compare with explicit formulas."""
+    rng = np.random.default_rng(0)
+    d = 3
+    a = rng.normal(size=(d, d))
+    cov = a @ a.T + np.eye(d)
+    mean = rng.normal(size=d)
+    x = np.array([0.3, np.nan, -1.0])
+    o, mi = [0, 2], [1]
+    k = cov[np.ix_(mi, o)] @ np.linalg.inv(cov[np.ix_(o, o)])
+    xm = mean[mi] + k @ (x[o] - mean[o])
+    cm = cov[np.ix_(mi, mi)] - k @ cov[np.ix_(o, mi)]
+    full = x.copy()
+    full[mi] = xm
+    exx = np.outer(full, full)
+    exx[np.ix_(mi, mi)] += cm
+    xc = np.where(np.isnan(x), 0.0, x)
+    p = int(np.sum(~np.isnan(x) * 2 ** np.arange(d)))
+    stats = {p: (np.array([2.0]), 2.0 * xc[None], 2.0 * np.outer(xc, xc)[None])}
+    n, ex, exx_ours = expected_moments("full", mean[None], cov[None], stats, d)
+    np.testing.assert_allclose(n, [2.0])
+    np.testing.assert_allclose(ex[0], 2.0 * full, atol=1e-12)
+    np.testing.assert_allclose(exx_ours[0], 2.0 * exx, atol=1e-12)
+    assert emissions.pattern_members(p, d) == (0, 2)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_em_log_posterior_never_decreases(seed):
+    spec = GENERATIVE[seed % len(GENERATIVE)]
+    _, _, m = _data(spec, seed, b=6, t=12)
+    lengths = np.random.default_rng(seed).integers(2, 13, size=6).astype(np.int32)
+    src = array_source(m, lengths, batch_size=4)
+    init = random_params(spec, seed + 50)  # a different model: EM has to move
+    _, hist = fit_em(spec, src, init, EMOptions(max_iters=12, tol=0.0, progress=False))
+    lp = np.array(hist["log_posterior"])
+    assert len(lp) == 13
+    assert lp[-1] > lp[0] + 1.0
+    assert np.all(np.diff(lp) >= -1e-5 * np.abs(lp[:-1]) - 1e-3), np.diff(lp)
+
+
+def test_full_labels_reduce_to_counting():
+    spec = small_dbn("full")
+    params, labels, m = _data(spec, 7, b=8, t=10, missing=False)
+    src = array_source(m, None, labels, batch_size=8)
+    prior = PriorOptions(pseudo_count=0.5)
+    fitted, hist = fit_em(spec, src, random_params(spec, 1), EMOptions(max_iters=3, tol=0.0, progress=False,
+                                                                       prior=prior))
+    sup, _ = fit_supervised(spec, labels, m, np.full(8, 10), SupervisedOptions(pseudo_count=0.5))
+    for a, b in zip(fitted.transitions, sup.transitions, strict=True):
+        np.testing.assert_allclose(a, b, atol=1e-6)
+    np.testing.assert_allclose(fitted.initial[0], sup.initial[0], atol=1e-6)
+    # Gaussians: the conjugate MAP of the labelled rows, computed here directly
+    prep = prepare_source(spec, src)
+    g = 0
+    group = spec.observations[g]
+    given = [spec.index(x) for x in group.given]
+    cols = [spec.metric_columns.index(x) for x in group.metrics]
+    x = m[..., cols].reshape(-1, len(cols)).astype(float)
+    cfg = np.ravel_multi_index(tuple(labels[..., given].reshape(-1, len(given)).T), group_config_shape(spec, g))
+    h = prep.hyper[g]
+    d = len(cols)
+    nu = d + 1 + prior.cov_strength
+    psi = (nu + d + 1) * prior.cov_scale * np.diag(h.var0)
+    kappa = prior.mean_strength
+    for s in range(int(np.prod(group_config_shape(spec, g)))):
+        xs = x[cfg == s]
+        n = len(xs)
+        mun = (kappa * h.mu0 + xs.sum(0)) / (kappa + n)
+        xbar = xs.mean(0) if n else h.mu0
+        scatter = (xs - xbar).T @ (xs - xbar) + kappa * n / (kappa + n) * np.outer(xbar - h.mu0, xbar - h.mu0)
+        cov = (psi + scatter) / (nu + n + d + 2)
+        np.testing.assert_allclose(np.asarray(fitted.observations[g].mean).reshape(-1, d)[s], mun, atol=1e-4)
+        np.testing.assert_allclose(np.asarray(fitted.observations[g].cov).reshape(-1, d, d)[s], cov, atol=1e-5)
+    # the E-step does not depend on the parameters: the log-posterior is flat after one M-step
+    lp = np.array(hist["log_posterior"])
+    np.testing.assert_allclose(lp[2:], lp[1], rtol=1e-6)
+    assert lp[1] > lp[0]
+
+
+@pytest.mark.parametrize("kind", ["full", "diag", "tied", "spherical"])
+def test_priors_keep_degenerate_data_finite(kind):
+    """Constant metrics, one state never visited, a metric almost always missing: finite, valid params."""
+    spec = small_dbn(kind, zeros=True)
+    m = np.zeros((3, 6, len(spec.metric_columns)), np.float32)
+    m[..., 0] = 0.5  # constant: zero variance
+    m[:, :, 2] = np.nan
+    m[0, 0, 2] = 1.0  # one observation of m3
+    fitted, hist = fit_em(spec, array_source(m), random_params(spec, 0),
+                          EMOptions(max_iters=5, tol=0.0, progress=False))
+    validate_params(spec, fitted)
+    masks = transition_zero_masks(spec)
+    for t, mask in zip(fitted.transitions, masks, strict=True):
+        assert np.all(np.asarray(t)[mask == 0] == 0)
+    for g, group in enumerate(spec.observations):
+        cov = full_covariance(group.covariance, np.asarray(fitted.observations[g].cov),
+                              group_config_shape(spec, g), len(group.metrics))
+        assert np.all(np.linalg.eigvalsh(np.asarray(cov)) > 0)
+    assert np.all(np.isfinite(hist["log_posterior"]))
+
+
+def test_em_bad_input():
+    spec = small_dbn("full")
+    _, _, m = _data(spec, 0)
+    m[..., 1] = np.nan
+    with pytest.raises(QSRKError, match="'m2'.*all NaN"):
+        fit_em(spec, array_source(m), random_params(spec, 0), EMOptions(max_iters=1, progress=False))
+    _, _, m = _data(spec, 0, t=1)
+    with pytest.raises(QSRKError, match="fewer than 2 steps"):
+        fit_em(spec, array_source(m), random_params(spec, 0), EMOptions(max_iters=1, progress=False))
+    with pytest.raises(QSRKError, match="max_iters"):
+        EMOptions(max_iters=-1)
+    with pytest.raises(QSRKError, match="pseudo_count"):
+        PriorOptions(pseudo_count=0.0)
+
+
+def test_mstep_is_a_maximiser_of_the_em_objective():
+    """Perturbing the M-step's CPTs lowers Q + log prior (the transition part of the EM objective)."""
+    spec = small_dbn("full")
+    params, _, m = _data(spec, 11, b=5, t=9)
+    src = array_source(m)
+    prep = prepare_source(spec, src)
+    st = estep(spec, params, src, prep.centres, shard=False)
+    new = mstep(spec, params, st, prep.hyper, prep.centres, PriorOptions())
+    a = PriorOptions().pseudo_count
+    rng = np.random.default_rng(0)
+    for c, t in zip(st.transitions, new.transitions, strict=True):
+        t = np.asarray(t, np.float64)
+        best = np.sum((c + a) * np.log(t))
+        for _ in range(5):
+            p = t * np.exp(0.05 * rng.normal(size=t.shape))
+            p /= p.sum(-1, keepdims=True)
+            assert np.sum((c + a) * np.log(p)) < best
