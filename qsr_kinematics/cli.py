@@ -17,14 +17,34 @@ def _cmd_fit(args) -> int:
     from .model_io import save_model
     from .pipeline import fit
     from .spec import load_spec
-    from .tracks import read_tracks
 
     spec = load_spec(args.spec)
-    model = fit(spec, read_tracks(args.tracks), source=args.tracks)
-    save_model(model, args.out)
+    if args.method == "supervised":
+        for flag in ("init", "restarts", "max_iters", "tol"):
+            if getattr(args, flag) is not None:
+                raise QSRKError(f"fit: --{flag.replace('_', '-')} applies to --method em|gradient|bayes")
+        model = fit(spec, args.tracks, source=args.tracks)
+    else:
+        kwargs = {"init": args.init or "thresholds", "restarts": args.restarts or 1,
+                  "max_iters": 100 if args.max_iters is None else args.max_iters,
+                  "tol": 1e-5 if args.tol is None else args.tol, "seed": args.seed,
+                  "progress": not args.no_progress, "batch_size": args.batch_size}
+        if args.method == "gradient":
+            kwargs["objective"] = args.objective
+        model = fit(spec, args.tracks, source=args.tracks, method=args.method, **kwargs)
+    save_model(model, args.out)  # atomic: an interrupted fit leaves no model file
     info = model.info
-    print(f"fitted {spec.name} ({spec.num_states} joint states) on {info['sequences']} tracks, "
-          f"{info['steps']} steps -> {args.out}")
+    extra = f", log-posterior {info['final_log_posterior']:.6g}" if "final_log_posterior" in info else ""
+    print(f"fitted {spec.name} ({spec.num_states} joint states, {args.method}) on {info['sequences']} tracks, "
+          f"{info['steps']} steps{extra} -> {args.out}")
+    return 0
+
+
+def _cmd_show(args) -> int:
+    from .fitting import describe_model
+    from .model_io import load_model
+
+    print(describe_model(load_model(args.model), top=args.top))
     return 0
 
 
@@ -99,11 +119,28 @@ def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="qsrk", description="Probabilistic qualitative spatial relations "
                                  "(RCC, QTC, QDC) from metric tracks with a kinematic DBN.")
     sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    p = sub.add_parser("fit", help="fit a model spec to a labelled track table (supervised counting)")
+    p = sub.add_parser("fit", help="fit a model spec to a track table (supervised counting, EM, gradient, "
+                       "Bayesian)")
     p.add_argument("--spec", required=True, help="qsrnet, independent, or a spec JSON file")
-    p.add_argument("--tracks", required=True, help="track table (.csv or .parquet) with label columns")
+    p.add_argument("--tracks", required=True, help="track table (.csv or .parquet; Parquet streams for em)")
     p.add_argument("--out", required=True, help="model file to write (.npz)")
+    p.add_argument("--method", choices=["supervised", "em", "gradient", "bayes"], default="supervised",
+                   help="supervised: counting (needs every label column); em: MAP-EM, semi-supervised where "
+                   "label columns are present; gradient: optax; bayes: NUTS over the CPTs (small data)")
+    p.add_argument("--init", choices=["thresholds", "labels", "random"], help="starting point (default thresholds)")
+    p.add_argument("--restarts", type=int, help="fits from different starts; the best is kept (default 1)")
+    p.add_argument("--max-iters", type=int, help="iterations at most (default 100)")
+    p.add_argument("--tol", type=float, help="stop when the objective gains less than this per step (1e-5)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--batch-size", type=int, default=256, help="sequences per E-step call / streamed chunk")
+    p.add_argument("--objective", choices=["generative", "discriminative"], default="generative",
+                   help="gradient: log p(m) or log p(labels | m)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_fit)
+    p = sub.add_parser("show", help="a model's spec, sample counts and most likely transitions per variable")
+    p.add_argument("model", help="model file (.npz)")
+    p.add_argument("--top", type=int, default=5, help="transitions listed per variable")
+    p.set_defaults(func=_cmd_show)
     for name, what in (("filter", "filtered marginals p(z_t | m_1:t) and their MAP labels"),
                        ("smooth", "smoothed marginals p(z_t | m_1:T) and their MAP labels"),
                        ("viterbi", "the joint MAP path (labels)")):

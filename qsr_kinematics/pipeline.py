@@ -27,9 +27,25 @@ def batch_for(spec: ModelSpec, tracks: pd.DataFrame, source: str = "tracks") -> 
     return tracks_to_batch(tracks, spec.metric_columns, spec.label_sets, source)
 
 
-def fit(spec: ModelSpec, tracks: pd.DataFrame, options: SupervisedOptions | None = None,
-        source: str = "tracks") -> Model:
-    """Supervised fit of `spec` to a labelled track table (every variable needs its label column)."""
+def fit(spec: ModelSpec, tracks, options: SupervisedOptions | None = None, source: str = "tracks",
+        method: str = "supervised", **kwargs) -> Model:
+    """Fit `spec` to a track table (or a Parquet path, streamed, for em/gradient).
+
+    method "supervised" (default; every variable needs its label column): Dirichlet-smoothed counting.
+    "em", "gradient", "bayes": see qsr_kinematics.fitting.fit_model (kwargs: init, restarts, max_iters, tol,
+    seed, progress, prior, batch_size, ...); label columns present on some rows clamp those steps.
+    """
+    if method != "supervised":
+        from .fitting import fit_model
+
+        model, _ = fit_model(spec, tracks, method=method, source_name=source, **kwargs)
+        return model
+    if kwargs:
+        raise QSRKError(f"fit: options {sorted(kwargs)} apply to em/gradient/bayes, not supervised fitting")
+    if not isinstance(tracks, pd.DataFrame):
+        from .tracks import read_tracks
+
+        tracks = read_tracks(tracks)
     missing = [v.name for v in spec.variables if not v.label_column or v.label_column not in tracks.columns]
     if missing:
         raise QSRKError(f"{source}: supervised fitting needs a label column for variables {missing} "

@@ -1,0 +1,142 @@
+"""One EM iteration: this library (qsrnet, factored) against dynamax 1.0.3 fit_em (dense 675 x 675 GaussianHMM).
+
+    OPENBLAS_NUM_THREADS=1 python benchmarks/em.py [--batch 1000] [--steps 120] [--no-dynamax]
+
+Each side runs in its own subprocess (so peak memory, VmHWM of /proc/self/status, is its own), warms up
+(compile) with one iteration, then times one more. dynamax's fit_em recompiles on every call, so its timed
+iteration includes that compile (about 2 s; reported separately as dynamax_compile_estimate_s where known).
+Last line: one JSON object with timings, peak memory and the ratios em_speedup_vs_dynamax and
+memory_ratio_vs_dynamax (dynamax peak / ours).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # before numpy/jax load
+
+
+def _peak_rss_mb() -> float:
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024.0
+    return float("nan")
+
+
+def _data(batch, steps):
+    from qsr_kinematics.sampling import random_params, sample
+    from qsr_kinematics.spec import qsrnet
+
+    spec = qsrnet()
+    truth = random_params(spec, seed=0)
+    _, metrics, _ = sample(spec, truth, batch, steps, seed=1)
+    init = random_params(spec, seed=5)  # EM starts from a different model
+    return spec, metrics, init
+
+
+def worker_ours(batch, steps, batch_size):
+    import jax
+
+    from qsr_kinematics.em import EMOptions, array_source, estep, mstep, prepare_source
+
+    spec, metrics, init = _data(batch, steps)
+    rss_data = _peak_rss_mb()
+    src = array_source(metrics, batch_size=batch_size)
+    prep = prepare_source(spec, src)
+    opt = EMOptions()
+
+    def iteration(params):
+        stats = estep(spec, params, src, prep.centres, shard=True)
+        return mstep(spec, params, stats, prep.hyper, prep.centres, opt.prior), stats.log_likelihood
+
+    t0 = time.perf_counter()
+    p1, _ = iteration(init)
+    warm = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    p2, ll = iteration(p1)
+    jax.block_until_ready(p2)
+    return {"ours_em_iteration_s": time.perf_counter() - t0, "ours_first_iteration_s": warm,
+            "ours_peak_rss_mb": _peak_rss_mb(), "ours_data_rss_mb": rss_data, "ours_loglik": ll,
+            "ours_batch_size": batch_size}
+
+
+def worker_dynamax(batch, steps):
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+    from dynamax.hidden_markov_model import GaussianHMM
+
+    sys.path.insert(0, os.path.dirname(__file__))
+    from inference import dense_transition
+
+    from qsr_kinematics.params import full_covariance
+
+    spec, metrics, init = _data(batch, steps)
+    rss_data = _peak_rss_mb()
+    k = spec.num_states
+    hmm = GaussianHMM(k, 5)
+    cov = full_covariance("full", jnp.asarray(init.observations[0].cov), spec.sizes, 5).reshape(k, 5, 5)
+    params, props = hmm.initialize(jax.random.PRNGKey(0), initial_probs=jnp.asarray(init.initial[0]).reshape(k),
+                                   transition_matrix=jnp.asarray(dense_transition(spec, init)),
+                                   emission_means=jnp.asarray(init.observations[0].mean).reshape(k, 5),
+                                   emission_covariances=cov)
+    x = jnp.asarray(np.nan_to_num(metrics))  # dynamax has no missing data (sampled data has none)
+    t0 = time.perf_counter()
+    p1, _ = hmm.fit_em(params, props, x, num_iters=1, verbose=False)
+    jax.block_until_ready(p1)
+    warm = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    p2, lps = hmm.fit_em(p1, props, x, num_iters=1, verbose=False)
+    jax.block_until_ready(p2)
+    return {"dynamax_em_iteration_s": time.perf_counter() - t0, "dynamax_first_iteration_s": warm,
+            "dynamax_peak_rss_mb": _peak_rss_mb(), "dynamax_data_rss_mb": rss_data,
+            "dynamax_log_prob": float(np.asarray(lps)[-1])}
+
+
+def _run_worker(args, which):
+    cmd = [sys.executable, os.path.abspath(__file__), "--worker", which, "--batch", str(args.batch),
+           "--steps", str(args.steps), "--batch-size", str(args.batch_size)]
+    env = dict(os.environ, OPENBLAS_NUM_THREADS="1")
+    out = subprocess.run(cmd, capture_output=True, text=True, env=env,
+                         cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    if out.returncode != 0:
+        raise SystemExit(f"{which} worker failed:\n{out.stderr[-4000:]}")
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--batch", type=int, default=1000)
+    ap.add_argument("--steps", type=int, default=120)
+    ap.add_argument("--batch-size", type=int, default=256, help="sequences per E-step call (ours)")
+    ap.add_argument("--no-dynamax", action="store_true")
+    ap.add_argument("--worker", choices=["ours", "dynamax"], help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args.worker == "ours":
+        print(json.dumps(worker_ours(args.batch, args.steps, args.batch_size)))
+        return 0
+    if args.worker == "dynamax":
+        print(json.dumps(worker_dynamax(args.batch, args.steps)))
+        return 0
+    res = {"batch": args.batch, "steps": args.steps, "states": 675}
+    res.update(_run_worker(args, "ours"))
+    print(f"ours   : one EM iteration {res['ours_em_iteration_s']:.3f} s, peak RSS {res['ours_peak_rss_mb']:.0f} MB")
+    if not args.no_dynamax:
+        res.update(_run_worker(args, "dynamax"))
+        res["em_speedup_vs_dynamax"] = res["dynamax_em_iteration_s"] / res["ours_em_iteration_s"]
+        res["memory_ratio_vs_dynamax"] = res["dynamax_peak_rss_mb"] / res["ours_peak_rss_mb"]
+        print(f"dynamax: one EM iteration {res['dynamax_em_iteration_s']:.3f} s, peak RSS "
+              f"{res['dynamax_peak_rss_mb']:.0f} MB")
+        print(f"speed-up {res['em_speedup_vs_dynamax']:.1f}x, memory ratio {res['memory_ratio_vs_dynamax']:.1f}x")
+    print(json.dumps(res))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,254 @@
+"""One entry point for learning: fit_model(spec, data, method=...) -> (Model, history).
+
+methods: "supervised" (Dirichlet-smoothed counting, learning.fit_supervised), "em" (MAP-EM, semi-supervised
+whenever some label columns are present), "gradient" (optax on the marginal or conditional log-likelihood),
+"bayes" (NUTS over the CPTs with the engine's marginal likelihood; small data only).
+init: "thresholds" (fit_supervised on the deterministic calculi's labels of m1..m5), "labels" (fit_supervised on
+the data's own labels), "random" (random_params), or a Params. Restart r > 0 starts from random_params(seed + r);
+the fit with the best log-posterior (objective) is kept.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable, Iterable
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from .calculi import threshold_labels
+from .em import Chunk, EMOptions, array_source, fit_em, prepare_source
+from .errors import QSRKError
+from .learning import SupervisedOptions, fit_supervised
+from .model_io import Model
+from .params import Params
+from .priors import PriorOptions
+from .sampling import random_params
+from .spec import ModelSpec
+from .tracks import TrackBatch, tracks_to_batch
+
+METHODS = ("supervised", "em", "gradient", "bayes")
+INITS = ("thresholds", "labels", "random")
+
+
+def as_source(spec: ModelSpec, data, batch_size: int = 256, source_name: str = "tracks"):
+    """(source, in-memory batch or None). data: a track DataFrame, a TrackBatch, a Chunk / (metrics,
+    lengths, labels) tuple, or a path to a Parquet file (streamed in chunks of batch_size tracks)."""
+    if isinstance(data, str | os.PathLike):
+        p = Path(data)
+        if p.suffix.lower() not in (".parquet", ".pq"):
+            from .tracks import read_tracks
+
+            data = read_tracks(p)
+        else:
+            from .streaming import parquet_source
+
+            return parquet_source(spec, p, batch_size), None
+    if isinstance(data, pd.DataFrame):
+        data = tracks_to_batch(data, spec.metric_columns, spec.label_sets, source_name)
+    if isinstance(data, TrackBatch):
+        present = _labels_present(data.labels)
+        chunk = Chunk(data.metrics, data.lengths, data.labels if present else None)
+    elif isinstance(data, Chunk | tuple):
+        chunk = Chunk(*data)
+    else:
+        raise QSRKError(f"data: expected a track table, a TrackBatch, (metrics, lengths, labels) or a Parquet "
+                        f"path, got {type(data).__name__}")
+    if chunk.labels is not None and np.asarray(chunk.labels).shape[-1] != len(spec.variables):
+        raise QSRKError(f"labels: expected one column per variable ({len(spec.variables)}), got "
+                        f"{np.asarray(chunk.labels).shape[-1]}")
+    return array_source(chunk.metrics, chunk.lengths, chunk.labels, batch_size), chunk
+
+
+def _labels_present(labels) -> bool:
+    return labels is not None and labels.size > 0 and bool((np.asarray(labels) >= 0).any())
+
+
+def _first_chunk(source: Callable[[], Iterable[Chunk]]) -> Chunk:
+    for chunk in source():
+        return chunk
+    raise QSRKError("data: no sequences")
+
+
+def threshold_pseudo_labels(spec: ModelSpec, metrics: np.ndarray, seed: int = 0) -> np.ndarray:
+    """labels [B, T, V] from the deterministic calculi of m1..m5 for variables whose label column is rcc, qtc or
+    qdc (unknown or missing labels: -1); other variables get random labels (seeded)."""
+    cols = spec.metric_columns
+    need = ("m1", "m2", "m3", "m4", "m5")
+    if not all(m in cols for m in need):
+        raise QSRKError(f"init: 'thresholds' needs metric columns {list(need)}; the spec has {list(cols)}")
+    m = np.asarray(metrics, dtype=float)
+    b, t_len = m.shape[:2]
+    flat = m.reshape(-1, m.shape[-1])[:, [cols.index(x) for x in need]]
+    th = threshold_labels(flat)
+    rng = np.random.default_rng(seed)
+    out = np.full((b, t_len, len(spec.variables)), -1, np.int32)
+    for v, var in enumerate(spec.variables):
+        if var.label_column in th:
+            lookup = {name: i for i, name in enumerate(var.labels)}
+            out[..., v] = np.array([lookup.get(s, -1) for s in th[var.label_column]], np.int32).reshape(b, t_len)
+        else:
+            out[..., v] = rng.integers(0, len(var.labels), size=(b, t_len))
+    return out
+
+
+def initial_params(spec: ModelSpec, chunk: Chunk, init, seed: int = 0) -> Params:
+    """The starting point of a fit from the first chunk of data (see the module docstring)."""
+    if isinstance(init, Params):
+        return init
+    if init not in INITS:
+        raise QSRKError(f"init: expected one of {list(INITS)} or Params, got {init!r}")
+    if init == "random":
+        return random_params(spec, seed)
+    if init == "labels":
+        if not _labels_present(chunk.labels):
+            raise QSRKError("init: 'labels' needs label columns in the data "
+                            f"(expected {[v.label_column for v in spec.variables]})")
+        labels = chunk.labels
+    else:
+        labels = threshold_pseudo_labels(spec, chunk.metrics, seed)
+        if _labels_present(chunk.labels):  # true labels, where present, override the thresholds
+            labels = np.where(chunk.labels >= 0, chunk.labels, labels)
+    try:
+        params, _ = fit_supervised(spec, labels, chunk.metrics, chunk.lengths)
+    except QSRKError as exc:
+        raise QSRKError(f"init {init!r}: {exc}") from exc
+    return params
+
+
+def fit_model(spec: ModelSpec, data, method: str = "supervised", init="thresholds", restarts: int = 1,
+              max_iters: int = 100, tol: float = 1e-5, seed: int = 0, progress: bool = True,
+              prior: PriorOptions | None = None, batch_size: int = 256, shard: bool = True,
+              objective: str = "generative", learning_rate: float = 0.05, supervised: SupervisedOptions | None = None,
+              bayes_samples: int = 200, bayes_warmup: int = 200, source_name: str = "tracks"):
+    """Fit `spec` to data; returns (Model, history). See the module docstring for methods and inits.
+
+    history: {"method", "restarts": [per-restart history], "best_restart", ...the best restart's entries}.
+    """
+    if method not in METHODS:
+        raise QSRKError(f"method: expected one of {list(METHODS)}, got {method!r}")
+    if restarts < 1:
+        raise QSRKError(f"restarts: expected >= 1, got {restarts}")
+    prior = prior or PriorOptions()
+    source, chunk = as_source(spec, data, batch_size, source_name)
+    if method == "supervised":
+        if chunk is None:
+            chunk = _concat_chunks(source)
+        if not _labels_present(chunk.labels):
+            raise QSRKError(f"{source_name}: supervised fitting needs label columns "
+                            f"{[v.label_column for v in spec.variables]}")
+        params, info = fit_supervised(spec, chunk.labels, chunk.metrics, chunk.lengths, supervised)
+        hist = {"method": "supervised", "sequences": int(len(chunk.lengths)), "steps": int(chunk.lengths.sum())}
+        return Model(spec, params, _info(spec, "supervised", hist, info["transition_counts"],
+                                         info["group_counts"])), hist
+    prepared = prepare_source(spec, source, source_name)
+    first = _first_chunk(source)
+    runs = []
+    for r in range(restarts):
+        start = initial_params(spec, first, init if r == 0 else "random", seed + r)
+        desc = f"{method} {r + 1}/{restarts}" if restarts > 1 else method
+        if method == "em":
+            params, hist = fit_em(spec, source, start, EMOptions(max_iters, tol, batch_size, prior, shard,
+                                                                  progress), prepared, desc)
+            score = hist["log_posterior"][-1]
+        elif method == "gradient":
+            from .gradient import GradientOptions, fit_gradient
+
+            params, hist = fit_gradient(spec, source, start, GradientOptions(
+                max_iters=max_iters, tol=tol, learning_rate=learning_rate, objective=objective, prior=prior,
+                progress=progress), prepared, desc)
+            score = hist["best_objective"]
+        else:
+            from .bayes import BayesOptions, fit_bayes
+
+            if chunk is None:
+                chunk = _concat_chunks(source)
+            params, hist = fit_bayes(spec, chunk, start, BayesOptions(num_samples=bayes_samples,
+                                                                      num_warmup=bayes_warmup, seed=seed + r,
+                                                                      prior=prior, progress=progress,
+                                                                      em_iters=max_iters, tol=tol), prepared)
+            score = hist["log_posterior"][-1]
+        runs.append((score, params, hist))
+    best = int(np.argmax([s for s, _, _ in runs]))
+    _, params, hist = runs[best]
+    history = dict(hist)
+    history.update({"method": method, "best_restart": best, "restarts": [h for _, _, h in runs]})
+    counts = _expected_counts(spec, params, source, prepared, shard)
+    return Model(spec, params, _info(spec, method, history, counts[0], counts[1])), history
+
+
+def _concat_chunks(source) -> Chunk:
+    chunks = list(source())
+    t_max = max(c.metrics.shape[1] for c in chunks)
+
+    def pad(a, fill):
+        return np.pad(a, [(0, 0), (0, t_max - a.shape[1])] + [(0, 0)] * (a.ndim - 2), constant_values=fill)
+
+    metrics = np.concatenate([pad(c.metrics, np.nan) for c in chunks])
+    lengths = np.concatenate([c.lengths for c in chunks])
+    if all(c.labels is None for c in chunks):
+        return Chunk(metrics, lengths, None)
+    nvar = next(c.labels.shape[-1] for c in chunks if c.labels is not None)
+    labels = np.concatenate([pad(c.labels if c.labels is not None else
+                                 np.full(c.metrics.shape[:2] + (nvar,), -1, np.int32), -1) for c in chunks])
+    return Chunk(metrics, lengths, labels)
+
+
+def _expected_counts(spec, params, source, prepared, shard):
+    """Expected transition counts per variable and per-group responsibilities under the fitted model."""
+    from .em import estep
+
+    st = estep(spec, params, source, prepared.centres, shard)
+    groups = [sum(n for n, _, _ in per.values()) if per else np.zeros(1) for per in st.groups]
+    return st.transitions, groups
+
+
+def _info(spec, method, hist, trans_counts, group_counts) -> dict:
+    info = {"method": method, "sequences": int(hist.get("sequences", 0)), "steps": int(hist.get("steps", 0)),
+            "transition_counts": {spec.variables[v].name: float(np.sum(c)) for v, c in enumerate(trans_counts)},
+            "group_counts": {g.name: float(np.sum(c)) for g, c in zip(spec.observations, group_counts,
+                                                                       strict=True)}}
+    for key in ("iterations", "converged", "best_restart"):
+        if key in hist:
+            info[key] = hist[key]
+    for key in ("log_posterior", "objective"):
+        if hist.get(key):
+            info[f"final_{key}"] = float(hist[key][-1])
+    return info
+
+
+def describe_model(model: Model, top: int = 5) -> str:
+    """A text summary: spec, fit information (sample counts), and per variable the `top` most likely changes
+    P(v' = b | parents), i.e. entries where v' differs from v's own previous value (all entries if v is not
+    its own parent)."""
+    spec, params, info = model.spec, model.params, model.info
+    lines = [f"model {spec.name}: {spec.num_states} joint states, initial {spec.initial}"]
+    for v in spec.variables:
+        lines.append(f"  variable {v.name} ({len(v.labels)} labels, column {v.label_column}) | parents "
+                     f"{', '.join(v.parents) or '-'}")
+    for g in spec.observations:
+        lines.append(f"  group {g.name}: {', '.join(g.metrics)} | {', '.join(g.given) or '-'} ({g.covariance})")
+    if info:
+        lines.append(f"fit: method {info.get('method', '?')}, {info.get('sequences', '?')} tracks, "
+                     f"{info.get('steps', '?')} steps" + (f", {info['iterations']} iterations"
+                                                          if "iterations" in info else ""))
+        for name, n in info.get("transition_counts", {}).items():
+            lines.append(f"  transitions of {name}: {n:.1f} (expected) samples")
+        for name, n in info.get("group_counts", {}).items():
+            lines.append(f"  observations of {name}: {n:.1f} (expected) samples")
+    for vi, var in enumerate(spec.variables):
+        table = np.asarray(params.transitions[vi], np.float64)
+        parents = list(var.parents)
+        entries = []
+        for idx in np.ndindex(*table.shape):
+            cfg, nxt = idx[:-1], idx[-1]
+            if var.name in parents and cfg[parents.index(var.name)] == nxt:
+                continue
+            entries.append((table[idx], cfg, nxt))
+        entries.sort(key=lambda e: -e[0])
+        lines.append(f"top transitions of {var.name}:")
+        for p, cfg, nxt in entries[:top]:
+            cond = ", ".join(f'{u} = "{spec.variable(u).labels[i]}"' for u, i in zip(parents, cfg, strict=True))
+            lines.append(f'  P({var.name}\' = "{var.labels[nxt]}" | {cond or "-"}) = {p:.3f}')
+    return "\n".join(lines)

@@ -1,0 +1,182 @@
+"""Gradient fitting with optax: parameters valid by construction, exact objectives from the engine.
+
+Unconstrained form: CPT and initial logits (softmax over allowed entries; structural zeros stay exactly 0),
+means as they are, covariances by Cholesky factor with log-diagonal (full, tied) or log-variances (diag,
+spherical): Sigma = L L^T + 1e-6 I.
+Objectives (maximised, full batch over all chunks, divided by the number of steps for the optimiser):
+  generative      log p(m | theta) + log p(theta)
+  discriminative  log p(m, labels | theta) - log p(m | theta) + log p(theta)   (labels clamp via the engine)
+"""
+
+from __future__ import annotations
+
+import functools
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from .em import Chunk, Prepared, prepare_source
+from .errors import QSRKError
+from .inference import Engine, engine_for
+from .params import Gaussian, Params, full_covariance, group_config_shape, transition_zero_masks
+from .priors import PriorOptions, log_prior
+from .spec import ModelSpec
+
+OBJECTIVES = ("generative", "discriminative")
+JITTER = 1e-6
+
+
+@dataclass(frozen=True)
+class GradientOptions:
+    max_iters: int = 200
+    tol: float = 1e-5           # stop when the best objective gains less than tol per step over `patience`
+    patience: int = 10
+    learning_rate: float = 0.05
+    objective: str = "generative"
+    prior: PriorOptions = field(default_factory=PriorOptions)
+    progress: bool = True
+
+    def __post_init__(self):
+        if self.objective not in OBJECTIVES:
+            raise QSRKError(f"objective: expected one of {list(OBJECTIVES)}, got {self.objective!r}")
+        if self.max_iters < 0 or self.learning_rate <= 0:
+            raise QSRKError("gradient: expected max_iters >= 0 and learning_rate > 0")
+
+
+def to_unconstrained(spec: ModelSpec, params: Params) -> dict:
+    """Params -> a pytree of unconstrained arrays (see the module docstring)."""
+    masks = transition_zero_masks(spec)
+    u = {"initial": [jnp.log(jnp.maximum(jnp.asarray(p), 1e-30)) for p in params.initial],
+         "transitions": [jnp.where(m > 0, jnp.log(jnp.maximum(jnp.asarray(t), 1e-30)), 0.0)
+                         for t, m in zip(params.transitions, masks, strict=True)],
+         "means": [jnp.asarray(g.mean) for g in params.observations], "covs": []}
+    for group, g in zip(spec.observations, params.observations, strict=True):
+        cov = jnp.asarray(g.cov)
+        if group.covariance in ("full", "tied"):
+            chol = jnp.linalg.cholesky(cov - JITTER * jnp.eye(cov.shape[-1]))
+            u["covs"].append({"off": jnp.tril(chol, -1),
+                              "logdiag": jnp.log(jnp.diagonal(chol, axis1=-2, axis2=-1))})
+        else:
+            u["covs"].append(jnp.log(cov - JITTER))
+    return u
+
+
+def to_params(spec: ModelSpec, u: dict) -> Params:
+    masks = transition_zero_masks(spec)
+    initial = tuple(jax.nn.softmax(x.reshape(-1)).reshape(x.shape) for x in u["initial"])
+    transitions = tuple(jax.nn.softmax(jnp.where(m > 0, x, -jnp.inf), axis=-1)
+                        for x, m in zip(u["transitions"], masks, strict=True))
+    obs = []
+    for group, mean, c in zip(spec.observations, u["means"], u["covs"], strict=True):
+        if group.covariance in ("full", "tied"):
+            d = c["logdiag"].shape[-1]
+            chol = jnp.tril(c["off"], -1) + jnp.exp(c["logdiag"])[..., None] * jnp.eye(d)
+            cov = chol @ jnp.swapaxes(chol, -1, -2) + JITTER * jnp.eye(d)
+        else:
+            cov = jnp.exp(c) + JITTER
+        obs.append(Gaussian(mean, cov))
+    return Params(initial, transitions, tuple(obs))
+
+
+def _chunk_objective(engine: Engine, spec, u, metrics, lengths, labels, patterns, objective):
+    params = to_params(spec, u)
+    ll, _ = engine._log_likelihood_impl(params, metrics, lengths, None, patterns=patterns, robust=False)
+    if objective == "generative":
+        return jnp.sum(ll)
+    ll_lab, _ = engine._log_likelihood_impl(params, metrics, lengths, labels, patterns=patterns, robust=False)
+    return jnp.sum(ll_lab - ll)
+
+
+@functools.lru_cache(maxsize=16)
+def _value_and_grad(engine: Engine, objective: str):
+    fn = functools.partial(_chunk_objective, engine, engine.spec)
+    return jax.jit(jax.value_and_grad(lambda u, m, n, lab, patterns: fn(u, m, n, lab, patterns, objective)),
+                   static_argnames="patterns")
+
+
+def objective_value(spec, u, source, prepared, opt: GradientOptions, engine=None):
+    """(objective, gradient wrt u, steps) summed over all chunks, log prior included."""
+    engine = engine or engine_for(spec)
+    vg = _value_and_grad(engine, opt.objective)
+    total, grad, steps = 0.0, None, 0
+    for chunk in source():
+        m, lengths, patterns = engine.prepare(chunk.metrics, chunk.lengths)
+        labels = engine.prepare_labels(chunk.labels, m.shape[:2])
+        if opt.objective == "discriminative" and labels is None:
+            raise QSRKError("objective 'discriminative' needs label columns in the data")
+        v, g = vg(u, m, lengths, labels, patterns=patterns)
+        total += float(v)
+        grad = g if grad is None else jax.tree.map(jnp.add, grad, g)
+        steps += int(np.sum(chunk.lengths))
+    lp, g_lp = jax.value_and_grad(lambda x: log_prior(spec, to_params(spec, x), prepared.hyper, opt.prior))(u)
+    return total + float(lp), jax.tree.map(jnp.add, grad, g_lp), steps
+
+
+def fit_gradient(spec: ModelSpec, source: Callable[[], Iterable[Chunk]], init: Params,
+                 options: GradientOptions | None = None, prepared: Prepared | None = None, desc: str = "gradient"):
+    """Adam on the unconstrained parameters. Returns (best params, history {"objective": [...], ...})."""
+    opt = options or GradientOptions()
+    engine = engine_for(spec)
+    prepared = prepared or prepare_source(spec, source)
+    u = to_unconstrained(spec, init)
+    tx = optax.apply_if_finite(optax.adam(opt.learning_rate), max_consecutive_errors=20)
+    state = tx.init(u)
+    hist = {"objective": [], "iterations": 0, "converged": False, "objective_kind": opt.objective}
+    best, best_u, since = -np.inf, u, 0
+    t0 = time.perf_counter()
+    bar = None
+    if opt.progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=opt.max_iters, desc=desc, leave=False)
+    try:
+        for it in range(opt.max_iters + 1):
+            value, grad, steps = objective_value(spec, u, source, prepared, opt, engine)
+            hist["objective"].append(value)
+            hist["steps"] = steps
+            if np.isfinite(value) and value > best + opt.tol * steps:
+                best, best_u, since = value, u, 0
+            else:
+                since += 1
+                if np.isfinite(value) and value > best:
+                    best, best_u = value, u
+            if bar is not None:
+                bar.set_postfix(objective=f"{value:.6g}")
+            if since >= opt.patience:
+                hist["converged"] = True
+                break
+            if it == opt.max_iters:
+                break
+            scale = -1.0 / max(steps, 1)  # minimise -objective per step
+            scaled = jax.tree.map(lambda g, s=scale: s * g, grad)
+            updates, state = tx.update(scaled, state, u)
+            u = optax.apply_updates(u, updates)
+            hist["iterations"] = it + 1
+            if bar is not None:
+                bar.update(1)
+    finally:
+        if bar is not None:
+            bar.close()
+    hist["seconds"] = time.perf_counter() - t0
+    hist["best_objective"] = best
+    params = jax.tree.map(lambda a: np.asarray(a, np.float32), to_params(spec, best_u))
+    return params, hist
+
+
+def valid_params_check(spec: ModelSpec, params: Params) -> bool:
+    """True when every table is a distribution honouring structural zeros and every covariance is PD."""
+    for t, m in zip(params.transitions, transition_zero_masks(spec), strict=True):
+        t = np.asarray(t)
+        if np.any(t < 0) or np.any(np.abs(t.sum(-1) - 1) > 1e-4) or np.any(t[m == 0] != 0):
+            return False
+    for g, group in enumerate(spec.observations):
+        cov = np.asarray(full_covariance(group.covariance, jnp.asarray(params.observations[g].cov),
+                                         group_config_shape(spec, g), len(group.metrics)))
+        if np.any(np.linalg.eigvalsh(cov.reshape(-1, *cov.shape[-2:])) <= 0):
+            return False
+    return True

@@ -1,0 +1,107 @@
+"""Stream a large Parquet track table in chunks of whole tracks, as an EM data source.
+
+Rows of one track (sequence, subject, object) must be contiguous in the file (as `qsrk sample` and
+write_tracks produce); a track never spans two chunks. Memory is one chunk (batch_size tracks) at a time:
+the E-step statistics are sums over chunks, so a fit's memory does not grow with the number of tracks.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable, Iterable
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from .em import Chunk
+from .errors import QSRKError
+from .spec import ModelSpec
+from .tracks import KEY_COLUMNS, tracks_to_batch
+
+TIME_MULTIPLE = 16  # chunks are padded in time to a multiple of this, to bound recompilation
+
+
+def _pad_time(batch_metrics, labels, multiple=TIME_MULTIPLE):
+    t_len = batch_metrics.shape[1]
+    pad = (-t_len) % multiple
+    if not pad:
+        return batch_metrics, labels
+    b = batch_metrics.shape[0]
+    m = np.concatenate([batch_metrics, np.full((b, pad, batch_metrics.shape[2]), np.nan, np.float32)], axis=1)
+    lab = np.concatenate([labels, np.full((b, pad, labels.shape[2]), -1, np.int32)], axis=1)
+    return m, lab
+
+
+def iter_track_frames(path: str | os.PathLike, columns: list[str], tracks_per_chunk: int,
+                      rows_per_read: int = 65536) -> Iterable[pd.DataFrame]:
+    """DataFrames of whole tracks, at most tracks_per_chunk tracks each, read with ParquetFile.iter_batches."""
+    import pyarrow.parquet as pq
+
+    path = Path(path)
+    if not path.exists():
+        raise QSRKError(f"{path}: no such file")
+    try:
+        pf = pq.ParquetFile(path)
+    except Exception as exc:
+        raise QSRKError(f"{path}: not a Parquet file ({exc})") from exc
+    have = set(pf.schema_arrow.names)
+    missing = [c for c in columns if c not in have and c in ("sequence", "t", "subject", "object")]
+    if missing:
+        raise QSRKError(f"{path}: missing column(s) {missing}")
+    read_cols = [c for c in columns if c in have]
+    pending = None
+    closed: set[int] = set()
+    for rb in pf.iter_batches(batch_size=rows_per_read, columns=read_cols):
+        df = rb.to_pandas()
+        if pending is not None:
+            df = pd.concat([pending, df], ignore_index=True)
+        keys = df[list(KEY_COLUMNS)].astype(str)
+        code = pd.util.hash_pandas_object(keys, index=False).to_numpy()
+        starts = np.flatnonzero(np.concatenate([[True], code[1:] != code[:-1]]))
+        # every track but the last is complete; the last may continue in the next record batch
+        last = starts[-1]
+        complete, pending = df.iloc[:last], df.iloc[last:].reset_index(drop=True)
+        track_codes = code[starts[:-1]]
+        again = [c for c in track_codes if int(c) in closed]
+        if again or len(set(track_codes.tolist())) != len(track_codes):
+            raise QSRKError(f"{path}: a track's rows are not contiguous (streaming needs each (sequence, subject, "
+                            "object) track in one run of rows; sort the table by track and t)")
+        closed.update(int(c) for c in track_codes)
+        bounds = list(starts[:-1]) + [last]
+        for i in range(0, len(bounds) - 1, tracks_per_chunk):
+            lo, hi = bounds[i], bounds[min(i + tracks_per_chunk, len(bounds) - 1)]
+            yield complete.iloc[lo:hi].reset_index(drop=True)
+    if pending is not None and len(pending):
+        if int(pd.util.hash_pandas_object(pending[list(KEY_COLUMNS)].astype(str).iloc[:1],
+                                          index=False).iloc[0]) in closed:
+            raise QSRKError(f"{path}: a track's rows are not contiguous (sort the table by track and t)")
+        yield pending
+
+
+def parquet_source(spec: ModelSpec, path: str | os.PathLike, tracks_per_chunk: int = 256,
+                   rows_per_read: int = 65536, use_labels: bool = True) -> Callable[[], Iterable[Chunk]]:
+    """A re-iterable EM source over a Parquet track table (re-read on every E-step)."""
+    import pyarrow.parquet as pq
+
+    path = Path(path)
+    try:
+        names = set(pq.ParquetFile(path).schema_arrow.names) if path.exists() else set()
+    except Exception as exc:
+        raise QSRKError(f"{path}: not a Parquet file ({exc})") from exc
+    label_sets = spec.label_sets if use_labels else {}
+    present = {c: labels for c, labels in label_sets.items() if c in names}
+    columns = ["sequence", "t", "subject", "object", *spec.metric_columns, *present]
+    nvar = len(spec.variables)
+    var_of_column = [v.label_column for v in spec.variables]
+
+    def chunks():
+        for df in iter_track_frames(path, columns, tracks_per_chunk, rows_per_read):
+            batch = tracks_to_batch(df, spec.metric_columns, present, str(path))
+            labels = np.full(batch.metrics.shape[:2] + (nvar,), -1, np.int32)
+            for i, col in enumerate(present):
+                labels[..., var_of_column.index(col)] = batch.labels[..., i]
+            m, lab = _pad_time(batch.metrics, labels)
+            yield Chunk(m, batch.lengths, lab if present else None)
+
+    return chunks
