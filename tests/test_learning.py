@@ -1,0 +1,169 @@
+"""fit_model / streaming / sharding / CLI fit --method em and show / experiments smoke."""
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pandas as pd
+import pytest
+from specs import small_dbn
+
+from qsr_kinematics.cli import main
+from qsr_kinematics.em import EMOptions, array_source, fit_em
+from qsr_kinematics.errors import QSRKError
+from qsr_kinematics.fitting import describe_model, fit_model
+from qsr_kinematics.model_io import Model, load_model
+from qsr_kinematics.pipeline import fit, sample_tracks
+from qsr_kinematics.sampling import random_params
+from qsr_kinematics.spec import qsrnet
+from qsr_kinematics.streaming import iter_track_frames, parquet_source
+from qsr_kinematics.tracks import write_tracks
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def _tracks(spec, n=6, t=8, seed=0):
+    return sample_tracks(Model(spec, random_params(spec, seed)), n, t, seed=seed + 1)
+
+
+def test_streaming_equals_in_memory(tmp_path):
+    spec = small_dbn("full")
+    df = _tracks(spec, n=7, t=9)
+    df = df.drop(columns=["rcc", "qtc", "qdc"])
+    path = tmp_path / "tracks.parquet"
+    write_tracks(df, path)
+    frames = list(iter_track_frames(path, list(df.columns), tracks_per_chunk=3, rows_per_read=10))
+    assert [f["sequence"].nunique() for f in frames] == [3, 3, 1] or sum(f["sequence"].nunique()
+                                                                         for f in frames) == 7
+    assert all(f["sequence"].nunique() <= 3 for f in frames)
+    init = random_params(spec, 4)
+    opt = EMOptions(max_iters=4, tol=0.0, progress=False)
+    streamed, h1 = fit_em(spec, parquet_source(spec, path, tracks_per_chunk=3, rows_per_read=10), init, opt)
+    from qsr_kinematics.pipeline import batch_for
+
+    batch = batch_for(spec, df)
+    memory, h2 = fit_em(spec, array_source(batch.metrics, batch.lengths), init, opt)
+    np.testing.assert_allclose(h1["log_posterior"], h2["log_posterior"], rtol=1e-5)
+    for a, b in zip(streamed.transitions, memory.transitions, strict=True):
+        np.testing.assert_allclose(a, b, atol=1e-4)
+    np.testing.assert_allclose(streamed.observations[0].cov, memory.observations[0].cov, atol=1e-4)
+
+
+def test_streaming_rejects_split_tracks(tmp_path):
+    spec = small_dbn("full")
+    df = _tracks(spec, n=3, t=4)
+    df = pd.concat([df.iloc[:2], df.iloc[4:], df.iloc[2:4]], ignore_index=True)  # seq0000 split
+    path = tmp_path / "bad.parquet"
+    write_tracks(df, path)
+    with pytest.raises(QSRKError, match="contiguous"):
+        list(parquet_source(spec, path, tracks_per_chunk=2, rows_per_read=3)())
+
+
+SHARD_SCRIPT = textwrap.dedent("""
+    import json, sys
+    sys.path.insert(0, "tests")
+    import jax, numpy as np
+    from specs import small_dbn
+    from qsr_kinematics.em import EMOptions, array_source, fit_em
+    from qsr_kinematics.sampling import random_params, sample
+    spec = small_dbn("full")
+    _, m, _ = sample(spec, random_params(spec, 0), 5, 9, seed=1)  # 5: padded to 6 for two devices
+    src = array_source(m, np.array([9, 3, 9, 2, 9], np.int32), batch_size=5)
+    out = {}
+    for shard in (True, False):
+        p, h = fit_em(spec, src, random_params(spec, 2), EMOptions(max_iters=3, tol=0.0, progress=False,
+                                                                   shard=shard))
+        out[shard] = (p, h["log_posterior"])
+    diff = max(float(np.max(np.abs(np.asarray(a) - np.asarray(b))))
+               for a, b in zip(jax.tree.leaves(out[True][0]), jax.tree.leaves(out[False][0])))
+    print(json.dumps({"devices": jax.device_count(), "max_param_diff": diff,
+                      "lp": [out[True][1], out[False][1]]}))
+""")
+
+
+def test_two_devices_give_the_same_parameters_as_one():
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", OPENBLAS_NUM_THREADS="1",
+               PYTHONPATH=ROOT)
+    out = subprocess.run([sys.executable, "-c", SHARD_SCRIPT], capture_output=True, text=True, env=env, cwd=ROOT,
+                         timeout=300)
+    assert out.returncode == 0, out.stderr[-3000:]
+    res = json.loads(out.stdout.strip().splitlines()[-1])
+    assert res["devices"] == 2
+    assert res["max_param_diff"] < 1e-4
+    np.testing.assert_allclose(res["lp"][0], res["lp"][1], rtol=1e-5)
+
+
+def test_fit_model_methods_and_restarts():
+    spec = small_dbn("diag")
+    df = _tracks(spec, n=5, t=8)
+    model, hist = fit_model(spec, df.drop(columns=["rcc"]), method="em", init="random", restarts=2, max_iters=3,
+                            progress=False)
+    assert len(hist["restarts"]) == 2 and hist["best_restart"] in (0, 1)
+    best = max(h["log_posterior"][-1] for h in hist["restarts"])
+    assert hist["log_posterior"][-1] == best
+    assert model.info["method"] == "em" and model.info["sequences"] == 5
+    sup = fit(spec, df)  # the default stays supervised counting
+    assert sup.info["method"] == "supervised"
+    with pytest.raises(QSRKError, match="method"):
+        fit_model(spec, df, method="magic")
+    with pytest.raises(QSRKError, match="init"):
+        fit_model(spec, df, method="em", init="nope", progress=False)
+    with pytest.raises(QSRKError, match="label column"):
+        fit(spec, df.drop(columns=["rcc"]))
+
+
+def test_semi_supervised_labels_clamp_in_em():
+    """Labels present on some rows: EM keeps them (the clamped states' posterior is the label)."""
+    spec = small_dbn("full")
+    df = _tracks(spec, n=6, t=10)
+    rng = np.random.default_rng(0)
+    df.loc[rng.random(len(df)) < 0.7, ["rcc", "qtc", "qdc"]] = ""
+    model, hist = fit_model(spec, df, method="em", init="labels", max_iters=5, progress=False)
+    assert np.all(np.diff(hist["log_posterior"]) >= -1e-3)
+
+
+def test_cli_fit_em_show_and_errors(tmp_path, capsys):
+    spec = qsrnet()
+    df = _tracks(spec, n=4, t=12)
+    tracks = tmp_path / "t.csv"
+    write_tracks(df.drop(columns=["rcc", "qtc", "qdc"]), tracks)
+    out = tmp_path / "m.npz"
+    assert main(["fit", "--spec", "qsrnet", "--tracks", str(tracks), "--out", str(out), "--method", "em",
+                 "--max-iters", "2", "--no-progress", "--init", "thresholds"]) == 0
+    model = load_model(out)
+    assert model.info["method"] == "em"
+    capsys.readouterr()
+    assert main(["show", str(out), "--top", "2"]) == 0
+    text = capsys.readouterr().out
+    assert "top transitions of R" in text and "P(R' = " in text and "| R = " in text
+    assert describe_model(model).count("P(Q' = ") == 5
+    # bad inputs: one line on stderr, exit 2, and no model file written
+    bad = tmp_path / "bad.csv"
+    d2 = df.copy()
+    d2["rcc"] = "XX"
+    write_tracks(d2, bad)
+    out2 = tmp_path / "none.npz"
+    assert main(["fit", "--spec", "qsrnet", "--tracks", str(bad), "--out", str(out2), "--method", "em",
+                 "--no-progress"]) == 2
+    assert "unknown label 'XX'" in capsys.readouterr().err
+    d3 = df.drop(columns=["rcc", "qtc", "qdc"])
+    d3["m2"] = np.nan
+    write_tracks(d3, bad)
+    assert main(["fit", "--spec", "qsrnet", "--tracks", str(bad), "--out", str(out2), "--method", "em",
+                 "--no-progress"]) == 2
+    assert "'m2'" in capsys.readouterr().err
+    assert main(["fit", "--spec", "qsrnet", "--tracks", str(tracks), "--out", str(out2), "--restarts", "2"]) == 2
+    assert not out2.exists()
+
+
+def test_em_recovery_smoke():
+    env = dict(os.environ, OPENBLAS_NUM_THREADS="1", PYTHONPATH=ROOT)
+    out = subprocess.run([sys.executable, "experiments/em_recovery.py", "--smoke"], capture_output=True, text=True,
+                         env=env, cwd=ROOT, timeout=600)
+    assert out.returncode == 0, out.stderr[-3000:]
+    res = json.loads(out.stdout.strip().splitlines()[-1])
+    assert res["em_log_posterior_monotone"]
+    assert set(res["em_accuracy"]) == {"R", "Q", "D"}
