@@ -81,7 +81,7 @@ def write_tracks(df: pd.DataFrame, path: str | os.PathLike) -> None:
         raise
 
 
-def _row_label(df: pd.DataFrame, pos: int) -> str:
+def _row_label(pos: int) -> str:
     """Human-readable row number (1-based data row, as in a CSV file without its header)."""
     return f"row {pos + 1}"
 
@@ -107,18 +107,18 @@ def validate_tracks(
         if bad.any():
             pos = int(np.flatnonzero(bad.to_numpy())[0])
             raise QSRKError(
-                f"{source}: column {col!r}, {_row_label(df, pos)}: expected a number, got {df[col].iloc[pos]!r}"
+                f"{source}: column {col!r}, {_row_label(pos)}: expected a number, got {df[col].iloc[pos]!r}"
             )
     t = pd.to_numeric(df["t"], errors="coerce").to_numpy(dtype=float)
     if np.isnan(t).any():
         pos = int(np.flatnonzero(np.isnan(t))[0])
-        raise QSRKError(f"{source}: column 't', {_row_label(df, pos)}: missing time")
+        raise QSRKError(f"{source}: column 't', {_row_label(pos)}: missing time")
     keys = df[list(KEY_COLUMNS)].astype(str)
     dup = pd.concat([keys, df["t"]], axis=1).duplicated(keep="first").to_numpy()
     if dup.any():
         pos = int(np.flatnonzero(dup)[0])
         raise QSRKError(
-            f"{source}: {_row_label(df, pos)}: duplicate row for (sequence, t, subject, object) = "
+            f"{source}: {_row_label(pos)}: duplicate row for (sequence, t, subject, object) = "
             f"({keys.iloc[pos, 0]}, {t[pos]}, {keys.iloc[pos, 1]}, {keys.iloc[pos, 2]})"
         )
     group = keys.groupby(list(KEY_COLUMNS), sort=False).ngroup().to_numpy()
@@ -128,7 +128,7 @@ def validate_tracks(
     if decreasing.any():
         pos = int(order[1:][np.flatnonzero(decreasing)[0]])
         raise QSRKError(
-            f"{source}: column 't', {_row_label(df, pos)}: expected t strictly increasing within sequence "
+            f"{source}: column 't', {_row_label(pos)}: expected t strictly increasing within sequence "
             f"{keys.iloc[pos, 0]!r}, pair ({keys.iloc[pos, 1]}, {keys.iloc[pos, 2]}); got {t[pos]} after a later or "
             "equal time"
         )
@@ -141,7 +141,7 @@ def validate_tracks(
         if bad.any():
             pos = int(np.flatnonzero(bad)[0])
             raise QSRKError(
-                f"{source}: column {col!r}, {_row_label(df, pos)}: unknown label {values[pos]!r}; "
+                f"{source}: column {col!r}, {_row_label(pos)}: unknown label {values[pos]!r}; "
                 f"expected one of {list(labels)}"
             )
 

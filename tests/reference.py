@@ -44,7 +44,10 @@ def full_cov(kind, cov, d):
 
 
 def emission_loglik(spec, params, states, x):
-    """x [T, M] (NaN missing) -> [T, K]."""
+    """x [T, M] (NaN missing) -> [T, K]: scipy's log-density of each group's observed metrics, per state.
+
+    Rows are grouped by missingness pattern, so long fully observed sequences stay cheap.
+    """
     cols = spec.metric_columns
     out = np.zeros((x.shape[0], len(states)))
     for g, group in enumerate(spec.observations):
@@ -53,15 +56,21 @@ def emission_loglik(spec, params, states, x):
         d = len(idx)
         mean = np.asarray(params.observations[g].mean, dtype=float)
         cov = full_cov(group.covariance, params.observations[g].cov, d)
-        for t in range(x.shape[0]):
-            xo = x[t, idx]
-            o = ~np.isnan(xo)
+        xg = x[:, idx]
+        observed = ~np.isnan(xg)
+        for pattern in {tuple(row) for row in observed}:
+            o = np.array(pattern)
+            rows = np.flatnonzero((observed == o).all(axis=1))
             if not o.any():
                 continue
+            cache = {}
             for i, z in enumerate(states):
                 cfg = tuple(z[u] for u in given)
-                c = cov if group.covariance == "tied" else cov[cfg]
-                out[t, i] += multivariate_normal.logpdf(xo[o], mean[cfg][o], c[np.ix_(o, o)])
+                if cfg not in cache:
+                    c = cov if group.covariance == "tied" else cov[cfg]
+                    cache[cfg] = np.atleast_1d(multivariate_normal.logpdf(xg[np.ix_(rows, o)], mean[cfg][o],
+                                                                          c[np.ix_(o, o)]))
+                out[rows, i] += cache[cfg]
     return out
 
 
@@ -113,22 +122,3 @@ def path_log_prob(init, trans, ll, path):
             lp += np.log(trans[path[t - 1], path[t]]) + ll[t, path[t]]
     return float(lp)
 
-
-def emission_loglik_fast(spec, params, states, x):
-    """Same as emission_loglik for fully observed x [T, M], vectorised over time (for long sequences)."""
-    cols = spec.metric_columns
-    out = np.zeros((x.shape[0], len(states)))
-    for g, group in enumerate(spec.observations):
-        idx = [cols.index(m) for m in group.metrics]
-        given = [spec.index(n) for n in group.given]
-        d = len(idx)
-        mean = np.asarray(params.observations[g].mean, dtype=float)
-        cov = full_cov(group.covariance, params.observations[g].cov, d)
-        cache = {}
-        for i, z in enumerate(states):
-            cfg = tuple(z[u] for u in given)
-            if cfg not in cache:
-                c = cov if group.covariance == "tied" else cov[cfg]
-                cache[cfg] = multivariate_normal.logpdf(x[:, idx], mean[cfg], c).reshape(-1)
-            out[:, i] += cache[cfg]
-    return out

@@ -82,7 +82,7 @@ def test_long_sequence_is_finite_and_correct():
     engine = engine_for(spec)
     filt = engine.filter_joint(params, x)
     states, init, trans = ref.dense_model(spec, params)
-    ll = ref.emission_loglik_fast(spec, params, states, x[0].astype(np.float64))
+    ll = ref.emission_loglik(spec, params, states, x[0].astype(np.float64))
     lik, alpha, _ = ref.forward_backward(init, trans, ll)
     assert np.isfinite(np.asarray(filt.marginals)).all()
     np.testing.assert_allclose(float(filt.log_likelihood[0]), lik, rtol=1e-4)
