@@ -24,6 +24,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+from tqdm.auto import tqdm
 
 from . import emissions
 from .errors import QSRKError
@@ -342,12 +343,7 @@ def fit_em(spec: ModelSpec, source: Callable[[], Iterable[Chunk]], init: Params,
     hist = {"log_posterior": [], "log_likelihood": [], "log_prior": [], "iterations": 0, "converged": False}
     t0 = time.perf_counter()
     params = jax.tree.map(lambda a: np.asarray(a, np.float32), init)
-    bar = None
-    if opt.progress:
-        from tqdm.auto import tqdm
-
-        bar = tqdm(total=opt.max_iters, desc=desc, leave=False)
-    try:
+    with tqdm(total=opt.max_iters, desc=desc, leave=False, disable=not opt.progress) as bar:
         for it in range(opt.max_iters + 1):
             stats = estep(spec, params, source, prepared.centres, opt.shard, engine)
             lpost, ll, lp = log_posterior_parts(spec, params, stats, prepared, opt.prior)
@@ -355,8 +351,7 @@ def fit_em(spec: ModelSpec, source: Callable[[], Iterable[Chunk]], init: Params,
             hist["log_likelihood"].append(ll)
             hist["log_prior"].append(lp)
             hist["sequences"], hist["steps"] = stats.sequences, stats.steps
-            if bar is not None:
-                bar.set_postfix(log_posterior=f"{lpost:.6g}")
+            bar.set_postfix(log_posterior=f"{lpost:.6g}")
             if it > 0 and (lpost - hist["log_posterior"][-2]) <= opt.tol * max(stats.steps, 1):
                 hist["converged"] = True
                 break
@@ -364,10 +359,6 @@ def fit_em(spec: ModelSpec, source: Callable[[], Iterable[Chunk]], init: Params,
                 break
             params = mstep(spec, params, stats, prepared.hyper, prepared.centres, opt.prior)
             hist["iterations"] = it + 1
-            if bar is not None:
-                bar.update(1)
-    finally:
-        if bar is not None:
-            bar.close()
+            bar.update(1)
     hist["seconds"] = time.perf_counter() - t0
     return params, hist

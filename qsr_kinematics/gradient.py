@@ -19,6 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+from tqdm.auto import tqdm
 
 from .em import Chunk, Prepared, prepare_source
 from .errors import QSRKError
@@ -129,12 +130,7 @@ def fit_gradient(spec: ModelSpec, source: Callable[[], Iterable[Chunk]], init: P
     hist = {"objective": [], "iterations": 0, "converged": False, "objective_kind": opt.objective}
     best, best_u, since = -np.inf, u, 0
     t0 = time.perf_counter()
-    bar = None
-    if opt.progress:
-        from tqdm.auto import tqdm
-
-        bar = tqdm(total=opt.max_iters, desc=desc, leave=False)
-    try:
+    with tqdm(total=opt.max_iters, desc=desc, leave=False, disable=not opt.progress) as bar:
         for it in range(opt.max_iters + 1):
             value, grad, steps = objective_value(spec, u, source, prepared, opt, engine)
             hist["objective"].append(value)
@@ -145,8 +141,7 @@ def fit_gradient(spec: ModelSpec, source: Callable[[], Iterable[Chunk]], init: P
                 since += 1
                 if np.isfinite(value) and value > best:
                     best, best_u = value, u
-            if bar is not None:
-                bar.set_postfix(objective=f"{value:.6g}")
+            bar.set_postfix(objective=f"{value:.6g}")
             if since >= opt.patience:
                 hist["converged"] = True
                 break
@@ -157,11 +152,7 @@ def fit_gradient(spec: ModelSpec, source: Callable[[], Iterable[Chunk]], init: P
             updates, state = tx.update(scaled, state, u)
             u = optax.apply_updates(u, updates)
             hist["iterations"] = it + 1
-            if bar is not None:
-                bar.update(1)
-    finally:
-        if bar is not None:
-            bar.close()
+            bar.update(1)
     hist["seconds"] = time.perf_counter() - t0
     hist["best_objective"] = best
     params = jax.tree.map(lambda a: np.asarray(a, np.float32), to_params(spec, best_u))

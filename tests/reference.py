@@ -74,11 +74,15 @@ def emission_loglik(spec, params, states, x):
     return out
 
 
-def forward_backward(init, trans, ll):
-    """Returns (loglik, filtered [T, K], smoothed [T, K]) with scaled messages in float64."""
+def scaled_messages(init, trans, ll):
+    """Scaled forward-backward messages in float64: (alpha [T, K], beta [T, K], c [T], e [T, K], shift [T]).
+
+    e = exp(ll - shift) with shift = max_k ll; alpha_t = p(z_t | m_1:t); c_t the normaliser of step t;
+    beta scaled so that alpha * beta = p(z_t | m_1:T); xi_t = alpha_t (x) (e_t+1 beta_t+1) * trans / c_t+1.
+    """
     t_len, k = ll.shape
-    shift = ll.max(axis=1, keepdims=True)
-    e = np.exp(ll - shift)
+    shift = ll.max(axis=1)
+    e = np.exp(ll - shift[:, None])
     alpha = np.zeros((t_len, k))
     c = np.zeros(t_len)
     a = init * e[0]
@@ -90,11 +94,16 @@ def forward_backward(init, trans, ll):
         alpha[t] = a / c[t]
     beta = np.ones((t_len, k))
     for t in range(t_len - 2, -1, -1):
-        b = trans @ (e[t + 1] * beta[t + 1])
-        beta[t] = b / c[t + 1]
+        beta[t] = trans @ (e[t + 1] * beta[t + 1]) / c[t + 1]
+    return alpha, beta, c, e, shift
+
+
+def forward_backward(init, trans, ll):
+    """Returns (loglik, filtered [T, K], smoothed [T, K]) with scaled messages in float64."""
+    alpha, beta, c, _, shift = scaled_messages(init, trans, ll)
     gamma = alpha * beta
     gamma /= gamma.sum(axis=1, keepdims=True)
-    return float(np.sum(np.log(c) + shift[:, 0])), alpha, gamma
+    return float(np.sum(np.log(c) + shift)), alpha, gamma
 
 
 def viterbi(init, trans, ll):

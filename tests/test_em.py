@@ -42,19 +42,7 @@ def _brute_stats(spec, params, metrics, lengths, centres):
         x = metrics[b, : lengths[b]].astype(float)
         ll = ref.emission_loglik(spec, params, states, x)
         t_len = len(x)
-        e = np.exp(ll - ll.max(1, keepdims=True))
-        alpha = np.zeros((t_len, k))
-        c = np.zeros(t_len)
-        a = init * e[0]
-        c[0] = a.sum()
-        alpha[0] = a / c[0]
-        for t in range(1, t_len):
-            a = (alpha[t - 1] @ trans) * e[t]
-            c[t] = a.sum()
-            alpha[t] = a / c[t]
-        beta = np.ones((t_len, k))
-        for t in range(t_len - 2, -1, -1):
-            beta[t] = trans @ (e[t + 1] * beta[t + 1]) / c[t + 1]
+        alpha, beta, c, e, _ = ref.scaled_messages(init, trans, ll)
         ll_total += np.sum(np.log(c) + ll.max(1))
         gamma = alpha * beta
         init_counts += gamma[0]
