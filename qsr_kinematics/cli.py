@@ -179,6 +179,11 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         print(f"qsrk {args.command}: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # e.g. `qsrk qsrlib ... | head`: the reader left; not an error of ours
+        import os
+
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
 
 
 if __name__ == "__main__":
