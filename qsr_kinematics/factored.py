@@ -262,10 +262,6 @@ def sum_product(plan: Plan, schedule: Schedule, factors: tuple, message: jnp.nda
     return jnp.transpose(x, [layout.index(a) for a in schedule.target])
 
 
-def canonical_carry(plan: Plan) -> tuple[str, ...]:
-    return ("a",) + plan.state_axes
-
-
 def best_carry(forward: Plan, backward: Plan, nvar: int) -> tuple[int | str, ...]:
     """A layout of (batch "a", variables 0..V-1) that lets both directions run with fewest transposes.
 

@@ -179,7 +179,7 @@ class Engine:
     def from_carry(self, x, lead: int = 0):
         return jnp.transpose(x, tuple(range(lead)) + tuple(lead + i for i in self._from_carry))
 
-    def _states_in_carry(self, flat_states, batch: int):
+    def _states_in_carry(self, flat_states):
         """[K] -> carry-shaped [.., 1 (batch), ..] broadcastable array."""
         return self.to_carry(flat_states.reshape((1,) + self.sizes))
 
@@ -283,7 +283,7 @@ class Engine:
 
     @property
     def _mask_carry(self):
-        return self._states_in_carry(jnp.asarray(self.state_mask), 1)
+        return self._states_in_carry(jnp.asarray(self.state_mask))
 
     def _variables_in_carry(self, x):
         """A carry-laid joint -> per variable, its marginal with axes (variable, batch) in carry order."""
@@ -303,12 +303,11 @@ class Engine:
 
         Returns (kept [T, *carry] or per-variable [T, ...] or None, log c [T, B], underflow).
         """
-        t_len, b = le.shape[0], lengths.shape[0]
-        le_c = le
-        evidence = self._evidence(le_c, robust)
+        t_len = le.shape[0]
+        evidence = self._evidence(le, robust)
         factors = stage_factors(self.forward_plan, self.spec, params.transitions, schedule=self.forward_schedule)
         valid = jnp.arange(t_len)[:, None] < lengths[None, :]
-        init = jnp.broadcast_to(self._states_in_carry(self.initial_joint(params), b), le_c.shape[1:])
+        init = jnp.broadcast_to(self._states_in_carry(self.initial_joint(params)), le.shape[1:])
         alpha0, logc0, under0 = self._normalise(init, tuple(x[0] for x in evidence))
 
         def step(carry, xs):
@@ -350,12 +349,11 @@ class Engine:
         le = self._scan_emissions(params, metrics, patterns, labels)
         alphas, _, under = self._forward(params, le, lengths, keep="joint", robust=robust)
         t_len = le.shape[0]
-        le_c = le
-        evidence = self._evidence(le_c, robust)
+        evidence = self._evidence(le, robust)
         factors = stage_factors(self.backward_plan, self.spec, params.transitions, schedule=self.backward_schedule)
         valid = jnp.arange(t_len)[:, None] < lengths[None, :]
         mask = 1.0 if self.state_mask is None else self._mask_carry
-        uniform = jnp.full(le_c.shape[1:], 1.0 / self.num_states, le.dtype)
+        uniform = jnp.full(le.shape[1:], 1.0 / self.num_states, le.dtype)
 
         def step(carry, xs):
             # beta_next = p(m_{t+2:T} | z_{t+1}) up to a constant; evidence is at t+1, alpha at t.

@@ -1,0 +1,73 @@
+"""The factored transition plans: correct against the dense product, and never dense for the presets."""
+
+import itertools
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from specs import ALL_SMALL
+
+from qsr_kinematics.factored import make_plan, make_schedule, max_product, stage_factors, sum_product
+from qsr_kinematics.inference import engine_for
+from qsr_kinematics.params import transition_shape
+from qsr_kinematics.sampling import random_params
+from qsr_kinematics.spec import independent_hmms, qsrnet
+
+
+@pytest.mark.parametrize("spec", [qsrnet(), independent_hmms()], ids=lambda s: s.name)
+def test_presets_never_form_a_dense_transition(spec):
+    k = spec.num_states
+    engine = engine_for(spec)
+    for plan, schedule in ((engine.forward_plan, engine.forward_schedule),
+                           (engine.backward_plan, engine.backward_schedule)):
+        sizes = dict(plan.sizes)
+        largest = max(int(np.prod([sizes[a] for a in st.factor_axes])) for st in plan.stages if st.factors)
+        assert largest <= 64 * k < k * k  # e.g. qsrnet: the 27 x 25 x 25 block
+        assert plan.cost() < k * k / 10  # multiply-adds per step and sequence, against K^2 for a dense matrix
+        assert schedule.transposes == 0  # every contraction is a plain batched matmul in the carry layout
+    if spec.name == "qsrnet":
+        assert [set(st.eliminate) for st in engine.forward_plan.stages] == [{"p0", "p2"}, {"p1"}]
+
+
+def _dense(spec, transitions):
+    states = list(itertools.product(*[range(n) for n in spec.sizes]))
+    parents = [[spec.index(p) for p in var.parents] for var in spec.variables]
+    out = np.ones((len(states), len(states)))
+    for i, z in enumerate(states):
+        for j, z2 in enumerate(states):
+            for v in range(len(states[0])):
+                out[i, j] *= transitions[v][tuple(z[u] for u in parents[v]) + (z2[v],)]
+    return out
+
+
+@pytest.mark.parametrize("spec", ALL_SMALL, ids=lambda s: s.name)
+@pytest.mark.parametrize("fuse", [True, False])
+def test_messages_equal_the_dense_product(spec, fuse):
+    rng = np.random.default_rng(0)
+    transitions = []
+    for v in range(len(spec.variables)):
+        a = rng.random(transition_shape(spec, v))
+        transitions.append((a / a.sum(-1, keepdims=True)).astype(np.float32))
+    dense = _dense(spec, transitions)
+    k, sizes = spec.num_states, spec.sizes
+    msg = rng.random((3, k)).astype(np.float32)
+    for direction, expect in (("forward", msg @ dense), ("backward", msg @ dense.T)):
+        plan = make_plan(spec, direction, fuse)
+        carry = ("a",) + plan.state_axes  # the batch-major layout, [B, n_1, ..., n_V]
+        schedule = make_schedule(plan, carry)
+        factors = stage_factors(plan, spec, tuple(map(jnp.asarray, transitions)), schedule=schedule)
+        out = sum_product(plan, schedule, factors, jnp.asarray(msg.reshape((3,) + sizes)))
+        np.testing.assert_allclose(np.asarray(out).reshape(3, k), expect, rtol=2e-5, atol=1e-7)
+    plan = make_plan(spec, "forward", fuse)
+    log_msg = np.log(rng.random((3, k))).astype(np.float32)
+    best, pointer = max_product(plan, stage_factors(plan, spec, tuple(map(jnp.asarray, transitions)), log=True),
+                                jnp.asarray(log_msg.reshape((3,) + sizes)))
+    full = log_msg[:, :, None] + np.log(dense)[None]
+    np.testing.assert_allclose(np.asarray(best).reshape(3, k), full.max(1), rtol=1e-5, atol=1e-5)
+    np.testing.assert_array_equal(np.asarray(pointer).reshape(3, k), full.argmax(1))
+
+
+def test_random_params_follow_the_spec():
+    spec = ALL_SMALL[5]
+    params = random_params(spec, 0)
+    assert float(np.asarray(params.transitions[0])[0, :, 2].max()) == 0.0  # R' = PP impossible from R = DC
