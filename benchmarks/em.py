@@ -70,22 +70,12 @@ def worker_dynamax(batch, steps):
     import jax
     import jax.numpy as jnp
     import numpy as np
-    from dynamax.hidden_markov_model import GaussianHMM
-
     sys.path.insert(0, os.path.dirname(__file__))
-    from inference import dense_transition
-
-    from qsr_kinematics.params import full_covariance
+    from inference import dynamax_peer
 
     spec, metrics, init = _data(batch, steps)
     rss_data = _peak_rss_mb()
-    k = spec.num_states
-    hmm = GaussianHMM(k, 5)
-    cov = full_covariance("full", jnp.asarray(init.observations[0].cov), spec.sizes, 5).reshape(k, 5, 5)
-    params, props = hmm.initialize(jax.random.PRNGKey(0), initial_probs=jnp.asarray(init.initial[0]).reshape(k),
-                                   transition_matrix=jnp.asarray(dense_transition(spec, init)),
-                                   emission_means=jnp.asarray(init.observations[0].mean).reshape(k, 5),
-                                   emission_covariances=cov)
+    hmm, params, props = dynamax_peer(spec, init)
     x = jnp.asarray(np.nan_to_num(metrics))  # dynamax has no missing data (sampled data has none)
     t0 = time.perf_counter()
     p1, _ = hmm.fit_em(params, props, x, num_iters=1, verbose=False)

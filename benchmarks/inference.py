@@ -49,6 +49,20 @@ def dense_transition(spec, params):
     return t.reshape(k, k).astype(np.float32)
 
 
+def dynamax_peer(spec, params):
+    """dynamax's GaussianHMM equivalent to the qsrnet model: (hmm, its params, its props)."""
+    from dynamax.hidden_markov_model import GaussianHMM
+
+    k = spec.num_states
+    hmm = GaussianHMM(k, 5)
+    cov = full_covariance("full", jnp.asarray(params.observations[0].cov), spec.sizes, 5).reshape(k, 5, 5)
+    dparams, props = hmm.initialize(jax.random.PRNGKey(0), initial_probs=jnp.asarray(params.initial[0]).reshape(k),
+                                    transition_matrix=jnp.asarray(dense_transition(spec, params)),
+                                    emission_means=jnp.asarray(params.observations[0].mean).reshape(k, 5),
+                                    emission_covariances=cov)
+    return hmm, dparams, props
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser()
     ap.add_argument("--batch", type=int, default=1000)
@@ -71,7 +85,7 @@ def main(argv=None):
     ll_ours = np.asarray(engine.log_likelihood(params, metrics))
 
     online = OnlineFilter(Model(spec, params), 20)
-    step_metrics = metrics[:20, 0]
+    step_metrics = np.resize(metrics[:, 0], (20, metrics.shape[-1]))  # 20 pairs even for a smaller batch
     online.step(step_metrics)
     n = 200
     t0 = time.perf_counter()
@@ -80,16 +94,9 @@ def main(argv=None):
     res["online_step_ms_20_pairs"] = (time.perf_counter() - t0) / n * 1e3
 
     if not args.no_dynamax:
-        from dynamax.hidden_markov_model import GaussianHMM
         from dynamax.hidden_markov_model.inference import hmm_two_filter_smoother
 
-        k = spec.num_states
-        hmm = GaussianHMM(k, 5)
-        cov = full_covariance("full", jnp.asarray(params.observations[0].cov), spec.sizes, 5).reshape(k, 5, 5)
-        dparams, _ = hmm.initialize(jax.random.PRNGKey(0), initial_probs=jnp.asarray(params.initial[0]).reshape(k),
-                                    transition_matrix=jnp.asarray(dense_transition(spec, params)),
-                                    emission_means=jnp.asarray(params.observations[0].mean).reshape(k, 5),
-                                    emission_covariances=cov)
+        hmm, dparams, _ = dynamax_peer(spec, params)
         x = jnp.asarray(metrics)
         d_filter = jax.jit(jax.vmap(lambda e: hmm.filter(dparams, e).marginal_loglik))
         d_filter_full = jax.jit(jax.vmap(lambda e: hmm.filter(dparams, e).filtered_probs))
