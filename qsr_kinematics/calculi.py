@@ -58,27 +58,32 @@ class Thresholds:
         object.__setattr__(self, "qdc_labels", tuple(self.qdc_labels))
 
 
-def centre_rates(t: np.ndarray, c1: np.ndarray, c2: np.ndarray) -> np.ndarray:
+def centre_rates(t: np.ndarray, c1: np.ndarray, c2: np.ndarray, window: int = 1) -> np.ndarray:
     """m2..m5 from centre trajectories of one pair.
 
     t: [T] seconds, strictly increasing; c1, c2: [T, dim] centres (NaN rows = object not seen).
-    Returns [T, 4] = (m2, m3, m4, m5); the rates at step 0, or next to a NaN centre, are NaN.
+    Returns [T, 4] = (m2, m3, m4, m5): m2 = |c1 - c2|; rates are backward differences over `window` steps
+    (1 = consecutive frames, the paper's), e.g. m3(k) = (m2(k) - m2(k-w)) / (t(k) - t(k-w)); m4 holds c1 at
+    step k-w, m5 holds c2. Rates at the first `window` steps, or next to a NaN centre, are NaN.
     """
     t = np.asarray(t, dtype=float)
     c1 = np.asarray(c1, dtype=float)
     c2 = np.asarray(c2, dtype=float)
+    if isinstance(window, bool) or not isinstance(window, (int, np.integer)) or window < 1:
+        raise QSRKError(f"window: expected an integer >= 1, got {window!r}")
     m2 = np.linalg.norm(c1 - c2, axis=-1)
     out = np.full((len(t), 4), np.nan)
     out[:, 0] = m2
-    if len(t) > 1:
-        dt = np.diff(t)
-        if np.any(dt <= 0):
-            raise QSRKError("t: expected strictly increasing times")
-        prev1, prev2 = c1[:-1], c2[:-1]
-        d_prev = m2[:-1]
-        out[1:, 1] = (m2[1:] - d_prev) / dt
-        out[1:, 2] = (np.linalg.norm(prev1 - c2[1:], axis=-1) - d_prev) / dt
-        out[1:, 3] = (np.linalg.norm(c1[1:] - prev2, axis=-1) - d_prev) / dt
+    if len(t) > 1 and np.any(np.diff(t) <= 0):
+        raise QSRKError("t: expected strictly increasing times")
+    w = int(window)
+    if len(t) > w:
+        dt = t[w:] - t[:-w]
+        prev1, prev2 = c1[:-w], c2[:-w]
+        d_prev = m2[:-w]
+        out[w:, 1] = (m2[w:] - d_prev) / dt
+        out[w:, 2] = (np.linalg.norm(prev1 - c2[w:], axis=-1) - d_prev) / dt
+        out[w:, 3] = (np.linalg.norm(c1[w:] - prev2, axis=-1) - d_prev) / dt
     return out
 
 

@@ -13,19 +13,13 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
+from perception.pairs import PAPER_PAIRS
 from qsr_kinematics.calculi import Thresholds, centre_rates, qdc_from_distance, qtc_from_rates
 
 from . import scene as S
 from .geometry import solid_centroid, solid_distance, solid_inside
 
-# Table I of the paper, in its order (row by row), with its subject / object orientation.
-PAIRS = (
-    ("human", "refrigerator"), ("human", "dining_table"), ("human", "bottle"), ("human", "bowl"),
-    ("human", "apple"), ("human", "cracker"), ("hand", "refrigerator"), ("hand", "dining_table"),
-    ("hand", "bottle"), ("hand", "bowl"), ("hand", "apple"), ("hand", "cracker"),
-    ("refrigerator", "bottle"), ("refrigerator", "bowl"), ("refrigerator", "apple"), ("refrigerator", "cracker"),
-    ("dining_table", "bottle"), ("dining_table", "bowl"), ("dining_table", "apple"), ("dining_table", "cracker"),
-)
+PAIRS = PAPER_PAIRS  # Table I of the paper (one definition, in perception.pairs)
 TRACKED = ("human", "hand", "refrigerator", "dining_table", *S.ITEMS)
 
 

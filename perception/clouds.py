@@ -1,0 +1,163 @@
+"""3-D point-cloud masks: a 2-D instance mask plus depth -> the object's points (paper Section IV-A).
+
+Cleaning, in order: erode the mask (mixed pixels at its border belong to two surfaces), keep valid depths in
+[min_depth, max_depth], back-project (Eq. 5), drop statistical outliers, optionally voxel-downsample.
+Statistical outlier removal (as PCL's): a point is an outlier when its mean distance to its k nearest neighbours
+exceeds mean + std_ratio * std over the cloud. For a single camera the neighbours are taken on the image grid
+("grid": the 8 neighbouring pixels of the same mask, an organised cloud, ~50x cheaper than a KD-tree);
+"knn" uses a KD-tree over the unorganised cloud (e.g. clouds stitched from several cameras).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import cv2
+import numpy as np
+from scipy.spatial import cKDTree
+
+from qsr_kinematics.errors import QSRKError
+
+from .camera import CameraModel
+
+OUTLIER_METHODS = ("grid", "knn", "none")
+
+
+class CloudOptions(NamedTuple):
+    """erode_px: erosion radius in pixels (skipped when it would leave < keep_fraction of a small mask);
+    min_depth / max_depth: metres; outliers: "grid" | "knn" | "none"; neighbours, std_ratio: the outlier test;
+    voxel: voxel edge in metres (None = keep every point)."""
+
+    erode_px: int = 1
+    keep_fraction: float = 0.5
+    min_depth: float = 0.1
+    max_depth: float = 10.0
+    outliers: str = "grid"
+    neighbours: int = 8
+    std_ratio: float = 2.0
+    voxel: float | None = None
+
+
+def check_cloud_options(opt: CloudOptions) -> CloudOptions:
+    if not isinstance(opt.erode_px, int) or opt.erode_px < 0:
+        raise QSRKError(f"erode_px: expected an integer >= 0, got {opt.erode_px!r}")
+    if not 0 <= opt.keep_fraction <= 1:
+        raise QSRKError(f"keep_fraction: expected a number in [0, 1], got {opt.keep_fraction!r}")
+    if not 0 <= opt.min_depth < opt.max_depth:
+        raise QSRKError(f"min_depth, max_depth: expected 0 <= min < max, got {opt.min_depth}, {opt.max_depth}")
+    if opt.outliers not in OUTLIER_METHODS:
+        raise QSRKError(f"outliers: expected one of {list(OUTLIER_METHODS)}, got {opt.outliers!r}")
+    if not isinstance(opt.neighbours, int) or opt.neighbours < 1:
+        raise QSRKError(f"neighbours: expected an integer >= 1, got {opt.neighbours!r}")
+    if not opt.std_ratio > 0:
+        raise QSRKError(f"std_ratio: expected a number > 0, got {opt.std_ratio!r}")
+    if opt.voxel is not None and not opt.voxel > 0:
+        raise QSRKError(f"voxel: expected a size in metres > 0 or None, got {opt.voxel!r}")
+    return opt
+
+
+_KERNELS: dict[int, np.ndarray] = {}
+
+
+def erode_mask(mask: np.ndarray, radius: int, keep_fraction: float = 0.5) -> np.ndarray:
+    """Erode a bool mask [H, W] by `radius` pixels, unless that keeps fewer than keep_fraction of its pixels
+    (a hand 8 pixels across would vanish: better a few mixed pixels than no object)."""
+    if radius <= 0 or not mask.any():
+        return mask
+    kernel = _KERNELS.setdefault(radius, cv2.getStructuringElement(cv2.MORPH_ELLIPSE,
+                                                                    (2 * radius + 1, 2 * radius + 1)))
+    eroded = cv2.erode(mask.view(np.uint8), kernel).view(bool)
+    return eroded if eroded.sum() >= keep_fraction * mask.sum() else mask
+
+
+def _grid_mean_distance(points_img: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """Mean distance of each valid pixel's point to its valid 8-neighbours (inf when it has none) [H, W].
+
+    points_img: camera-frame points [H, W, 3]; valid: bool [H, W]."""
+    H, W = valid.shape
+    total = np.zeros((H, W))
+    count = np.zeros((H, W))
+    for dv in (-1, 0, 1):
+        for du in (-1, 0, 1):
+            if dv == 0 and du == 0:
+                continue
+            # the overlapping windows of the image and its shift by (dv, du)
+            a = (slice(max(dv, 0), H + min(dv, 0)), slice(max(du, 0), W + min(du, 0)))
+            b = (slice(max(-dv, 0), H + min(-dv, 0)), slice(max(-du, 0), W + min(-du, 0)))
+            both = valid[a] & valid[b]
+            d = np.linalg.norm(points_img[a] - points_img[b], axis=-1)
+            total[a] += np.where(both, d, 0.0)
+            count[a] += both
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(count > 0, total / count, np.inf)
+
+
+def _outlier_threshold(values: np.ndarray, std_ratio: float) -> float:
+    finite = values[np.isfinite(values)]
+    if finite.size == 0:
+        return np.inf
+    return float(finite.mean() + std_ratio * finite.std())
+
+
+def knn_inliers(points: np.ndarray, neighbours: int = 8, std_ratio: float = 2.0) -> np.ndarray:
+    """Statistical outlier removal on an unorganised cloud [N, 3] -> bool [N] (True = keep)."""
+    n = len(points)
+    if n <= neighbours:
+        return np.ones(n, bool)
+    dist, _ = cKDTree(points).query(points, k=neighbours + 1)
+    mean_d = dist[:, 1:].mean(axis=1)  # column 0 is the point itself
+    return mean_d <= _outlier_threshold(mean_d, std_ratio)
+
+
+def voxel_downsample(points: np.ndarray, voxel: float) -> np.ndarray:
+    """One point per occupied voxel of edge `voxel` (the mean of its points) [M, 3]."""
+    if len(points) == 0:
+        return points
+    keys = np.floor(points / voxel).astype(np.int64)
+    _, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+    sums = np.zeros((len(counts), 3))
+    np.add.at(sums, inverse.ravel(), points)
+    return sums / counts[:, None]
+
+
+def frame_clouds(camera: CameraModel, masks: dict[str, np.ndarray], depth_m: np.ndarray,
+                 options: CloudOptions = CloudOptions()) -> dict[str, np.ndarray]:
+    """World-frame clouds [N_i, 3] of several objects' masks in one frame (bool [H, W] each; disjoint or not).
+
+    The image-grid outlier statistics are computed once per frame for all masks."""
+    depth_ok = (depth_m >= options.min_depth) & (depth_m <= options.max_depth) & np.isfinite(depth_m)
+    eroded = {name: erode_mask(m, options.erode_px, options.keep_fraction) & depth_ok for name, m in masks.items()}
+    out = {}
+    if options.outliers == "grid" and eroded:
+        H, W = depth_m.shape
+        # label image: neighbours count only within the same object
+        label = np.zeros((H, W), np.int32)
+        for i, m in enumerate(eroded.values(), start=1):
+            label[m] = i
+        u = np.arange(W, dtype=np.float64)[None, :]
+        v = np.arange(H, dtype=np.float64)[:, None]
+        d = np.where(label > 0, depth_m, 0.0).astype(np.float64)
+        pts = np.stack([(u - camera.cx) * d / camera.fx, (v - camera.cy) * d / camera.fy, d], axis=-1)
+        mean_d = np.full((H, W), np.inf)
+        for i in range(1, len(eroded) + 1):
+            same = label == i
+            if not same.any():
+                continue
+            ys, xs = np.nonzero(same)
+            y0, y1, x0, x1 = ys.min(), ys.max() + 1, xs.min(), xs.max() + 1
+            sub = _grid_mean_distance(pts[y0:y1, x0:x1], same[y0:y1, x0:x1])
+            mean_d[y0:y1, x0:x1] = np.where(same[y0:y1, x0:x1], sub, mean_d[y0:y1, x0:x1])
+        for i, (name, m) in enumerate(eroded.items(), start=1):
+            keep = m & (label == i)
+            vals = mean_d[keep]
+            keep &= mean_d <= _outlier_threshold(vals, options.std_ratio)
+            out[name] = camera.to_world(pts[keep])
+    else:
+        for name, m in eroded.items():
+            p = camera.back_project(m, depth_m)
+            if options.outliers == "knn":
+                p = p[knn_inliers(p, options.neighbours, options.std_ratio)]
+            out[name] = p
+    if options.voxel is not None:
+        out = {name: voxel_downsample(p, options.voxel) for name, p in out.items()}
+    return out
