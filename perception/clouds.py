@@ -4,7 +4,8 @@ Cleaning, in order: erode the mask (mixed pixels at its border belong to two sur
 [min_depth, max_depth], back-project (Eq. 5), drop statistical outliers, optionally voxel-downsample.
 Statistical outlier removal (as PCL's): a point is an outlier when its mean distance to its k nearest neighbours
 exceeds mean + std_ratio * std over the cloud. For a single camera the neighbours are taken on the image grid
-("grid": the 8 neighbouring pixels of the same mask, an organised cloud, ~50x cheaper than a KD-tree);
+("grid": the 8 neighbouring pixels of the same mask, an organised cloud, much cheaper than a KD-tree;
+`neighbours` applies to "knn" only);
 "knn" uses a KD-tree over the unorganised cloud (e.g. clouds stitched from several cameras).
 """
 
@@ -73,23 +74,23 @@ def erode_mask(mask: np.ndarray, radius: int, keep_fraction: float = 0.5) -> np.
 def _grid_mean_distance(points_img: np.ndarray, valid: np.ndarray) -> np.ndarray:
     """Mean distance of each valid pixel's point to its valid 8-neighbours (inf when it has none) [H, W].
 
-    points_img: camera-frame points [H, W, 3]; valid: bool [H, W]."""
+    points_img: camera-frame points [H, W, 3] (float32); valid: bool [H, W]. Each neighbour pair's distance is
+    computed once (4 directions) and credited to both pixels."""
     H, W = valid.shape
-    total = np.zeros((H, W))
-    count = np.zeros((H, W))
-    for dv in (-1, 0, 1):
-        for du in (-1, 0, 1):
-            if dv == 0 and du == 0:
-                continue
-            # the overlapping windows of the image and its shift by (dv, du)
-            a = (slice(max(dv, 0), H + min(dv, 0)), slice(max(du, 0), W + min(du, 0)))
-            b = (slice(max(-dv, 0), H + min(-dv, 0)), slice(max(-du, 0), W + min(-du, 0)))
-            both = valid[a] & valid[b]
-            d = np.linalg.norm(points_img[a] - points_img[b], axis=-1)
-            total[a] += np.where(both, d, 0.0)
-            count[a] += both
+    total = np.zeros((H, W), np.float32)
+    count = np.zeros((H, W), np.float32)
+    for dv, du in ((0, 1), (1, 0), (1, 1), (1, -1)):
+        a = (slice(0, H - dv), slice(max(-du, 0), W - max(du, 0)))      # pixel
+        b = (slice(dv, H), slice(max(du, 0), W - max(-du, 0)))          # its neighbour at (+dv, +du)
+        both = valid[a] & valid[b]
+        diff = points_img[a] - points_img[b]
+        d = np.sqrt(np.einsum("ijk,ijk->ij", diff, diff)) * both
+        total[a] += d
+        total[b] += d
+        count[a] += both
+        count[b] += both
     with np.errstate(invalid="ignore", divide="ignore"):
-        return np.where(count > 0, total / count, np.inf)
+        return np.where(count > 0, total / count, np.float32(np.inf))
 
 
 def _outlier_threshold(values: np.ndarray, std_ratio: float) -> float:
@@ -120,44 +121,45 @@ def voxel_downsample(points: np.ndarray, voxel: float) -> np.ndarray:
     return sums / counts[:, None]
 
 
-def frame_clouds(camera: CameraModel, masks: dict[str, np.ndarray], depth_m: np.ndarray,
-                 options: CloudOptions = CloudOptions()) -> dict[str, np.ndarray]:
-    """World-frame clouds [N_i, 3] of several objects' masks in one frame (bool [H, W] each; disjoint or not).
+def _mask_box(mask: np.ndarray) -> tuple[slice, slice] | None:
+    x, y, w, h = cv2.boundingRect(mask.view(np.uint8))
+    return None if w == 0 else (slice(y, y + h), slice(x, x + w))
 
-    The image-grid outlier statistics are computed once per frame for all masks."""
-    depth_ok = (depth_m >= options.min_depth) & (depth_m <= options.max_depth) & np.isfinite(depth_m)
-    eroded = {name: erode_mask(m, options.erode_px, options.keep_fraction) & depth_ok for name, m in masks.items()}
-    out = {}
-    if options.outliers == "grid" and eroded:
-        H, W = depth_m.shape
-        # label image: neighbours count only within the same object
-        label = np.zeros((H, W), np.int32)
-        for i, m in enumerate(eroded.values(), start=1):
-            label[m] = i
-        u = np.arange(W, dtype=np.float64)[None, :]
-        v = np.arange(H, dtype=np.float64)[:, None]
-        d = np.where(label > 0, depth_m, 0.0).astype(np.float64)
-        pts = np.stack([(u - camera.cx) * d / camera.fx, (v - camera.cy) * d / camera.fy, d], axis=-1)
-        mean_d = np.full((H, W), np.inf)
-        for i in range(1, len(eroded) + 1):
-            same = label == i
-            if not same.any():
-                continue
-            ys, xs = np.nonzero(same)
-            y0, y1, x0, x1 = ys.min(), ys.max() + 1, xs.min(), xs.max() + 1
-            sub = _grid_mean_distance(pts[y0:y1, x0:x1], same[y0:y1, x0:x1])
-            mean_d[y0:y1, x0:x1] = np.where(same[y0:y1, x0:x1], sub, mean_d[y0:y1, x0:x1])
-        for i, (name, m) in enumerate(eroded.items(), start=1):
-            keep = m & (label == i)
-            vals = mean_d[keep]
-            keep &= mean_d <= _outlier_threshold(vals, options.std_ratio)
-            out[name] = camera.to_world(pts[keep])
+
+def object_cloud(camera: CameraModel, mask: np.ndarray, depth_m: np.ndarray,
+                 options: CloudOptions | None = None) -> np.ndarray:
+    """The world-frame cloud [N, 3] of one object's mask (bool [H, W]) in a depth image [H, W] (metres).
+
+    Works on the mask's bounding box only, so its cost follows the object's size, not the image's."""
+    options = options or CloudOptions()
+    mask = erode_mask(mask, options.erode_px, options.keep_fraction)
+    box = _mask_box(mask)
+    if box is None:
+        return np.zeros((0, 3))
+    ys, xs = box
+    d = depth_m[box]
+    m = mask[box] & (d >= options.min_depth) & (d <= options.max_depth) & np.isfinite(d)
+    if options.outliers == "grid":
+        u = np.arange(xs.start, xs.stop, dtype=np.float32)[None, :]
+        v = np.arange(ys.start, ys.stop, dtype=np.float32)[:, None]
+        dd = np.where(m, d, 0.0).astype(np.float32)
+        pts_img = np.stack([(u - camera.cx) * dd / camera.fx, (v - camera.cy) * dd / camera.fy, dd], axis=-1)
+        mean_d = _grid_mean_distance(pts_img, m)
+        keep = m & (mean_d <= _outlier_threshold(mean_d[m], options.std_ratio))
+        points = camera.to_world(pts_img[keep].astype(np.float64))
     else:
-        for name, m in eroded.items():
-            p = camera.back_project(m, depth_m)
-            if options.outliers == "knn":
-                p = p[knn_inliers(p, options.neighbours, options.std_ratio)]
-            out[name] = p
+        sub = CameraModel(camera.fx, camera.fy, camera.cx - xs.start, camera.cy - ys.start,
+                          camera_to_world=camera.camera_to_world)
+        points = sub.back_project(m, d)
+        if options.outliers == "knn":
+            points = points[knn_inliers(points, options.neighbours, options.std_ratio)]
     if options.voxel is not None:
-        out = {name: voxel_downsample(p, options.voxel) for name, p in out.items()}
-    return out
+        points = voxel_downsample(points, options.voxel)
+    return points
+
+
+def frame_clouds(camera: CameraModel, masks: dict[str, np.ndarray], depth_m: np.ndarray,
+                 options: CloudOptions | None = None) -> dict[str, np.ndarray]:
+    """World-frame clouds [N_i, 3] of several objects' masks (bool [H, W] each) in one frame."""
+    options = options or CloudOptions()
+    return {name: object_cloud(camera, m, depth_m, options) for name, m in masks.items()}

@@ -1,0 +1,188 @@
+"""RGB-D video folders -> the metric-track table: segment (or read masks), track, clouds, metrics.
+
+Per frame and camera: instance masks (the ONNX segmenter, or a masks/ folder of instance-id PNGs computed
+elsewhere) -> one identity per declared object (`tracking.Tracker`) -> cleaned world-frame point clouds
+(`clouds.frame_clouds`), stitched over the cameras -> m1 of every pair and each object's centroid. After the
+last frame: m2..m5 from the centroid tracks (`metrics.pair_rates`, causal). An object with fewer than
+min_points points in a frame is unseen there: its pairs' metrics are NaN (nothing is invented).
+
+A video folder is one camera (rgb/, depth/, camera.json; see perception.video) or several synchronised calibrated
+cameras as subfolders (cam0/, cam1/, ... each laid out as one camera; frames matched by index, times from the
+first). Label columns (rcc, qtc, qdc) of a <video>/tracks.parquet are carried over when present.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+import pandas as pd
+
+from qsr_kinematics.errors import QSRKError
+from qsr_kinematics.tracks import read_tracks
+
+from .camera import stitch
+from .clouds import CloudOptions, check_cloud_options, frame_clouds
+from .metrics import CloudIndex, RateOptions, check_rate_options, pair_rates, savgol_velocity
+from .pairs import PAPER_PAIRS, PairSet, pair_set
+from .tracking import Tracker, TrackerOptions
+from .video import VideoFolder
+
+LABEL_COLUMNS = ("rcc", "qtc", "qdc")
+
+
+class PerceptionOptions(NamedTuple):
+    clouds: CloudOptions = CloudOptions()
+    rates: RateOptions = RateOptions()
+    tracker: TrackerOptions = TrackerOptions()
+    min_points: int = 5
+
+
+class MaskDetection(NamedTuple):
+    """A mask from an instance-id image (same fields as the segmenter's Detection)."""
+
+    class_name: str
+    score: float
+    mask: np.ndarray
+    box: np.ndarray
+
+
+def detections_from_ids(ids: np.ndarray, names: dict[int, str]) -> list[MaskDetection]:
+    """Instance-id image [H, W] (0 = background) -> one detection per id present (class = its name)."""
+    out = []
+    for i in np.unique(ids):
+        if i == 0:
+            continue
+        mask = ids == i
+        ys, xs = np.nonzero(mask)
+        box = np.array([xs.min(), ys.min(), xs.max() + 1, ys.max() + 1], np.float64)
+        out.append(MaskDetection(names.get(int(i), str(int(i))), 1.0, mask, box))
+    return out
+
+
+def camera_views(path) -> list[VideoFolder]:
+    """The cameras of one video folder: itself, or its subfolders that are camera folders (sorted)."""
+    path = Path(path)
+    if (path / "rgb").is_dir():
+        return [VideoFolder(path)]
+    subs = sorted(p for p in path.iterdir() if p.is_dir() and (p / "rgb").is_dir()) if path.is_dir() else []
+    if not subs:
+        if not path.is_dir():
+            raise QSRKError(f"{path}: video folder not found")
+        raise QSRKError(f"{path}: not a video folder (expected rgb/, depth/ and camera.json, or camera subfolders)")
+    views = [VideoFolder(p) for p in subs]
+    n = {len(v) for v in views}
+    if len(n) > 1:
+        raise QSRKError(f"{path}: camera subfolders have different frame counts {[len(v) for v in views]}")
+    return views
+
+
+def mask_names(view: VideoFolder) -> dict[int, str]:
+    return view.instance_names
+
+
+def _labels(path: Path, frames: np.ndarray, times: np.ndarray) -> pd.DataFrame | None:
+    gt = path / "tracks.parquet"
+    if not gt.is_file():
+        return None
+    df = read_tracks(gt)
+    cols = [c for c in LABEL_COLUMNS if c in df.columns]
+    if not cols:
+        return None
+    key = "frame" if "frame" in df.columns else "t"
+    return df[[key, "subject", "object", *cols]]
+
+
+def perceive_video(path, pairs: PairSet, segmenter=None, options: PerceptionOptions | None = None,
+                   progress: Callable[[int], None] | None = None) -> pd.DataFrame:
+    """The metric-track table of one video folder (one or several cameras); see the module docstring.
+
+    segmenter: a perception.segmenter.Segmenter, or None to read each camera's masks/ folder."""
+    options = options or PerceptionOptions()
+    check_cloud_options(options.clouds)
+    check_rate_options(options.rates)
+    path = Path(path)
+    views = camera_views(path)
+    if segmenter is None:
+        for v in views:
+            if v.mask_files is None:
+                raise QSRKError(f"{v.path / 'masks'}: folder not found (no segmenter given, so masks are read)")
+    trackers = [Tracker(pairs.objects, options.tracker) for _ in views]
+    T = len(views[0])
+    times = views[0].times
+    names = pairs.names
+    P = len(pairs.pairs)
+    m1 = np.full((T, P), np.nan)
+    centres = {n: np.full((T, 3), np.nan) for n in names}
+    for k in range(T):
+        per_view = []
+        for v, tracker in zip(views, trackers, strict=True):
+            rgb_or_none, depth = (v.frame(k) if segmenter is not None else (None, v.depth_m(k)))
+            if segmenter is not None:
+                dets = segmenter.segment(rgb_or_none, depth)
+            else:
+                ids = v.masks(k)
+                if ids.shape != depth.shape:
+                    raise QSRKError(f"{v.mask_files[k]}: mask is {ids.shape[1]} x {ids.shape[0]} but the depth "
+                                    f"{v.depth_files[k]} is {depth.shape[1]} x {depth.shape[0]}")
+                dets = detections_from_ids(ids, mask_names(v))
+            masks = {n: m for n, m in tracker.update(dets).items() if m is not None}
+            per_view.append(frame_clouds(v.camera, masks, depth, options.clouds))
+        clouds = {n: stitch([c[n] for c in per_view if n in c]) for n in names}
+        clouds = {n: c for n, c in clouds.items() if len(c) >= options.min_points}
+        index = CloudIndex(clouds)
+        for p, (s, o) in enumerate(pairs.pairs):
+            m1[k, p] = index.min_distance(s, o)
+        for n in clouds:
+            centres[n][k] = index.centroid(n)
+        if progress is not None:
+            progress(1)
+    vel = None
+    if options.rates.method == "savgol":
+        vel = {n: savgol_velocity(times, centres[n], options.rates.window, options.rates.order) for n in names}
+    rates = np.stack([pair_rates(times, centres[s], centres[o], options.rates,
+                                 None if vel is None else (vel[s], vel[o])) for s, o in pairs.pairs], axis=1)
+    df = pd.DataFrame({
+        "sequence": path.name,
+        "frame": np.repeat(np.arange(T), P).astype(np.int64),
+        "t": np.repeat(times, P),
+        "subject": np.tile([s for s, _ in pairs.pairs], T),
+        "object": np.tile([o for _, o in pairs.pairs], T),
+        "m1": m1.reshape(-1),
+        **{f"m{i + 2}": rates[:, :, i].reshape(-1) for i in range(4)},
+    })
+    labels = _labels(path, np.arange(T), times)
+    if labels is not None:
+        key = "frame" if "frame" in labels.columns else "t"
+        df = df.merge(labels, on=[key, "subject", "object"], how="left", validate="one_to_one")
+        for c in LABEL_COLUMNS:
+            if c in df.columns:
+                df[c] = df[c].fillna("").astype(str)
+    return df
+
+
+def perceive(video_dirs: Sequence, pairs: PairSet | None = None, segmenter=None,
+             options: PerceptionOptions | None = None, progress: bool = True) -> pd.DataFrame:
+    """Several video folders -> one track table (sequence = folder name), with a progress bar over frames."""
+    if not video_dirs:
+        raise QSRKError("video folders: expected at least one, got none")
+    names = [Path(v).name for v in video_dirs]
+    if len(set(names)) != len(names):
+        raise QSRKError(f"video folders: their names are the sequence ids and must differ, got {names}")
+    views = [camera_views(v) for v in video_dirs]
+    if pairs is None:
+        classes = segmenter.card.object_classes if segmenter is not None else None
+        pairs = pair_set(PAPER_PAIRS, classes=classes, source="the default pairs (the paper's Table I)")
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=sum(len(v[0]) for v in views), unit="frame", desc="perceive")
+    try:
+        tables = [perceive_video(v, pairs, segmenter, options, bar.update if bar else None) for v in video_dirs]
+    finally:
+        if bar:
+            bar.close()
+    return pd.concat(tables, ignore_index=True)
