@@ -1,0 +1,314 @@
+"""The three segmenter output conventions: how to recognise a model's outputs and decode them into instances.
+
+Every decoder is a pure function of the model's raw outputs, the card and the `Resized` record of
+`model_card.preprocess`, and returns `Detection`s at the ORIGINAL image size, best score first.
+
+- ``class_logits``: one output [1, C, h, w] of per-class logits (channel order = card.classes); instances are the
+  8-connected components of the per-pixel argmax (or one per class), scored by their mean softmax probability.
+- ``yolo_seg`` (ultralytics YOLOv8/YOLO11-seg export): ``output0`` [1, 4 + nc + nm, N] = box (cx, cy, w, h) in
+  input pixels, nc class probabilities, nm (32) mask coefficients; ``output1`` [1, nm, Hp, Wp] prototypes;
+  mask = sigmoid(coefficients @ prototypes), cropped to the box.
+- ``maskrcnn`` (torchvision export): boxes [N, 4] (x0, y0, x1, y1) in input pixels, labels [N] int64 (index into
+  card.classes), scores [N], masks [N, 1, H, W] probabilities at the input size.
+
+Mapping back to the image: image pixel (u, v) sits at input pixel (scale_x u + pad_x, scale_y v + pad_y)
+(`Resized`), and an output grid of size (w, h) covers the input (W_in, H_in) uniformly, so every output map is
+sampled once, bilinearly, at the image pixels' centres (`to_image`): one affine warp serves stretch, letterbox and
+any output stride.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import cv2
+import numpy as np
+
+from perception.model_card import ModelCard, Resized
+from qsr_kinematics.errors import QSRKError
+
+
+class Detection(NamedTuple):
+    """One instance: class name, score in [0, 1], bool mask [H, W] and box (x0, y0, x1, y1), original pixels."""
+
+    class_name: str
+    score: float
+    mask: np.ndarray
+    box: np.ndarray
+
+
+class OutputInfo(NamedTuple):
+    """One ONNX output as onnxruntime describes it: dims are ints, or a str/None where dynamic."""
+
+    name: str
+    shape: tuple
+    dtype: str  # onnxruntime's type string, e.g. "tensor(float)", "tensor(int64)"
+
+    @property
+    def rank(self) -> int:
+        return len(self.shape)
+
+    def __str__(self) -> str:
+        dims = ", ".join(str(d) if isinstance(d, int) else (d or "?") for d in self.shape)
+        return f"{self.name} [{dims}] {self.dtype.removeprefix('tensor(').removesuffix(')')}"
+
+
+EXPECTS = {
+    "class_logits": "a single output of rank 4, [1, C, h, w] per-class logits with C = len(classes) "
+                    "(or one rank-4 output named logits/out/output among several)",
+    "yolo_seg": "output0 [1, 4 + nc + 32, N] and output1 [1, 32, Hp, Wp] (by these names, or exactly two "
+                "outputs of ranks 3 and 4)",
+    "maskrcnn": "boxes [N, 4], labels [N] int64, scores [N], masks [N, 1, H, W] (by these names, or four "
+                "outputs told apart by rank and dtype)",
+}
+_LOGIT_NAMES = ("logits", "class_logits", "out", "output")
+_MASKRCNN_ROLES = ("boxes", "labels", "scores", "masks")
+
+
+def _is_int(info: OutputInfo) -> bool:
+    return "int" in info.dtype
+
+
+def bind_outputs(convention: str, outputs: list[OutputInfo]) -> dict[str, str] | None:
+    """Which output plays which role ({role: output name}) under `convention`, or None if they do not fit.
+
+    Roles: class_logits {"logits"}; yolo_seg {"output0", "output1"}; maskrcnn {"boxes", "labels", "scores",
+    "masks"}. Conventional names win; otherwise outputs are told apart by rank (and dtype for labels)."""
+    by_name = {o.name: o for o in outputs}
+    by_rank: dict[int, list[OutputInfo]] = {}
+    for o in outputs:
+        by_rank.setdefault(o.rank, []).append(o)
+    if convention == "class_logits":
+        rank4 = by_rank.get(4, [])
+        if len(outputs) == 1 and len(rank4) == 1:
+            return {"logits": rank4[0].name}
+        named = [o for o in rank4 if o.name in _LOGIT_NAMES]
+        return {"logits": named[0].name} if len(named) == 1 else None
+    if convention == "yolo_seg":
+        if {"output0", "output1"} <= by_name.keys():
+            if by_name["output0"].rank == 3 and by_name["output1"].rank == 4:
+                return {"output0": "output0", "output1": "output1"}
+            return None
+        if len(outputs) == 2 and len(by_rank.get(3, [])) == 1 and len(by_rank.get(4, [])) == 1:
+            return {"output0": by_rank[3][0].name, "output1": by_rank[4][0].name}
+        return None
+    if convention == "maskrcnn":
+        if set(_MASKRCNN_ROLES) <= by_name.keys():
+            ranks = tuple(by_name[r].rank for r in _MASKRCNN_ROLES)
+            return {r: r for r in _MASKRCNN_ROLES} if ranks == (2, 1, 1, 4) else None
+        if len(outputs) != 4:
+            return None
+        ints = [o for o in by_rank.get(1, []) if _is_int(o)]
+        floats = [o for o in by_rank.get(1, []) if not _is_int(o)]
+        if len(by_rank.get(2, [])) == 1 and len(by_rank.get(4, [])) == 1 and len(ints) == 1 and len(floats) == 1:
+            return {"boxes": by_rank[2][0].name, "labels": ints[0].name, "scores": floats[0].name,
+                    "masks": by_rank[4][0].name}
+        return None
+    raise ValueError(f"unknown convention {convention!r}")
+
+
+def check_class_count(card: ModelCard, shapes: dict[str, tuple], model: str) -> None:
+    """The card's class count against the output sizes (static shapes at load, actual shapes at run time).
+
+    class_logits: C == len(classes); yolo_seg: rows of output0 == 4 + len(classes) + nm with nm = channels of
+    output1; maskrcnn has no class dimension (labels are checked per detection). Dynamic dims are skipped."""
+    n = len(card.classes)
+    if card.convention == "class_logits":
+        c = shapes["logits"][1]
+        if isinstance(c, int) and c != n:
+            raise QSRKError(f"{card.source}: classes: the model {model} outputs {c} class channels "
+                            f"(shape {list(shapes['logits'])}), the card lists {n} classes {list(card.classes)}")
+    elif card.convention == "yolo_seg":
+        rows, nm = shapes["output0"][1], shapes["output1"][1]
+        if isinstance(rows, int) and isinstance(nm, int) and rows != 4 + n + nm:
+            raise QSRKError(f"{card.source}: classes: the model {model} has output0 rows {rows} = 4 + nc + {nm} "
+                            f"with nc = {rows - 4 - nm}, the card lists {n} classes {list(card.classes)}")
+
+
+# ----------------------------------------------------------------------------------------------- mapping back
+
+
+def to_image(maps: np.ndarray, resized: Resized, input_size: tuple[int, int]) -> np.ndarray:
+    """Output maps [h, w] or [h, w, K] (float32) on a grid covering the network input -> [H, W(, K)] image.
+
+    input_size = (W_in, H_in). Image pixel centre u + 1/2 is input coordinate sx (u + 1/2) + px, i.e. grid
+    coordinate k (sx (u + 1/2) + px) with k = w / W_in; sampled bilinearly (edge values replicated)."""
+    h, w = maps.shape[:2]
+    kx, ky = w / input_size[0], h / input_size[1]
+    r = resized
+    M = np.array([[r.scale_x * kx, 0.0, (0.5 * r.scale_x + r.pad_x) * kx - 0.5],
+                  [0.0, r.scale_y * ky, (0.5 * r.scale_y + r.pad_y) * ky - 0.5]])
+    out_size = (r.image_width, r.image_height)
+    maps = np.ascontiguousarray(maps, dtype=np.float32)
+    k = maps.shape[2] if maps.ndim == 3 else 1
+    if k <= 512:  # OpenCV's channel limit (CV_CN_MAX)
+        out = cv2.warpAffine(maps, M, out_size, flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                             borderMode=cv2.BORDER_REPLICATE)
+        return out.reshape(r.image_height, r.image_width, *maps.shape[2:])
+    return np.concatenate([to_image(maps[:, :, i:i + 512], resized, input_size) for i in range(0, k, 512)],
+                          axis=2)
+
+
+def _stack_to_masks(probs: np.ndarray, resized: Resized, input_size, threshold: float) -> np.ndarray:
+    """Probability maps [K, h, w] -> bool masks [K, H, W] at the image size (> threshold)."""
+    if len(probs) == 0:
+        return np.zeros((0, resized.image_height, resized.image_width), bool)
+    img = to_image(np.moveaxis(probs, 0, -1), resized, input_size)
+    return np.moveaxis(img.reshape(resized.image_height, resized.image_width, -1) > threshold, -1, 0)
+
+
+def _sorted(dets: list[Detection]) -> list[Detection]:
+    return sorted(dets, key=lambda d: -d.score)
+
+
+def _input_size(card: ModelCard) -> tuple[int, int]:
+    return card.input.width, card.input.height
+
+
+# ------------------------------------------------------------------------------------------------ class_logits
+
+
+def decode_class_logits(outputs: dict[str, np.ndarray], card: ModelCard, resized: Resized,
+                        model: str = "<model>") -> list[Detection]:
+    """Per-class logits [1, C, h, w] -> instances: bilinear logits at image size, argmax, connected components.
+
+    Score of a component of class c = mean over its pixels of softmax_c = 1 / sum_k exp(l_k - l_c) (c is the
+    argmax there). Components smaller than card.min_area or scoring under card.score_threshold are dropped."""
+    logits = np.asarray(outputs["logits"])
+    if logits.ndim != 4 or logits.shape[0] != 1:
+        raise QSRKError(f"{model}: class_logits: expected an output [1, C, h, w], got shape {logits.shape}")
+    check_class_count(card, {"logits": logits.shape}, model)
+    big = to_image(np.moveaxis(logits[0].astype(np.float32, copy=False), 0, -1), resized, _input_size(card))
+    big = big.reshape(resized.image_height, resized.image_width, -1)
+    label = big.argmax(axis=2)
+    top = np.take_along_axis(big, label[..., None], axis=2)
+    prob = 1.0 / np.exp(big - top).sum(axis=2)  # softmax probability of the winning class, [H, W]
+    dets = []
+    for c in np.unique(label):
+        name = card.classes[c]
+        if name == card.background:
+            continue
+        is_c = label == c
+        if card.instances == "one_per_class":
+            comps = [(is_c, prob[is_c].mean())]
+        else:
+            n, comp, stats, _ = cv2.connectedComponentsWithStats(is_c.view(np.uint8), connectivity=8)
+            keep = np.flatnonzero(stats[1:, cv2.CC_STAT_AREA] >= max(card.min_area, 1)) + 1
+            mean = np.bincount(comp.ravel(), weights=prob.ravel(), minlength=n) / np.maximum(
+                stats[:, cv2.CC_STAT_AREA], 1)
+            comps = [(comp == k, mean[k]) for k in keep if mean[k] >= card.score_threshold]
+        for mask, score in comps:
+            if mask.sum() < card.min_area or score < card.score_threshold:
+                continue
+            ys, xs = np.nonzero(mask.any(axis=1))[0], np.nonzero(mask.any(axis=0))[0]
+            box = np.array([xs[0], ys[0], xs[-1] + 1, ys[-1] + 1], dtype=np.float64)
+            dets.append(Detection(name, float(score), mask, box))
+    return _sorted(dets)
+
+
+# ---------------------------------------------------------------------------------------------------- yolo_seg
+
+
+def box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """IoU [N, M] of boxes a [N, 4] and b [M, 4] (x0, y0, x1, y1)."""
+    lt = np.maximum(a[:, None, :2], b[None, :, :2])
+    rb = np.minimum(a[:, None, 2:], b[None, :, 2:])
+    inter = np.prod((rb - lt).clip(0), axis=2)
+    area = lambda x: np.prod((x[:, 2:] - x[:, :2]).clip(0), axis=1)  # noqa: E731
+    union = area(a)[:, None] + area(b)[None, :] - inter
+    return np.where(union > 0, inter / np.where(union > 0, union, 1), 0.0)
+
+
+def nms(boxes: np.ndarray, scores: np.ndarray, classes: np.ndarray, iou: float) -> np.ndarray:
+    """Greedy per-class non-maximum suppression: indices kept, best score first.
+
+    A box is suppressed when its IoU with a kept, better-scored box of the same class exceeds `iou`."""
+    order = np.argsort(-scores, kind="stable")
+    keep = []
+    alive = np.ones(len(order), bool)
+    b, c = boxes[order], classes[order]
+    for i in range(len(order)):
+        if not alive[i]:
+            continue
+        keep.append(order[i])
+        rest = np.flatnonzero(alive[i + 1:]) + i + 1
+        rest = rest[c[rest] == c[i]]
+        alive[rest[box_iou(b[i:i + 1], b[rest])[0] > iou]] = False
+    return np.asarray(keep, dtype=np.int64)
+
+
+def decode_yolo_seg(outputs: dict[str, np.ndarray], card: ModelCard, resized: Resized,
+                    model: str = "<model>", max_candidates: int = 3000) -> list[Detection]:
+    """YOLO-seg: best class per candidate, score >= threshold, per-class NMS, masks from the prototypes.
+
+    mask = sigmoid(coeffs @ protos) [Hp, Wp], sampled at the image pixels through the letterbox (`to_image`),
+    > card.mask_threshold, and cropped to the box there (pixel centres inside it): ultralytics' retina-mask path.
+    Cropping the prototypes first (its low-resolution path) would round the box's corners off by up to one
+    prototype pixel (stride 4 input pixels) after the bilinear upsampling."""
+    out0, protos = np.asarray(outputs["output0"]), np.asarray(outputs["output1"])
+    if out0.ndim != 3 or out0.shape[0] != 1 or protos.ndim != 4 or protos.shape[0] != 1:
+        raise QSRKError(f"{model}: yolo_seg: expected output0 [1, 4 + nc + 32, N] and output1 [1, 32, Hp, Wp], "
+                        f"got {out0.shape} and {protos.shape}")
+    check_class_count(card, {"output0": out0.shape, "output1": protos.shape}, model)
+    nc, nm = len(card.classes), protos.shape[1]
+    pred = out0[0].T.astype(np.float32, copy=False)  # [N, 4 + nc + nm]
+    cls_scores = pred[:, 4:4 + nc]
+    cls = cls_scores.argmax(axis=1)
+    score = cls_scores[np.arange(len(pred)), cls]
+    cand = np.flatnonzero(score >= card.score_threshold)
+    cand = cand[np.argsort(-score[cand], kind="stable")[:max_candidates]]
+    cx, cy, w, h = pred[cand, :4].T
+    boxes = np.stack([cx - w / 2, cy - h / 2, cx + w / 2, cy + h / 2], axis=1).astype(np.float64)
+    kept = nms(boxes, score[cand], cls[cand], card.nms_iou)
+    if card.background is not None:
+        bg = card.classes.index(card.background)
+        kept = kept[cls[cand[kept]] != bg]
+    idx, boxes = cand[kept], boxes[kept]
+    if len(idx) == 0:
+        return []
+    Hp, Wp = protos.shape[2:]
+    lin = pred[idx, 4 + nc:4 + nc + nm] @ protos[0].reshape(nm, -1).astype(np.float32, copy=False)
+    probs = (1.0 / (1.0 + np.exp(-lin))).reshape(-1, Hp, Wp)
+    masks = _stack_to_masks(probs, resized, _input_size(card), card.mask_threshold)
+    img_boxes = resized.to_image_boxes(boxes)
+    u, v = np.arange(resized.image_width) + 0.5, np.arange(resized.image_height) + 0.5
+    dets = []
+    for k, i in enumerate(idx):
+        x0, y0, x1, y1 = img_boxes[k]
+        mask = masks[k] & ((v >= y0) & (v < y1))[:, None] & ((u >= x0) & (u < x1))[None, :]
+        dets.append(Detection(card.classes[cls[i]], float(score[i]), mask, img_boxes[k]))
+    return _sorted(dets)
+
+
+# ---------------------------------------------------------------------------------------------------- maskrcnn
+
+
+def decode_maskrcnn(outputs: dict[str, np.ndarray], card: ModelCard, resized: Resized,
+                    model: str = "<model>") -> list[Detection]:
+    """torchvision Mask R-CNN: score >= threshold, masks [N, 1, H_in, W_in] sampled at the image, > threshold.
+
+    Labels index card.classes; one outside them means the card does not describe this model (QSRKError naming
+    the card). Detections of the background class are dropped."""
+    boxes = np.asarray(outputs["boxes"], dtype=np.float64).reshape(-1, 4)
+    labels = np.asarray(outputs["labels"]).reshape(-1)
+    scores = np.asarray(outputs["scores"], dtype=np.float64).reshape(-1)
+    masks = np.asarray(outputs["masks"])
+    n = len(scores)
+    if len(boxes) != n or len(labels) != n or masks.ndim != 4 or masks.shape[:2] != (n, 1):
+        raise QSRKError(f"{model}: maskrcnn: expected boxes [N, 4], labels [N], scores [N], masks [N, 1, H, W] "
+                        f"with one N, got {boxes.shape}, {labels.shape}, {scores.shape}, {masks.shape}")
+    bad = labels[(labels < 0) | (labels >= len(card.classes))]
+    if bad.size:
+        raise QSRKError(f"{card.source}: classes: the model {model} gives label {int(bad[0])}, outside the card's "
+                        f"{len(card.classes)} classes {list(card.classes)} (labels index the classes from 0)")
+    keep = np.flatnonzero(scores >= card.score_threshold)
+    if card.background is not None:
+        keep = keep[labels[keep] != card.classes.index(card.background)]
+    probs = masks[keep, 0].astype(np.float32, copy=False)
+    img_masks = _stack_to_masks(probs, resized, (masks.shape[3], masks.shape[2]), card.mask_threshold)
+    img_boxes = resized.to_image_boxes(boxes[keep])
+    return _sorted([Detection(card.classes[labels[i]], float(scores[i]), img_masks[k], img_boxes[k])
+                    for k, i in enumerate(keep)])
+
+
+DECODERS = {"class_logits": decode_class_logits, "yolo_seg": decode_yolo_seg, "maskrcnn": decode_maskrcnn}
