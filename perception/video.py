@@ -55,9 +55,9 @@ class VideoFolder:
             raise QSRKError(f"{self.path / 'rgb'}: no PNG/TIFF frames")
         names = [p.name for p in self.rgb_files]
         self.depth_files = [self.path / "depth" / n for n in names]
-        missing = [str(p) for p in self.depth_files if not p.is_file()]
+        missing = [k for k, p in enumerate(self.depth_files) if not p.is_file()]
         if missing:
-            raise QSRKError(f"{missing[0]}: depth frame missing for {self.rgb_files[len(names) - len(missing)]}"
+            raise QSRKError(f"{self.depth_files[missing[0]]}: depth frame missing for {self.rgb_files[missing[0]]}"
                             f" ({len(missing)} depth frames missing in all)")
         self.mask_files = ([self.path / "masks" / n for n in names] if (self.path / "masks").is_dir() else None)
         self.camera: CameraModel = camera_from_dict(self._json("camera.json", required=True),
