@@ -25,6 +25,7 @@ from qsr_kinematics.tracks import read_tracks
 
 from .camera import stitch
 from .clouds import CloudOptions, check_cloud_options, frame_clouds
+from .decoders import Detection
 from .metrics import CloudIndex, RateOptions, check_rate_options, pair_rates, savgol_velocity
 from .pairs import PAPER_PAIRS, PairSet, pair_set
 from .tracking import Tracker, TrackerOptions
@@ -40,16 +41,7 @@ class PerceptionOptions(NamedTuple):
     min_points: int = 5
 
 
-class MaskDetection(NamedTuple):
-    """A mask from an instance-id image (same fields as the segmenter's Detection)."""
-
-    class_name: str
-    score: float
-    mask: np.ndarray
-    box: np.ndarray
-
-
-def detections_from_ids(ids: np.ndarray, names: dict[int, str]) -> list[MaskDetection]:
+def detections_from_ids(ids: np.ndarray, names: dict[int, str]) -> list[Detection]:
     """Instance-id image [H, W] (0 = background) -> one detection per id present (class = its name)."""
     out = []
     for i in np.unique(ids):
@@ -58,7 +50,7 @@ def detections_from_ids(ids: np.ndarray, names: dict[int, str]) -> list[MaskDete
         mask = ids == i
         ys, xs = np.nonzero(mask)
         box = np.array([xs.min(), ys.min(), xs.max() + 1, ys.max() + 1], np.float64)
-        out.append(MaskDetection(names.get(int(i), str(int(i))), 1.0, mask, box))
+        out.append(Detection(names.get(int(i), str(int(i))), 1.0, mask, box))
     return out
 
 
@@ -79,10 +71,6 @@ def camera_views(path) -> list[VideoFolder]:
     return views
 
 
-def mask_names(view: VideoFolder) -> dict[int, str]:
-    return view.instance_names
-
-
 def _labels(path: Path, frames: np.ndarray, times: np.ndarray) -> pd.DataFrame | None:
     gt = path / "tracks.parquet"
     if not gt.is_file():
@@ -95,6 +83,43 @@ def _labels(path: Path, frames: np.ndarray, times: np.ndarray) -> pd.DataFrame |
     return df[[key, "subject", "object", *cols]]
 
 
+class TrackedFrame(NamedTuple):
+    """One camera's frame after segmentation and tracking: masks per seen object (bool [H, W]), depth [H, W]."""
+
+    masks: dict[str, np.ndarray]
+    depth_m: np.ndarray
+    rgb: np.ndarray | None
+
+
+def tracked_frames(views: list[VideoFolder], objects: dict[str, str], segmenter=None,
+                   tracker_options: TrackerOptions | None = None, keep_rgb: bool = False):
+    """Yield, per frame, one TrackedFrame per camera: detections (the segmenter's, or the masks/ folder's
+    instance ids when segmenter is None) assigned to the declared objects by one Tracker per camera."""
+    if segmenter is None:
+        for v in views:
+            if v.mask_files is None:
+                raise QSRKError(f"{v.path / 'masks'}: folder not found (no segmenter given, so masks are read)")
+    trackers = [Tracker(objects, tracker_options) for _ in views]
+    for k in range(len(views[0])):
+        out = []
+        for v, tracker in zip(views, trackers, strict=True):
+            if segmenter is not None or keep_rgb:
+                rgb, depth = v.frame(k)
+            else:
+                rgb, depth = None, v.depth_m(k)
+            if segmenter is not None:
+                dets = segmenter.segment(rgb, depth, source=str(v.rgb_files[k]))
+            else:
+                ids = v.masks(k)
+                if ids.shape != depth.shape:
+                    raise QSRKError(f"{v.mask_files[k]}: mask is {ids.shape[1]} x {ids.shape[0]} but the depth "
+                                    f"{v.depth_files[k]} is {depth.shape[1]} x {depth.shape[0]}")
+                dets = detections_from_ids(ids, v.instance_names)
+            masks = {n: m for n, m in tracker.update(dets).items() if m is not None}
+            out.append(TrackedFrame(masks, depth, rgb if keep_rgb else None))
+        yield out
+
+
 def perceive_video(path, pairs: PairSet, segmenter=None, options: PerceptionOptions | None = None,
                    progress: Callable[[int], None] | None = None) -> pd.DataFrame:
     """The metric-track table of one video folder (one or several cameras); see the module docstring.
@@ -105,31 +130,15 @@ def perceive_video(path, pairs: PairSet, segmenter=None, options: PerceptionOpti
     check_rate_options(options.rates)
     path = Path(path)
     views = camera_views(path)
-    if segmenter is None:
-        for v in views:
-            if v.mask_files is None:
-                raise QSRKError(f"{v.path / 'masks'}: folder not found (no segmenter given, so masks are read)")
-    trackers = [Tracker(pairs.objects, options.tracker) for _ in views]
     T = len(views[0])
     times = views[0].times
     names = pairs.names
     P = len(pairs.pairs)
     m1 = np.full((T, P), np.nan)
     centres = {n: np.full((T, 3), np.nan) for n in names}
-    for k in range(T):
-        per_view = []
-        for v, tracker in zip(views, trackers, strict=True):
-            rgb_or_none, depth = (v.frame(k) if segmenter is not None else (None, v.depth_m(k)))
-            if segmenter is not None:
-                dets = segmenter.segment(rgb_or_none, depth)
-            else:
-                ids = v.masks(k)
-                if ids.shape != depth.shape:
-                    raise QSRKError(f"{v.mask_files[k]}: mask is {ids.shape[1]} x {ids.shape[0]} but the depth "
-                                    f"{v.depth_files[k]} is {depth.shape[1]} x {depth.shape[0]}")
-                dets = detections_from_ids(ids, mask_names(v))
-            masks = {n: m for n, m in tracker.update(dets).items() if m is not None}
-            per_view.append(frame_clouds(v.camera, masks, depth, options.clouds))
+    for k, frame in enumerate(tracked_frames(views, pairs.objects, segmenter, options.tracker)):
+        per_view = [frame_clouds(v.camera, f.masks, f.depth_m, options.clouds) for v, f in zip(views, frame,
+                                                                                                 strict=True)]
         clouds = {n: stitch([c[n] for c in per_view if n in c]) for n in names}
         clouds = {n: c for n, c in clouds.items() if len(c) >= options.min_points}
         index = CloudIndex(clouds)

@@ -12,9 +12,10 @@ import pytest
 
 from perception.camera import CameraModel, camera_from_dict
 from perception.clouds import CloudOptions, erode_mask, knn_inliers, object_cloud, voxel_downsample
+from perception.decoders import Detection
 from perception.metrics import CloudIndex, RateOptions, brute_min_distance, pair_rates, savgol_velocity
 from perception.pairs import PAPER_PAIRS, load_pairs, pair_set
-from perception.perceive import MaskDetection, PerceptionOptions, perceive, perceive_video
+from perception.perceive import PerceptionOptions, perceive, perceive_video
 from perception.tracking import Tracker
 from perception.video import VideoFolder
 from qsr_kinematics.calculi import centre_rates
@@ -162,15 +163,15 @@ def test_tracker_keeps_identities_through_misses_and_fragments():
     tracker = Tracker({"cup_left": "cup", "cup_right": "cup", "hand": "hand"})
     for k in range(12):
         left, right = _blob(10 + 2 * k, 20), _blob(60 - 2 * k, 40)   # they pass each other (different rows)
-        dets = [MaskDetection("cup", 0.9, left, None), MaskDetection("cup", 0.8, right, None)]
+        dets = [Detection("cup", 0.9, left, None), Detection("cup", 0.8, right, None)]
         if k == 5:
             dets = dets[1:]                                           # the left cup missed once
         if k == 7:                                                    # the hand split in two by an occlusion
             hand = _blob(40, 10, 6)
             top, bottom = hand.copy(), hand.copy()
             top[10:, :], bottom[:11, :] = False, False
-            dets += [MaskDetection("hand", 0.7, top, None), MaskDetection("hand", 0.6, bottom, None)]
-        dets += [MaskDetection("bottle", 0.9, _blob(5, 5), None)]     # not declared: ignored
+            dets += [Detection("hand", 0.7, top, None), Detection("hand", 0.6, bottom, None)]
+        dets += [Detection("bottle", 0.9, _blob(5, 5), None)]     # not declared: ignored
         order = rng.permutation(len(dets))
         out = tracker.update([dets[i] for i in order])
         if k == 5:
