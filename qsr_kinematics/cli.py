@@ -10,7 +10,7 @@ import sys
 from .errors import QSRKError
 
 # Modules that add their own sub-commands: each has register(subparsers) -> sets func=run(args) -> int.
-COMMAND_MODULES: tuple[str, ...] = ("qsr_kinematics.qsrlib.cli", "experiments.simkitchen.cli")
+COMMAND_MODULES: tuple[str, ...] = ("qsr_kinematics.qsrlib.cli", "experiments.simkitchen.cli", "perception.cli")
 
 
 def _cmd_fit(args) -> int:

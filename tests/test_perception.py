@@ -266,3 +266,32 @@ def test_bad_video_folders_name_the_file(tiny_video, tmp_path):
     (tmp_path / "empty").mkdir()
     with pytest.raises(QSRKError, match="empty: not a video folder"):
         perceive([tmp_path / "empty"], pair_set(), progress=False)
+
+
+def test_cli_perceive_and_overlay(tiny_video, tmp_path, capsys):
+    from PIL import Image
+
+    from qsr_kinematics.cli import main
+    from qsr_kinematics.tracks import read_tracks, validate_tracks
+
+    out = tmp_path / "tracks.parquet"
+    assert main(["perceive", str(tiny_video), "--masks", "--out", str(out), "--no-progress"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    df = read_tracks(out)
+    validate_tracks(df)
+    assert summary["rows"] == len(df) == 12 * 20 and summary["frames"] == 12
+    gif = tmp_path / "o.gif"
+    assert main(["overlay", str(tiny_video), "--masks", "--tracks", str(out), "--out", str(gif), "--every", "3"]) == 0
+    with Image.open(gif) as im:
+        assert im.n_frames == 4 and im.size[0] == 320 and im.size[1] > 240   # the panel below the image
+    assert json.loads(capsys.readouterr().out)["frames"] == 4
+    assert main(["overlay", str(tiny_video), "--masks", "--out", str(gif), "--show", "hand:teapot"]) == 2
+    assert "not among the pairs" in capsys.readouterr().err
+    assert main(["overlay", str(tiny_video), "--masks", "--out", str(tmp_path / "o.png")]) == 2
+    assert "expected a .gif, .mp4 or .avi" in capsys.readouterr().err
+    assert not (tmp_path / "o.png").exists()
+    pairs = tmp_path / "pairs.json"
+    pairs.write_text(json.dumps({"pairs": [["hand", "bottle"], ["hand", "unicorn"]]}))
+    assert main(["perceive", str(tiny_video), "--masks", "--pairs", str(pairs), "--out", str(out),
+                 "--no-progress"]) == 2
+    assert "pairs.json: unknown object class(es) ['unicorn']" in capsys.readouterr().err

@@ -1,0 +1,176 @@
+"""The `perceive` and `overlay` commands (registered into `qsrk`; docs/perception.md).
+
+qsrk perceive VIDEO_DIR [VIDEO_DIR ...] --out tracks.parquet [--model MODEL.onnx | --masks] [--pairs FILE] ...
+qsrk overlay VIDEO_DIR --out overlay.gif [--tracks TABLE [--qsr-model MODEL.npz]] [--show hand:bottle ...] ...
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+from qsr_kinematics.errors import QSRKError
+
+
+def _add_source_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--model", help="ONNX segmenter (its card: the same name with .json); default: the shipped "
+                                   "SimKitchen model")
+    p.add_argument("--masks", action="store_true",
+                   help="read instance masks from each video's masks/ folder instead of segmenting")
+    p.add_argument("--pairs", help="JSON/YAML pairs file (objects and ordered pairs); default: the paper's Table I")
+    p.add_argument("--providers", default=None, help="onnxruntime providers: 'auto' (GPU when present) or a "
+                                                      "comma-separated list; default CPU")
+    p.add_argument("--threads", type=int, default=None, help="onnxruntime intra-op threads")
+
+
+def register(subparsers) -> None:
+    """Add the `perceive` and `overlay` subparsers."""
+    p = subparsers.add_parser("perceive", help="RGB-D video folders -> metric-track table (segment, track, "
+                                               "point clouds, m1..m5)",
+                              description="Segment (or read masks), track, back-project and measure m1..m5 for "
+                                          "every pair; writes the metric-track table (docs/perception.md).")
+    p.add_argument("videos", nargs="+", help="video folders (rgb/, depth/, camera.json; or camera subfolders)")
+    p.add_argument("--out", required=True, help="track table to write (.parquet or .csv)")
+    _add_source_args(p)
+    p.add_argument("--rate-method", default="difference", choices=["difference", "savgol"],
+                   help="m3..m5: backward differences (default) or a causal Savitzky-Golay derivative")
+    p.add_argument("--rate-window", type=int, default=1, help="frames of the rate window (default 1, the paper's)")
+    p.add_argument("--savgol-order", type=int, default=2, help="Savitzky-Golay polynomial degree (default 2)")
+    p.add_argument("--outliers", default="grid", choices=["grid", "knn", "none"],
+                   help="statistical outlier removal (default grid: image neighbours)")
+    p.add_argument("--erode", type=int, default=1, help="mask erosion in pixels (default 1)")
+    p.add_argument("--voxel", type=float, default=None, help="voxel size in metres (default: no downsampling)")
+    p.add_argument("--min-points", type=int, default=5, help="fewer points = object unseen (default 5)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=run_perceive)
+
+    o = subparsers.add_parser("overlay", help="annotated GIF/video: masks, names and relations of chosen pairs",
+                              description="Write an annotated GIF or video of one video folder: tracked masks, "
+                                          "object names and the RCC/QTC/QDC relations of chosen pairs.")
+    o.add_argument("video", help="video folder")
+    o.add_argument("--out", required=True, help="output .gif, .mp4 or .avi")
+    _add_source_args(o)
+    o.add_argument("--tracks", help="relations from this table: a prediction (qsrk filter/smooth/viterbi), a "
+                                    "labelled table, or a metric table (then --qsr-model or the thresholds); "
+                                    "default: the video's own tracks.parquet labels when present")
+    o.add_argument("--qsr-model", help="with --tracks: filter the metrics with this fitted model (.npz)")
+    o.add_argument("--show", nargs="+", default=["hand:bottle", "hand:refrigerator", "refrigerator:bottle"],
+                   help="pairs to list, as subject:object (default: hand:bottle hand:refrigerator "
+                        "refrigerator:bottle)")
+    o.add_argument("--fps", type=float, default=None, help="frames per second of the output (default: the "
+                                                            "video's, divided by --every)")
+    o.add_argument("--every", type=int, default=1, help="keep every N-th frame (default 1)")
+    o.add_argument("--max-frames", type=int, default=None, help="stop after this many output frames")
+    o.set_defaults(func=run_overlay)
+
+
+def _segmenter(args):
+    if args.masks:
+        if args.model:
+            raise QSRKError("--model and --masks: give one (segment with a model, or read masks/ folders)")
+        return None
+    from .segmenter import Segmenter, default_model_path
+
+    providers = args.providers
+    if providers and providers != "auto":
+        providers = [s.strip() for s in providers.split(",") if s.strip()]
+    return Segmenter(args.model or default_model_path(), providers=providers, threads=args.threads)
+
+
+def _pairs(args, segmenter, videos):
+    """The pairs, checked against what can be detected: the segmenter's classes, or with --masks the instance
+    names of the videos' objects.json files (when they have them)."""
+    from .pairs import PAPER_PAIRS, load_pairs, pair_set
+    from .perceive import camera_views
+
+    if segmenter is not None:
+        classes = segmenter.card.object_classes
+    else:
+        names = {n for v in videos for view in camera_views(v) for n in view.instance_names.values()}
+        classes = sorted(names) or None
+    if args.pairs:
+        return load_pairs(args.pairs, classes=classes)
+    return pair_set(PAPER_PAIRS, classes=classes, source="the default pairs (the paper's Table I)")
+
+
+def run_perceive(args) -> int:
+    from qsr_kinematics.tracks import write_tracks
+
+    from .clouds import CloudOptions
+    from .metrics import RateOptions
+    from .perceive import PerceptionOptions, perceive
+
+    segmenter = _segmenter(args)
+    pairs = _pairs(args, segmenter, args.videos)
+    options = PerceptionOptions(
+        clouds=CloudOptions(erode_px=args.erode, outliers=args.outliers, voxel=args.voxel),
+        rates=RateOptions(args.rate_method, args.rate_window, args.savgol_order), min_points=args.min_points)
+    t0 = time.perf_counter()
+    df = perceive(args.videos, pairs, segmenter, options, progress=not args.no_progress)
+    seconds = time.perf_counter() - t0
+    write_tracks(df, args.out)
+    frames = int(df.groupby("sequence")["frame"].nunique().sum())
+    print(json.dumps({"out": str(args.out), "videos": len(args.videos), "frames": frames, "rows": len(df),
+                      "pairs": len(pairs.pairs), "seconds": round(seconds, 2),
+                      "frames_per_second": round(frames / seconds, 2) if seconds > 0 else None,
+                      "m1_missing_share": round(float(df["m1"].isna().mean()), 4),
+                      "segmenter": str(segmenter.model_path) if segmenter is not None else "masks/ folders"}))
+    return 0
+
+
+def _parse_show(items: list[str]) -> list[tuple[str, str]]:
+    out = []
+    for item in items:
+        parts = item.split(":")
+        if len(parts) != 2 or not all(parts):
+            raise QSRKError(f"--show: expected subject:object, got {item!r}")
+        out.append((parts[0], parts[1]))
+    return out
+
+
+def _relations(args, video: Path):
+    from qsr_kinematics.cli import read_tracks_loose
+    from qsr_kinematics.tracks import read_tracks
+
+    if args.tracks is None:
+        if args.qsr_model:
+            raise QSRKError("--qsr-model needs --tracks (the metric table to filter)")
+        own = video / "tracks.parquet"
+        return read_tracks(own) if own.is_file() else None
+    table = read_tracks_loose(args.tracks)
+    if "frame" not in table.columns:
+        raise QSRKError(f"{args.tracks}: expected a 'frame' column (tables written by qsrk perceive have one)")
+    if args.qsr_model:
+        from qsr_kinematics.model_io import load_model
+        from qsr_kinematics.pipeline import predict
+
+        pred = predict(load_model(args.qsr_model), table, "filter", source=str(args.tracks))
+    elif not any(c in table.columns for c in ("rcc", "qtc", "qdc")):
+        from qsr_kinematics.pipeline import thresholds_predict
+
+        pred = thresholds_predict(table)
+    else:
+        return table
+    pred["frame"] = table["frame"].to_numpy()
+    return pred
+
+
+def run_overlay(args) -> int:
+    from .overlay import overlay_frames, write_animation
+    from .perceive import camera_views
+
+    if args.every < 1:
+        raise QSRKError(f"--every: expected an integer >= 1, got {args.every}")
+    video = Path(args.video)
+    segmenter = _segmenter(args)
+    pairs = _pairs(args, segmenter, [video])
+    show = _parse_show(args.show)
+    relations = _relations(args, video)
+    times = camera_views(video)[0].times
+    fps = args.fps or (1.0 / float(times[1] - times[0]) / args.every if len(times) > 1 else 1.0)
+    frames = overlay_frames(video, pairs, show, relations, segmenter, args.every, args.max_frames)
+    n = write_animation(frames, args.out, fps)
+    print(json.dumps({"out": str(args.out), "frames": n, "fps": round(fps, 3)}))
+    return 0
