@@ -120,6 +120,18 @@ def tracked_frames(views: list[VideoFolder], objects: dict[str, str], segmenter=
         yield out
 
 
+def frame_metrics(views: list[VideoFolder], frame: list[TrackedFrame], pairs: PairSet,
+                  options: PerceptionOptions) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """One frame's m1 per pair [P] (NaN where an object is unseen) and the centroid [3] of each seen object:
+    clouds per camera, stitched in the world frame, objects with fewer than min_points points dropped."""
+    per_view = [frame_clouds(v.camera, f.masks, f.depth_m, options.clouds) for v, f in zip(views, frame, strict=True)]
+    clouds = {n: stitch([c[n] for c in per_view if n in c]) for n in pairs.names}
+    clouds = {n: c for n, c in clouds.items() if len(c) >= options.min_points}
+    index = CloudIndex(clouds)
+    m1 = np.array([index.min_distance(s, o) for s, o in pairs.pairs])
+    return m1, {n: index.centroid(n) for n in clouds}
+
+
 def perceive_video(path, pairs: PairSet, segmenter=None, options: PerceptionOptions | None = None,
                    progress: Callable[[int], None] | None = None) -> pd.DataFrame:
     """The metric-track table of one video folder (one or several cameras); see the module docstring.
@@ -137,15 +149,9 @@ def perceive_video(path, pairs: PairSet, segmenter=None, options: PerceptionOpti
     m1 = np.full((T, P), np.nan)
     centres = {n: np.full((T, 3), np.nan) for n in names}
     for k, frame in enumerate(tracked_frames(views, pairs.objects, segmenter, options.tracker)):
-        per_view = [frame_clouds(v.camera, f.masks, f.depth_m, options.clouds) for v, f in zip(views, frame,
-                                                                                                 strict=True)]
-        clouds = {n: stitch([c[n] for c in per_view if n in c]) for n in names}
-        clouds = {n: c for n, c in clouds.items() if len(c) >= options.min_points}
-        index = CloudIndex(clouds)
-        for p, (s, o) in enumerate(pairs.pairs):
-            m1[k, p] = index.min_distance(s, o)
-        for n in clouds:
-            centres[n][k] = index.centroid(n)
+        m1[k], seen = frame_metrics(views, frame, pairs, options)
+        for n, c in seen.items():
+            centres[n][k] = c
         if progress is not None:
             progress(1)
     vel = None
