@@ -3,18 +3,19 @@
 Every decoder is a pure function of the model's raw outputs, the card and the `Resized` record of
 `model_card.preprocess`, and returns `Detection`s at the ORIGINAL image size, best score first.
 
-- ``class_logits``: one output [1, C, h, w] of per-class logits (channel order = card.classes); instances are the
-  8-connected components of the per-pixel argmax (or one per class), scored by their mean softmax probability.
+- ``class_logits``: one output [1, C, h, w] of per-class logits (channel order = card.classes); instances are
+  the 8-connected components of the per-pixel argmax (or one per class), scored by their mean softmax
+  probability.
 - ``yolo_seg`` (ultralytics YOLOv8/YOLO11-seg export): ``output0`` [1, 4 + nc + nm, N] = box (cx, cy, w, h) in
   input pixels, nc class probabilities, nm (32) mask coefficients; ``output1`` [1, nm, Hp, Wp] prototypes;
   mask = sigmoid(coefficients @ prototypes), cropped to the box.
-- ``maskrcnn`` (torchvision export): boxes [N, 4] (x0, y0, x1, y1) in input pixels, labels [N] int64 (index into
-  card.classes), scores [N], masks [N, 1, H, W] probabilities at the input size.
+- ``maskrcnn`` (torchvision export): boxes [N, 4] (x0, y0, x1, y1) in input pixels, labels [N] int64 (index
+  into card.classes), scores [N], masks [N, 1, H, W] probabilities at the input size.
 
 Mapping back to the image: image pixel (u, v) sits at input pixel (scale_x u + pad_x, scale_y v + pad_y)
 (`Resized`), and an output grid of size (w, h) covers the input (W_in, H_in) uniformly, so every output map is
-sampled once, bilinearly, at the image pixels' centres (`to_image`): one affine warp serves stretch, letterbox and
-any output stride.
+sampled once, bilinearly, at the image pixels' centres (`to_image`): one affine warp serves stretch, letterbox
+and any output stride.
 """
 
 from __future__ import annotations
@@ -29,7 +30,7 @@ from qsr_kinematics.errors import QSRKError
 
 
 class Detection(NamedTuple):
-    """One instance: class name, score in [0, 1], bool mask [H, W] and box (x0, y0, x1, y1), original pixels."""
+    """One instance: class name, score in [0, 1], bool mask [H, W], box (x0, y0, x1, y1), original pixels."""
 
     class_name: str
     score: float
@@ -100,7 +101,7 @@ def bind_outputs(convention: str, outputs: list[OutputInfo]) -> dict[str, str] |
             return None
         ints = [o for o in by_rank.get(1, []) if _is_int(o)]
         floats = [o for o in by_rank.get(1, []) if not _is_int(o)]
-        if len(by_rank.get(2, [])) == 1 and len(by_rank.get(4, [])) == 1 and len(ints) == 1 and len(floats) == 1:
+        if [len(by_rank.get(2, [])), len(by_rank.get(4, [])), len(ints), len(floats)] == [1, 1, 1, 1]:
             return {"boxes": by_rank[2][0].name, "labels": ints[0].name, "scores": floats[0].name,
                     "masks": by_rank[4][0].name}
         return None
@@ -117,35 +118,48 @@ def check_class_count(card: ModelCard, shapes: dict[str, tuple], model: str) -> 
         c = shapes["logits"][1]
         if isinstance(c, int) and c != n:
             raise QSRKError(f"{card.source}: classes: the model {model} outputs {c} class channels "
-                            f"(shape {list(shapes['logits'])}), the card lists {n} classes {list(card.classes)}")
+                            f"(shape {list(shapes['logits'])}), the card lists {n} classes "
+                            f"{list(card.classes)}")
     elif card.convention == "yolo_seg":
         rows, nm = shapes["output0"][1], shapes["output1"][1]
         if isinstance(rows, int) and isinstance(nm, int) and rows != 4 + n + nm:
-            raise QSRKError(f"{card.source}: classes: the model {model} has output0 rows {rows} = 4 + nc + {nm} "
-                            f"with nc = {rows - 4 - nm}, the card lists {n} classes {list(card.classes)}")
+            raise QSRKError(f"{card.source}: classes: the model {model} has output0 rows {rows} = "
+                            f"4 + nc + {nm} with nc = {rows - 4 - nm}, the card lists {n} classes "
+                            f"{list(card.classes)}")
 
 
 # ----------------------------------------------------------------------------------------------- mapping back
 
 
-def to_image(maps: np.ndarray, resized: Resized, input_size: tuple[int, int]) -> np.ndarray:
-    """Output maps [h, w] or [h, w, K] (float32) on a grid covering the network input -> [H, W(, K)] image.
+def image_affine(grid_size: tuple[int, int], resized: Resized, input_size: tuple[int, int]) -> np.ndarray:
+    """The 2 x 3 affine taking image pixel (u, v) to the index of an output grid of grid_size = (w, h) that
+    covers the network input of input_size = (W_in, H_in).
 
-    input_size = (W_in, H_in). Image pixel centre u + 1/2 is input coordinate sx (u + 1/2) + px, i.e. grid
-    coordinate k (sx (u + 1/2) + px) with k = w / W_in; sampled bilinearly (edge values replicated)."""
-    h, w = maps.shape[:2]
-    kx, ky = w / input_size[0], h / input_size[1]
+    Image pixel centre u + 1/2 is input coordinate sx (u + 1/2) + px (`Resized`), i.e. grid coordinate
+    k (sx (u + 1/2) + px) with k = w / W_in, whose index (centres at integers) is that minus 1/2."""
+    kx, ky = grid_size[0] / input_size[0], grid_size[1] / input_size[1]
     r = resized
-    M = np.array([[r.scale_x * kx, 0.0, (0.5 * r.scale_x + r.pad_x) * kx - 0.5],
-                  [0.0, r.scale_y * ky, (0.5 * r.scale_y + r.pad_y) * ky - 0.5]])
-    out_size = (r.image_width, r.image_height)
+    return np.array([[r.scale_x * kx, 0.0, (0.5 * r.scale_x + r.pad_x) * kx - 0.5],
+                     [0.0, r.scale_y * ky, (0.5 * r.scale_y + r.pad_y) * ky - 0.5]])
+
+
+def _warp(maps: np.ndarray, affine: np.ndarray, resized: Resized) -> np.ndarray:
+    """Bilinear samples of maps [h, w(, K <= 512)] at the image pixels (edges replicated; OpenCV interpolates
+    at 1/32 of a grid pixel)."""
+    return cv2.warpAffine(maps, affine, (resized.image_width, resized.image_height),
+                          flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REPLICATE)
+
+
+def to_image(maps: np.ndarray, resized: Resized, input_size: tuple[int, int]) -> np.ndarray:
+    """Output maps [h, w] or [h, w, K] (float32) on a grid covering the network input -> [H, W(, K)] at the
+    image size, sampled bilinearly at the image pixel centres through `image_affine`."""
     maps = np.ascontiguousarray(maps, dtype=np.float32)
+    M = image_affine((maps.shape[1], maps.shape[0]), resized, input_size)
     k = maps.shape[2] if maps.ndim == 3 else 1
-    if k <= 512:  # OpenCV's channel limit (CV_CN_MAX)
-        out = cv2.warpAffine(maps, M, out_size, flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                             borderMode=cv2.BORDER_REPLICATE)
-        return out.reshape(r.image_height, r.image_width, *maps.shape[2:])
-    return np.concatenate([to_image(maps[:, :, i:i + 512], resized, input_size) for i in range(0, k, 512)],
+    if maps.ndim == 2 or k <= 512:  # 512 = OpenCV's channel limit (CV_CN_MAX)
+        return _warp(maps, M, resized).reshape(resized.image_height, resized.image_width, *maps.shape[2:])
+    return np.concatenate([_warp(np.ascontiguousarray(maps[:, :, i:i + 512]), M, resized)
+                           .reshape(resized.image_height, resized.image_width, -1) for i in range(0, k, 512)],
                           axis=2)
 
 
@@ -165,48 +179,111 @@ def _input_size(card: ModelCard) -> tuple[int, int]:
     return card.input.width, card.input.height
 
 
-# ------------------------------------------------------------------------------------------------ class_logits
+# ----------------------------------------------------------------------------------------------- class_logits
+
+
+class ClassMaps(NamedTuple):
+    """Resampled logits at the image size: planes[c] [H, W] float32, label = argmax_c [H, W], top = max_c."""
+
+    planes: list[np.ndarray]
+    label: np.ndarray
+    top: np.ndarray
+
+    def prob(self, y: int = 0, x: int = 0, h: int | None = None, w: int | None = None) -> np.ndarray:
+        """Softmax probability of the winning class, 1 / sum_k exp(l_k - l_label), in the box rows y..y+h,
+        columns x..x+w (the whole image by default); only where it is needed, since exp is the costly part."""
+        rows, cols = slice(y, None if h is None else y + h), slice(x, None if w is None else x + w)
+        top = self.top[rows, cols]
+        total = np.zeros_like(top)
+        for plane in self.planes:
+            total += cv2.exp(cv2.subtract(plane[rows, cols], top))
+        return 1.0 / total
+
+
+def class_maps(logits: np.ndarray, resized: Resized, input_size: tuple[int, int]) -> ClassMaps:
+    """Logits [C, h, w] -> their bilinear samples at the image pixels, the argmax label and the max.
+
+    One channel plane at a time: planar maps keep every step a contiguous vector operation."""
+    C, h, w = logits.shape
+    M = image_affine((w, h), resized, input_size)
+    planes = [_warp(np.ascontiguousarray(logits[c], dtype=np.float32), M, resized) for c in range(C)]
+    top = planes[0].copy()
+    label = np.zeros(top.shape, np.uint8 if C <= 256 else np.int32)
+    above = np.empty(top.shape, bool)
+    for c in range(1, C):
+        np.greater(planes[c], top, out=above)  # strict: ties go to the first class, as argmax
+        label[above] = c
+        np.maximum(top, planes[c], out=top)
+    return ClassMaps(planes, label, top)
+
+
+def _detection(name, score, comp_roi, x, y, shape) -> Detection:
+    """A detection from a component given in its bounding ROI (comp_roi bool [h, w] at column x, row y)."""
+    mask = np.zeros(shape, bool)
+    h, w = comp_roi.shape
+    mask[y:y + h, x:x + w] = comp_roi
+    return Detection(name, float(score), mask, np.array([x, y, x + w, y + h], dtype=np.float64))
 
 
 def decode_class_logits(outputs: dict[str, np.ndarray], card: ModelCard, resized: Resized,
                         model: str = "<model>") -> list[Detection]:
-    """Per-class logits [1, C, h, w] -> instances: bilinear logits at image size, argmax, connected components.
+    """Per-class logits [1, C, h, w] -> instances: bilinear logits at the image size, argmax, 8-connected
+    components.
 
     Score of a component of class c = mean over its pixels of softmax_c = 1 / sum_k exp(l_k - l_c) (c is the
-    argmax there). Components smaller than card.min_area or scoring under card.score_threshold are dropped."""
+    argmax there). Components smaller than card.min_area or scoring under card.score_threshold are dropped.
+    Components are found inside the connected blobs of non-background pixels (each class component lies in
+    one): a blob of a single class is itself the component, others are split per class in their bounding
+    box."""
     logits = np.asarray(outputs["logits"])
     if logits.ndim != 4 or logits.shape[0] != 1:
         raise QSRKError(f"{model}: class_logits: expected an output [1, C, h, w], got shape {logits.shape}")
     check_class_count(card, {"logits": logits.shape}, model)
-    big = to_image(np.moveaxis(logits[0].astype(np.float32, copy=False), 0, -1), resized, _input_size(card))
-    big = big.reshape(resized.image_height, resized.image_width, -1)
-    label = big.argmax(axis=2)
-    top = np.take_along_axis(big, label[..., None], axis=2)
-    prob = 1.0 / np.exp(big - top).sum(axis=2)  # softmax probability of the winning class, [H, W]
+    maps = class_maps(logits[0], resized, _input_size(card))
+    label, shape, names = maps.label, maps.label.shape, card.classes
+    bg = names.index(card.background) if card.background is not None else -1
+    min_area = max(card.min_area, 1)
     dets = []
-    for c in np.unique(label):
-        name = card.classes[c]
-        if name == card.background:
+    if card.instances == "one_per_class":
+        prob = maps.prob()
+        count = np.bincount(label.ravel(), minlength=len(names))
+        mean = np.bincount(label.ravel(), weights=prob.ravel(), minlength=len(names)) / np.maximum(count, 1)
+        for c in np.flatnonzero((count >= min_area) & (mean >= card.score_threshold)):
+            if c != bg:
+                mask = label == c
+                rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
+                dets.append(_detection(names[c], mean[c], mask[rows[0]:rows[-1] + 1, cols[0]:cols[-1] + 1],
+                                       cols[0], rows[0], shape))
+        return _sorted(dets)
+    foreground = (label != bg) if bg >= 0 else np.ones(shape, bool)
+    n, blob, stats, _ = cv2.connectedComponentsWithStats(foreground.view(np.uint8), connectivity=8)
+    for b in np.flatnonzero(stats[:, cv2.CC_STAT_AREA] >= min_area):
+        if b == 0 and bg >= 0:
+            continue  # label 0 of the blobs is the background
+        x, y, w, h = stats[b, :4]
+        in_blob = blob[y:y + h, x:x + w] == b
+        lab = label[y:y + h, x:x + w]
+        p = maps.prob(y, x, h, w)
+        present = np.unique(lab[in_blob])
+        if len(present) == 1:  # the blob is one component of one class
+            score = p[in_blob].mean()
+            if score >= card.score_threshold:
+                dets.append(_detection(names[present[0]], score, in_blob, x, y, shape))
             continue
-        is_c = label == c
-        if card.instances == "one_per_class":
-            comps = [(is_c, prob[is_c].mean())]
-        else:
-            n, comp, stats, _ = cv2.connectedComponentsWithStats(is_c.view(np.uint8), connectivity=8)
-            keep = np.flatnonzero(stats[1:, cv2.CC_STAT_AREA] >= max(card.min_area, 1)) + 1
-            mean = np.bincount(comp.ravel(), weights=prob.ravel(), minlength=n) / np.maximum(
-                stats[:, cv2.CC_STAT_AREA], 1)
-            comps = [(comp == k, mean[k]) for k in keep if mean[k] >= card.score_threshold]
-        for mask, score in comps:
-            if mask.sum() < card.min_area or score < card.score_threshold:
-                continue
-            ys, xs = np.nonzero(mask.any(axis=1))[0], np.nonzero(mask.any(axis=0))[0]
-            box = np.array([xs[0], ys[0], xs[-1] + 1, ys[-1] + 1], dtype=np.float64)
-            dets.append(Detection(name, float(score), mask, box))
+        for c in present:
+            m, comp, st, _ = cv2.connectedComponentsWithStats((in_blob & (lab == c)).view(np.uint8),
+                                                              connectivity=8)
+            area = st[:, cv2.CC_STAT_AREA]
+            mean = np.bincount(comp.ravel(), weights=p.ravel(), minlength=m) / np.maximum(area, 1)
+            for k in range(1, m):
+                if area[k] >= min_area and mean[k] >= card.score_threshold:
+                    cx, cy, cw, ch = st[k, :4]
+                    dets.append(_detection(names[c], mean[k], comp[cy:cy + ch, cx:cx + cw] == k,
+                                           x + cx, y + cy, shape))
     return _sorted(dets)
 
 
-# ---------------------------------------------------------------------------------------------------- yolo_seg
+# --------------------------------------------------------------------------------------------------- yolo_seg
 
 
 def box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -242,13 +319,13 @@ def decode_yolo_seg(outputs: dict[str, np.ndarray], card: ModelCard, resized: Re
     """YOLO-seg: best class per candidate, score >= threshold, per-class NMS, masks from the prototypes.
 
     mask = sigmoid(coeffs @ protos) [Hp, Wp], sampled at the image pixels through the letterbox (`to_image`),
-    > card.mask_threshold, and cropped to the box there (pixel centres inside it): ultralytics' retina-mask path.
-    Cropping the prototypes first (its low-resolution path) would round the box's corners off by up to one
-    prototype pixel (stride 4 input pixels) after the bilinear upsampling."""
+    > card.mask_threshold, and cropped to the box there (pixel centres inside it): ultralytics' retina-mask
+    path. Cropping the prototypes first (its low-resolution path) would round the box's corners off by up to
+    one prototype pixel (stride 4 input pixels) after the bilinear upsampling."""
     out0, protos = np.asarray(outputs["output0"]), np.asarray(outputs["output1"])
     if out0.ndim != 3 or out0.shape[0] != 1 or protos.ndim != 4 or protos.shape[0] != 1:
-        raise QSRKError(f"{model}: yolo_seg: expected output0 [1, 4 + nc + 32, N] and output1 [1, 32, Hp, Wp], "
-                        f"got {out0.shape} and {protos.shape}")
+        raise QSRKError(f"{model}: yolo_seg: expected output0 [1, 4 + nc + 32, N] and output1 "
+                        f"[1, 32, Hp, Wp], got {out0.shape} and {protos.shape}")
     check_class_count(card, {"output0": out0.shape, "output1": protos.shape}, model)
     nc, nm = len(card.classes), protos.shape[1]
     pred = out0[0].T.astype(np.float32, copy=False)  # [N, 4 + nc + nm]
@@ -280,7 +357,7 @@ def decode_yolo_seg(outputs: dict[str, np.ndarray], card: ModelCard, resized: Re
     return _sorted(dets)
 
 
-# ---------------------------------------------------------------------------------------------------- maskrcnn
+# --------------------------------------------------------------------------------------------------- maskrcnn
 
 
 def decode_maskrcnn(outputs: dict[str, np.ndarray], card: ModelCard, resized: Resized,
@@ -295,12 +372,14 @@ def decode_maskrcnn(outputs: dict[str, np.ndarray], card: ModelCard, resized: Re
     masks = np.asarray(outputs["masks"])
     n = len(scores)
     if len(boxes) != n or len(labels) != n or masks.ndim != 4 or masks.shape[:2] != (n, 1):
-        raise QSRKError(f"{model}: maskrcnn: expected boxes [N, 4], labels [N], scores [N], masks [N, 1, H, W] "
-                        f"with one N, got {boxes.shape}, {labels.shape}, {scores.shape}, {masks.shape}")
+        raise QSRKError(f"{model}: maskrcnn: expected boxes [N, 4], labels [N], scores [N], "
+                        f"masks [N, 1, H, W] with one N, got {boxes.shape}, {labels.shape}, {scores.shape}, "
+                        f"{masks.shape}")
     bad = labels[(labels < 0) | (labels >= len(card.classes))]
     if bad.size:
-        raise QSRKError(f"{card.source}: classes: the model {model} gives label {int(bad[0])}, outside the card's "
-                        f"{len(card.classes)} classes {list(card.classes)} (labels index the classes from 0)")
+        raise QSRKError(f"{card.source}: classes: the model {model} gives label {int(bad[0])}, outside "
+                        f"the card's {len(card.classes)} classes {list(card.classes)} (labels index them "
+                        f"from 0)")
     keep = np.flatnonzero(scores >= card.score_threshold)
     if card.background is not None:
         keep = keep[labels[keep] != card.classes.index(card.background)]

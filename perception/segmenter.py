@@ -38,11 +38,13 @@ def select_providers(providers, available: list[str] | None = None) -> list:
     if isinstance(providers, str) and providers == "auto":
         return [p for p in _PREFERRED_PROVIDERS if p in available]
     if isinstance(providers, str) or not isinstance(providers, (list, tuple)):
-        raise QSRKError(f"providers: expected None, 'auto' or a list of onnxruntime providers, got {providers!r}")
+        raise QSRKError(f"providers: expected None, 'auto' or a list of onnxruntime providers, "
+                        f"got {providers!r}")
     for p in providers:
         name = p[0] if isinstance(p, (list, tuple)) else p
         if name not in available:
-            raise QSRKError(f"providers: {name!r} is not available in this onnxruntime; available: {available}")
+            raise QSRKError(f"providers: {name!r} is not available in this onnxruntime; "
+                            f"available: {available}")
     return list(providers)
 
 
@@ -85,7 +87,8 @@ class Segmenter:
         self.input_name = self._check_input()
         self.outputs = [OutputInfo(o.name, _dims(o.shape), o.type) for o in self.session.get_outputs()]
         self.roles = self._bind()
-        shapes = {role: next(o.shape for o in self.outputs if o.name == name) for role, name in self.roles.items()}
+        by_name = {o.name: o.shape for o in self.outputs}
+        shapes = {role: by_name[name] for role, name in self.roles.items()}
         check_class_count(self.card, shapes, str(self.model_path))
         self._decode = DECODERS[self.card.convention]
 
@@ -95,7 +98,7 @@ class Segmenter:
         return self.session.get_providers()
 
     def _check_input(self) -> str:
-        """The card's input against the model's: name, element type, rank (layout), channels, height, width."""
+        """The card's input against the model's: name, element type, rank (layout), channels, size."""
         inputs = self.session.get_inputs()
         spec, src, model = self.card.input, self.card.source, self.model_path
         names = [i.name for i in inputs]
@@ -108,9 +111,10 @@ class Segmenter:
         want = (len(spec.channels), spec.height, spec.width)
         rank = 4 if spec.layout == "NCHW" else 3
         if len(shape) != rank:
-            raise QSRKError(f"{src}: input.layout: {spec.layout} needs a rank-{rank} input, the model {model} has "
-                            f"{inp.name!r} {list(shape)}")
-        for field_name, got, exp in zip(("channels (count)", "height", "width"), shape[-3:], want, strict=True):
+            raise QSRKError(f"{src}: input.layout: {spec.layout} needs a rank-{rank} input, the model "
+                            f"{model} has {inp.name!r} {list(shape)}")
+        fields = ("channels (count)", "height", "width")
+        for field_name, got, exp in zip(fields, shape[-3:], want, strict=True):
             if isinstance(got, int) and got != exp:
                 raise QSRKError(f"{src}: input.{field_name}: the card says {exp}, the model {model} expects "
                                 f"{got} (input {inp.name!r} {list(shape)})")
@@ -123,8 +127,8 @@ class Segmenter:
             return roles
         found = "; ".join(str(o) for o in self.outputs)
         fits = [c for c in CONVENTIONS if bind_outputs(c, self.outputs) is not None]
-        hint = (f" They fit the {' / '.join(fits)} convention: fix 'convention' in the card {self.card.source}."
-                if fits else " They match none of the conventions.")
+        hint = (f" They fit the {' / '.join(fits)} convention: fix 'convention' in the card "
+                f"{self.card.source}." if fits else " They match none of the conventions.")
         expected = "; ".join(f"{c}: {e}" for c, e in EXPECTS.items())
         raise QSRKError(f"{self.model_path}: outputs [{found}] do not match the card's convention "
                         f"{self.card.convention!r}.{hint} Expected - {expected}")
