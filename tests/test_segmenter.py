@@ -143,6 +143,63 @@ def test_class_logits_one_per_class_and_thresholds(tmp_path):
     assert [d.class_name for d in big.segment(img)] == ["green"]  # 225 pixels; the red blobs have 150 and 200
 
 
+def test_class_logits_touching_blobs_split_per_class(tmp_path):
+    # red | green | red side by side form one foreground blob; it splits into the two red and the green parts
+    seg = Segmenter(logits_model(tmp_path, 64, 48))
+    img = paint((48, 64), [(10, 20, 5, 15, RED), (10, 20, 15, 25, GREEN), (10, 20, 25, 35, RED)])
+    dets = sorted(seg.segment(img), key=lambda d: d.box[0])
+    assert [d.class_name for d in dets] == ["red", "green", "red"]
+    for d, (c0, c1) in zip(dets, [(5, 15), (15, 25), (25, 35)], strict=True):
+        np.testing.assert_array_equal(d.mask, rect_mask((48, 64), 10, 20, c0, c1))
+        np.testing.assert_array_equal(d.box, [c0, 10, c1, 20])
+    # with no background class, the black surroundings are an instance of the class "background" too
+    card = json.loads((tmp_path / "logits.json").read_text())
+    nobg_card = write_card(tmp_path / "nobg.json", **{**card, "background": None})
+    nobg = Segmenter(tmp_path / "logits.onnx", card=nobg_card)
+    dets = {d.class_name: d for d in nobg.segment(img)}
+    np.testing.assert_array_equal(dets["background"].mask, ~rect_mask((48, 64), 10, 20, 5, 35))
+
+
+def brute_components(planes, classes, background, min_area, threshold):
+    """Reference class_logits decode from the resampled logit planes [C, H, W]: argmax, softmax, per class
+    scipy.ndimage.label (8-connected), area and score filters -> sorted [(class, score, mask)]."""
+    from scipy import ndimage
+    label = planes.argmax(axis=0)
+    e = np.exp(planes - planes.max(axis=0))
+    prob = (e / e.sum(axis=0)).max(axis=0)
+    out = []
+    for c, name in enumerate(classes):
+        if name == background:
+            continue
+        comp, n = ndimage.label(label == c, structure=np.ones((3, 3)))
+        for k in range(1, n + 1):
+            m = comp == k
+            if m.sum() >= min_area and prob[m].mean() >= threshold:
+                out.append((name, prob[m].mean(), m))
+    return sorted(out, key=lambda t: (t[0], np.flatnonzero(t[2])[0]))
+
+
+def test_class_logits_components_match_brute_force():
+    from perception.decoders import class_maps, decode_class_logits
+    rng = np.random.default_rng(7)
+    classes = ["bg", "a", "b", "c"]
+    card = card_from_dict({"convention": "class_logits", "input": {"width": 32, "height": 24},
+                           "classes": classes, "background": "bg", "min_area": 5, "score_threshold": 0.4})
+    for _ in range(5):
+        # blocky random logits with a background bias: touching and separate regions of several classes
+        logits = np.kron(rng.normal(0, 2, (1, 4, 6, 8)), np.ones((1, 1, 4, 4))).astype(np.float32)
+        logits[0, 0] += 1.0
+        _, resized = preprocess(card, np.zeros((48, 64, 3), np.uint8))
+        planes = np.stack(class_maps(logits[0], resized, (32, 24)).planes)
+        got = sorted(decode_class_logits({"logits": logits}, card, resized),
+                     key=lambda d: (d.class_name, np.flatnonzero(d.mask)[0]))
+        ref = brute_components(planes, classes, "bg", 5, 0.4)
+        assert len(got) == len(ref) > 0
+        for d, (name, score, mask) in zip(got, ref, strict=True):
+            assert d.class_name == name and d.score == pytest.approx(score, rel=1e-5)
+            np.testing.assert_array_equal(d.mask, mask)
+
+
 def bilinear_reference(logits_chw, resized, input_size):
     """Brute-force per-pixel bilinear sampling of the [C, h, w] logits at each image pixel centre, mapped
     through Resized: input x = sx (u + 1/2) + px, grid x = x w / W_in - 1/2 (edge replicated)."""
