@@ -4,7 +4,7 @@ Cleaning, in order: erode the mask (mixed pixels at its border belong to two sur
 [min_depth, max_depth], back-project (Eq. 5), drop statistical outliers, optionally voxel-downsample.
 Statistical outlier removal (as PCL's): a point is an outlier when its mean distance to its k nearest neighbours
 exceeds mean + std_ratio * std over the cloud. For a single camera the neighbours are taken on the image grid
-("grid": the 4 nearest in 3-D of the 8 neighbouring pixels of the same mask, an organised cloud, much cheaper
+("grid": the 3 nearest in 3-D of the 8 neighbouring pixels of the same mask, an organised cloud, much cheaper
 than a KD-tree; `neighbours` applies to "knn" only);
 "knn" uses a KD-tree over the unorganised cloud (e.g. clouds stitched from several cameras).
 """
@@ -71,27 +71,42 @@ def erode_mask(mask: np.ndarray, radius: int, keep_fraction: float = 0.5) -> np.
     return eroded if eroded.sum() >= keep_fraction * mask.sum() else mask
 
 
-def _grid_mean_distance(points_img: np.ndarray, valid: np.ndarray, nearest: int = 4) -> np.ndarray:
+GRID_NEAREST = 3  # image neighbours averaged by the "grid" outlier statistic
+
+
+def _grid_mean_distance(points_img: np.ndarray, valid: np.ndarray, nearest: int = GRID_NEAREST) -> np.ndarray:
     """Mean distance of each valid pixel's point to its `nearest` closest valid 8-neighbours [H, W] (fewer if
     it has fewer; inf when it has none): the image-grid stand-in for the k nearest neighbours in 3-D, so a
     surface pixel next to a flying pixel keeps a small value while the flying pixel gets a large one.
 
     points_img: camera-frame points [H, W, 3] (float32); valid: bool [H, W]. Each neighbour pair's distance is
-    computed once (4 directions) and used by both pixels."""
+    computed once (4 directions) and used by both pixels; the `nearest` smallest of the 8 are kept by an
+    insertion network of elementwise min / max (no per-pixel sort)."""
     H, W = valid.shape
-    dist = np.full((8, H, W), np.inf, np.float32)
-    for i, (dv, du) in enumerate(((0, 1), (1, 0), (1, 1), (1, -1))):
+    inf = np.float32(np.inf)
+    smallest = [np.full((H, W), inf, np.float32) for _ in range(nearest)]
+
+    def insert(region, values):
+        for j in range(nearest):
+            cur = smallest[j][region]
+            smallest[j][region] = np.minimum(cur, values)
+            values = np.maximum(cur, values)
+
+    for dv, du in ((0, 1), (1, 0), (1, 1), (1, -1)):
         a = (slice(0, H - dv), slice(max(-du, 0), W - max(du, 0)))      # pixel
         b = (slice(dv, H), slice(max(du, 0), W - max(-du, 0)))          # its neighbour at (+dv, +du)
         diff = points_img[a] - points_img[b]
-        d = np.where(valid[a] & valid[b], np.sqrt(np.einsum("ijk,ijk->ij", diff, diff)), np.float32(np.inf))
-        dist[2 * i][a] = d
-        dist[2 * i + 1][b] = d
-    part = np.partition(dist, nearest - 1, axis=0)[:nearest]
-    finite = np.isfinite(part)
-    n = finite.sum(axis=0)
+        d = np.where(valid[a] & valid[b], np.sqrt(np.einsum("ijk,ijk->ij", diff, diff)), inf)
+        insert(a, d)
+        insert(b, d)
+    total = np.zeros((H, W), np.float32)
+    count = np.zeros((H, W), np.float32)
+    for s_j in smallest:
+        finite = np.isfinite(s_j)
+        total += np.where(finite, s_j, 0)
+        count += finite
     with np.errstate(invalid="ignore", divide="ignore"):
-        return np.where(n > 0, np.where(finite, part, 0).sum(axis=0) / n, np.float32(np.inf))
+        return np.where(count > 0, total / count, inf)
 
 
 def _outlier_threshold(values: np.ndarray, std_ratio: float) -> float:

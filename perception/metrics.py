@@ -1,7 +1,7 @@
 """The five metrics of an object pair from their point clouds (paper Eqs. 6-8).
 
-m1 = min over p1 in M1, p2 in M2 of |p1 - p2| (a KD-tree query, pruned by an upper bound: only points closer
-to the other cloud's bounding box than a known pair distance can hold the minimum); m2 = |c1 - c2| between the
+m1 = min over p1 in M1, p2 in M2 of |p1 - p2| (exact: pruned by an upper bound - only points closer to the
+other cloud's bounding box than a known pair distance can hold the minimum - then all pairs or a KD-tree); m2 = |c1 - c2| between the
 clouds' centroids; m3..m5 = their rates (core convention, `calculi.centre_rates`): backward differences over a
 causal window of N frames (N = 1, the paper's, by default), or a causal Savitzky-Golay derivative: each centre's
 velocity v is the slope at the newest frame of a least-squares polynomial through the last N frames (real frame
@@ -42,18 +42,21 @@ def check_rate_options(opt: RateOptions) -> RateOptions:
     return opt
 
 
+BRUTE_FORCE_PAIRS = 200_000  # below this many candidate point pairs, all pairs beat building a KD-tree
+
+
+def _box_sq_distance(points: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Squared distance of each point [N, 3] to the box [lo, hi] (0 inside) [N]."""
+    gap = np.maximum(np.maximum(lo - points, points - hi), 0.0)
+    return np.einsum("ij,ij->i", gap, gap)
+
+
 class CloudIndex:
-    """One frame's clouds with lazily built KD-trees and bounding boxes, so that every pair reuses them."""
+    """One frame's clouds with cached bounding boxes and centroids, so that every pair reuses them."""
 
     def __init__(self, clouds: dict[str, np.ndarray]):
         self.clouds = clouds
-        self._trees: dict[str, cKDTree] = {}
         self._boxes: dict[str, tuple[np.ndarray, np.ndarray]] = {}
-
-    def tree(self, name: str) -> cKDTree:
-        if name not in self._trees:
-            self._trees[name] = cKDTree(self.clouds[name], balanced_tree=False, compact_nodes=False)
-        return self._trees[name]
 
     def box(self, name: str) -> tuple[np.ndarray, np.ndarray]:
         if name not in self._boxes:
@@ -66,21 +69,29 @@ class CloudIndex:
         return p.mean(axis=0) if p is not None and len(p) else np.full(3, np.nan)
 
     def min_distance(self, a: str, b: str) -> float:
-        """m1 between clouds a and b (NaN when either is empty)."""
+        """m1 between clouds a and b, exact (NaN when either is empty).
+
+        A real pair distance u bounds the minimum; only points of a within u of b's box, and points of b within
+        u of the box of those, can hold it; the few candidates left are compared all-pairs, or through a KD-tree
+        when there are many."""
         pa, pb = self.clouds.get(a), self.clouds.get(b)
         if pa is None or pb is None or len(pa) == 0 or len(pb) == 0:
             return float("nan")
-        if len(pa) > len(pb):  # query the smaller cloud against the larger's tree
-            a, b, pa, pb = b, a, pb, pa
-        tree = self.tree(b)
-        lo, hi = self.box(b)
-        # distance of each query point to b's box: a lower bound of its distance to b's points
-        to_box = np.linalg.norm(np.maximum(np.maximum(lo - pa, pa - hi), 0.0), axis=1)
-        seed = int(np.argmin(to_box))
-        upper = float(tree.query(pa[seed])[0])  # a real pair distance: the minimum is at most this
-        near = pa[to_box <= upper]
-        d, _ = tree.query(near, k=1, distance_upper_bound=upper * (1 + 1e-9) + 1e-12)
-        return float(min(upper, d.min()))
+        to_b = _box_sq_distance(pa, *self.box(b))
+        seed = pa[int(np.argmin(to_b))]
+        d_seed = pb - seed
+        upper = float(np.einsum("ij,ij->i", d_seed, d_seed).min())     # squared; a real pair distance
+        cand_a = pa[to_b <= upper]
+        cand_b = pb[_box_sq_distance(pb, cand_a.min(axis=0), cand_a.max(axis=0)) <= upper]
+        if len(cand_a) * len(cand_b) <= BRUTE_FORCE_PAIRS:
+            diff = cand_a[:, None, :] - cand_b[None, :, :]
+            best = float(np.einsum("ijk,ijk->ij", diff, diff).min())
+        else:
+            small, large = sorted((cand_a, cand_b), key=len)
+            d, _ = cKDTree(large, balanced_tree=False, compact_nodes=False).query(
+                small, k=1, distance_upper_bound=np.sqrt(upper) * (1 + 1e-9) + 1e-12)
+            best = float(d.min()) ** 2
+        return float(np.sqrt(min(upper, best)))
 
 
 def brute_min_distance(pa: np.ndarray, pb: np.ndarray) -> float:

@@ -17,6 +17,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import NamedTuple
 
+import cv2
 import numpy as np
 import pandas as pd
 
@@ -44,13 +45,11 @@ class PerceptionOptions(NamedTuple):
 def detections_from_ids(ids: np.ndarray, names: dict[int, str]) -> list[Detection]:
     """Instance-id image [H, W] (0 = background) -> one detection per id present (class = its name)."""
     out = []
-    for i in np.unique(ids):
-        if i == 0:
-            continue
+    present = np.flatnonzero(np.bincount(ids.ravel())) if ids.size else np.zeros(0, int)
+    for i in present[present != 0]:
         mask = ids == i
-        ys, xs = np.nonzero(mask)
-        box = np.array([xs.min(), ys.min(), xs.max() + 1, ys.max() + 1], np.float64)
-        out.append(Detection(names.get(int(i), str(int(i))), 1.0, mask, box))
+        x, y, w, h = cv2.boundingRect(mask.view(np.uint8))
+        out.append(Detection(names.get(int(i), str(int(i))), 1.0, mask, np.array([x, y, x + w, y + h], float)))
     return out
 
 
