@@ -25,7 +25,9 @@ OUTLIER_METHODS = ("grid", "knn", "none")
 
 
 class CloudOptions(NamedTuple):
-    """erode_px: erosion radius in pixels (skipped when it would leave < keep_fraction of a small mask);
+    """How a mask becomes a cloud (defaults: erode 1 px, depth 0.1-10 m, grid outliers at 2 std, no voxels).
+
+    erode_px: erosion radius in pixels (skipped when it would leave < keep_fraction of a small mask);
     min_depth / max_depth: metres; outliers: "grid" | "knn" | "none"; neighbours, std_ratio: the outlier test;
     voxel: voxel edge in metres (None = keep every point)."""
 

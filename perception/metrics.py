@@ -23,7 +23,9 @@ RATE_METHODS = ("difference", "savgol")
 
 
 class RateOptions(NamedTuple):
-    """method: "difference" | "savgol"; window: frames (difference: k vs k - window; savgol: the last
+    """How m3..m5 are taken from the centroid tracks (default: consecutive-frame differences, the paper's).
+
+    method: "difference" | "savgol"; window: frames (difference: k vs k - window; savgol: the last
     `window` frames, window > order); order: the Savitzky-Golay polynomial degree."""
 
     method: str = "difference"
