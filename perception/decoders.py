@@ -189,14 +189,11 @@ class ClassMaps(NamedTuple):
     label: np.ndarray
     top: np.ndarray
 
-    def prob(self, y: int = 0, x: int = 0, h: int | None = None, w: int | None = None) -> np.ndarray:
-        """Softmax probability of the winning class, 1 / sum_k exp(l_k - l_label), in the box rows y..y+h,
-        columns x..x+w (the whole image by default); only where it is needed, since exp is the costly part."""
-        rows, cols = slice(y, None if h is None else y + h), slice(x, None if w is None else x + w)
-        top = self.top[rows, cols]
-        total = np.zeros_like(top)
+    def prob(self) -> np.ndarray:
+        """Softmax probability of the winning class, 1 / sum_k exp(l_k - l_label), [H, W] float32."""
+        total = np.zeros_like(self.top)
         for plane in self.planes:
-            total += cv2.exp(cv2.subtract(plane[rows, cols], top))
+            total += cv2.exp(cv2.subtract(plane, self.top))
         return 1.0 / total
 
 
@@ -233,8 +230,9 @@ def decode_class_logits(outputs: dict[str, np.ndarray], card: ModelCard, resized
     Score of a component of class c = mean over its pixels of softmax_c = 1 / sum_k exp(l_k - l_c) (c is the
     argmax there). Components smaller than card.min_area or scoring under card.score_threshold are dropped.
     Components are found inside the connected blobs of non-background pixels (each class component lies in
-    one): a blob of a single class is itself the component, others are split per class in their bounding
-    box."""
+    one): a blob of a single class is itself the component, others are split per class in their bounding box;
+    a blob whose best probability is under the threshold holds no component to keep, which bounds the cost
+    on noisy maps."""
     logits = np.asarray(outputs["logits"])
     if logits.ndim != 4 or logits.shape[0] != 1:
         raise QSRKError(f"{model}: class_logits: expected an output [1, C, h, w], got shape {logits.shape}")
@@ -257,26 +255,34 @@ def decode_class_logits(outputs: dict[str, np.ndarray], card: ModelCard, resized
         return _sorted(dets)
     foreground = (label != bg) if bg >= 0 else np.ones(shape, bool)
     n, blob, stats, _ = cv2.connectedComponentsWithStats(foreground.view(np.uint8), connectivity=8)
-    for b in np.flatnonzero(stats[:, cv2.CC_STAT_AREA] >= min_area):
-        if b == 0 and bg >= 0:
-            continue  # label 0 of the blobs is the background
+    area = stats[:, cv2.CC_STAT_AREA]
+    cand = np.flatnonzero(area >= min_area)
+    cand = cand[cand != 0] if bg >= 0 else cand  # blob label 0 is the background
+    if len(cand) == 0:
+        return []
+    prob = maps.prob()
+    # per blob, vectorised: its best probability (no component inside it can score more) and its class range
+    flat_blob, flat_label = blob.ravel(), label.ravel()
+    best, lo, hi = np.zeros(n, np.float32), np.full(n, len(names), label.dtype), np.zeros(n, label.dtype)
+    np.maximum.at(best, flat_blob, prob.ravel())
+    np.minimum.at(lo, flat_blob, flat_label)
+    np.maximum.at(hi, flat_blob, flat_label)
+    blob_mean = np.bincount(flat_blob, weights=prob.ravel(), minlength=n) / np.maximum(area, 1)
+    for b in cand[best[cand] >= card.score_threshold]:
         x, y, w, h = stats[b, :4]
         in_blob = blob[y:y + h, x:x + w] == b
-        lab = label[y:y + h, x:x + w]
-        p = maps.prob(y, x, h, w)
-        present = np.unique(lab[in_blob])
-        if len(present) == 1:  # the blob is one component of one class
-            score = p[in_blob].mean()
-            if score >= card.score_threshold:
-                dets.append(_detection(names[present[0]], score, in_blob, x, y, shape))
+        if lo[b] == hi[b]:  # the blob is one component of one class
+            if blob_mean[b] >= card.score_threshold:
+                dets.append(_detection(names[lo[b]], blob_mean[b], in_blob, x, y, shape))
             continue
-        for c in present:
+        lab, p = label[y:y + h, x:x + w], prob[y:y + h, x:x + w]
+        for c in np.unique(lab[in_blob]):
             m, comp, st, _ = cv2.connectedComponentsWithStats((in_blob & (lab == c)).view(np.uint8),
                                                               connectivity=8)
-            area = st[:, cv2.CC_STAT_AREA]
-            mean = np.bincount(comp.ravel(), weights=p.ravel(), minlength=m) / np.maximum(area, 1)
+            sub_area = st[:, cv2.CC_STAT_AREA]
+            mean = np.bincount(comp.ravel(), weights=p.ravel(), minlength=m) / np.maximum(sub_area, 1)
             for k in range(1, m):
-                if area[k] >= min_area and mean[k] >= card.score_threshold:
+                if sub_area[k] >= min_area and mean[k] >= card.score_threshold:
                     cx, cy, cw, ch = st[k, :4]
                     dets.append(_detection(names[c], mean[k], comp[cy:cy + ch, cx:cx + cw] == k,
                                            x + cx, y + cy, shape))
