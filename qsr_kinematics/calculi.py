@@ -133,6 +133,55 @@ def rcc_from_metrics(m1, contact_distance: float = Thresholds.contact_distance, 
     return lab
 
 
+def rcc_from_centre_distance(m1, m2, m4, m5, contact_distance: float = Thresholds.contact_distance,
+                             equal_distance: float = 0.04, inside_distance: float = 0.15) -> np.ndarray:
+    """RCC-5 labels from m1, m2 and the rates m4, m5 alone, without containment ratios ([N] object array;
+    "" where m1 or m2 is NaN): a heuristic for unlabelled data (e.g. the start of EM), not a calculus.
+
+    DC when m1 > contact_distance. In contact: EQ when the centres (nearly) coincide, m2 <= equal_distance;
+    a proper part when one centre lies well inside the other object, m2 <= inside_distance (metres; the
+    defaults suit kitchen objects of 10-40 cm); PO otherwise. PP and PPi are mirror images, so no distance
+    tells them apart: the contained object is taken to be the one that moves (a spoon in a pot), PP (subject
+    inside) when |m5| >= |m4| (the subject's own rate dominates), PPi otherwise; NaN rates count as 0.
+    """
+    if not 0 <= equal_distance <= inside_distance:
+        raise QSRKError(f"expected 0 <= equal_distance <= inside_distance, got {equal_distance}, {inside_distance}")
+    m1, m2 = np.asarray(m1, dtype=float), np.asarray(m2, dtype=float)
+    subject_rate = np.nan_to_num(np.abs(np.asarray(m5, dtype=float)))
+    object_rate = np.nan_to_num(np.abs(np.asarray(m4, dtype=float)))
+    lab = np.where(m1 > contact_distance, "DC", "PO").astype(object)
+    touching = m1 <= contact_distance
+    inside = touching & (m2 <= inside_distance)
+    lab[inside & (subject_rate >= object_rate)] = "PP"
+    lab[inside & (subject_rate < object_rate)] = "PPi"
+    lab[touching & (m2 <= equal_distance)] = "EQ"
+    lab[np.isnan(m1) | np.isnan(m2)] = ""
+    return lab
+
+
+def dead_zone_from_rates(rates, floor: float = Thresholds.qtc_dead_zone, iterations: int = 100) -> float:
+    """A QTC dead zone fitted to rates (any shape, NaN ignored): 2-means on |rate|, i.e. the midpoint between
+    the mean speed of the still steps and that of the moving ones, and at least `floor`.
+
+    A still object's rate is sensor noise and a moving one's its speed, so the midpoint separates the two when
+    both occur; with no motion at all the split falls inside the noise, hence the floor.
+    """
+    x = np.abs(np.asarray(rates, dtype=float))
+    x = x[np.isfinite(x)]
+    if x.size < 2:
+        return float(floor)
+    zone = float(np.median(x))
+    for _ in range(iterations):
+        still, moving = x[x <= zone], x[x > zone]
+        if still.size == 0 or moving.size == 0:
+            break
+        new = 0.5 * (still.mean() + moving.mean())
+        if abs(new - zone) <= 1e-9:
+            break
+        zone = float(new)
+    return max(zone, float(floor))
+
+
 def threshold_labels(metrics: np.ndarray, thresholds: Thresholds | None = None) -> dict[str, np.ndarray]:
     """The deterministic "thresholds" baseline: {"rcc", "qtc", "qdc"} label arrays from metrics [N, 5]."""
     th = thresholds or Thresholds()

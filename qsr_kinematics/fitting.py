@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from .calculi import threshold_labels
+from .calculi import Thresholds, dead_zone_from_rates, rcc_from_centre_distance, threshold_labels
 from .em import Chunk, EMOptions, array_source, fit_em, prepare_source
 from .errors import QSRKError
 from .learning import SupervisedOptions, fit_supervised
@@ -81,7 +81,10 @@ def threshold_pseudo_labels(spec: ModelSpec, metrics: np.ndarray, seed: int = 0)
     m = np.asarray(metrics, dtype=float)
     b, t_len = m.shape[:2]
     flat = m.reshape(-1, m.shape[-1])[:, [cols.index(x) for x in need]]
-    th = threshold_labels(flat)
+    # the calculus' fixed dead zone calls much of the still objects' rate noise motion; fit it to the data
+    th = threshold_labels(flat, Thresholds(qtc_dead_zone=dead_zone_from_rates(flat[:, 2:5])))
+    # m1 alone calls every contact PO; the centre distance and the rates also tell EQ, PP and PPi apart
+    th["rcc"] = rcc_from_centre_distance(flat[:, 0], flat[:, 1], flat[:, 3], flat[:, 4])
     rng = np.random.default_rng(seed)
     out = np.full((b, t_len, len(spec.variables)), -1, np.int32)
     for v, var in enumerate(spec.variables):

@@ -3,8 +3,9 @@
 CPT row:  T_v(. | pa) = (N(pa, .) + a) / (N(pa) + a n_v) from steps where the child and its parents are labelled.
 Gaussian for configuration s of a group, from its complete rows (all group metrics observed):
   mean_s = (n_s xbar_s + k mu0_s) / (n_s + k),   cov_s = (S_s + k_c Sigma_w) / (n_s + k_c) + floor I
-where mu0_s is the additive back-off (global mean plus one main effect per given variable) and Sigma_w the
-pooled within-configuration covariance, so configurations with few or no samples get sensible values.
+where mu0_s is the additive back-off (global mean plus one main effect per given variable, fitted by least
+squares) and Sigma_w the pooled within-configuration covariance, so configurations with few or no samples get
+sensible values.
 """
 
 from __future__ import annotations
@@ -121,16 +122,7 @@ def _gaussian_moments(spec: ModelSpec, g: int, xs: np.ndarray, ls: np.ndarray, o
     sums = np.zeros((n_cfg, d))
     np.add.at(sums, flat, xs)
     mu0 = xs.mean(0)
-    # additive back-off: global mean plus one main effect per given variable
-    backoff = np.broadcast_to(mu0, cfg_shape + (d,)).copy()
-    for i, size in enumerate(cfg_shape):
-        for lab in range(size):
-            sel = ls[:, i] == lab
-            if sel.any():
-                index = [slice(None)] * len(cfg_shape)
-                index[i] = lab
-                backoff[tuple(index)] += xs[sel].mean(0) - mu0
-    backoff = backoff.reshape(n_cfg, d)
+    backoff = _additive_backoff(xs, ls, cfg_shape, mu0).reshape(n_cfg, d)
     xbar = np.where(n[:, None] > 0, sums / np.maximum(n, 1)[:, None], backoff)
     k = opt.mean_strength
     mean = (n[:, None] * xbar + k * backoff) / (n[:, None] + k)
@@ -152,3 +144,31 @@ def _gaussian_moments(spec: ModelSpec, g: int, xs: np.ndarray, ls: np.ndarray, o
         cov_out = cov.reshape(cfg_shape + (d, d))
     return Gaussian(mean.reshape(cfg_shape + (d,)).astype(np.float32), np.asarray(cov_out, np.float32)), \
         n.reshape(cfg_shape)
+
+
+def _additive_backoff(xs: np.ndarray, ls: np.ndarray, cfg_shape: tuple[int, ...], mu0: np.ndarray,
+                      sweeps: int = 20) -> np.ndarray:
+    """The additive model mu0 + sum_i e_i[s_i] (one main effect per given variable) fitted to rows xs [N, d]
+    with configurations ls [N, n_given] by least squares (backfitting), as means [*cfg_shape, d].
+
+    Each effect is fitted to the residual of the others, so it is not confounded by how the given variables
+    co-occur (e.g. contact relations seen mostly at short distances); an unseen label has effect 0.
+    """
+    d = xs.shape[1]
+    effects = [np.zeros((size, d)) for size in cfg_shape]
+    counts = [np.bincount(ls[:, i], minlength=size)[:, None] for i, size in enumerate(cfg_shape)]
+    resid = xs - mu0
+    for _ in range(sweeps if len(cfg_shape) > 1 else 1):
+        for i, size in enumerate(cfg_shape):
+            partial = resid + effects[i][ls[:, i]]
+            sums = np.zeros((size, d))
+            np.add.at(sums, ls[:, i], partial)
+            new = np.where(counts[i] > 0, sums / np.maximum(counts[i], 1), 0.0)
+            resid = partial - new[ls[:, i]]
+            effects[i] = new
+    out = np.broadcast_to(mu0, cfg_shape + (d,)).copy()
+    for i, e in enumerate(effects):
+        shape = [1] * len(cfg_shape) + [d]
+        shape[i] = len(e)
+        out = out + e.reshape(shape)
+    return out

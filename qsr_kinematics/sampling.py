@@ -1,4 +1,28 @@
-"""Random but sensible parameters for a spec, and ancestral sampling of labelled metric sequences."""
+"""Random but sensible parameters for a spec, and ancestral sampling of labelled metric sequences.
+
+The parameters follow the calculi a spec names (label columns rcc, qtc, qdc), so that every relation has the
+metric signature it has in real RGB-D data and a model sampled here is identifiable from m1..m5 alone:
+
+* QDC: the centre distance m2 lies in the relation's band of QDC_BOUNDARIES (very_close [0, 0.5) m, ...).
+* RCC-5, with s = CONTACT_SIZE (0.3 m, a typical sum of the two objects' half extents in a kitchen):
+  DC:  m1 = the gap (>= 0.1 m) and m2 = gap + s;
+  PO:  m1 = 0 and m2 ~ 0.8 s (overlapping objects: a little under the sum of their sizes);
+  PP, PPi: m1 = 0 and m2 ~ 0.3 s (one centre inside the other object, small against the container);
+  EQ:  m1 = 0 and m2 ~ 0 (only the centroid noise).
+  Touching objects have m1 = 0 up to sensor noise, so m1's spread in contact is 5 mm (the point spacing), not
+  DC's 5 cm; m2's spread in contact is set by the objects' sizes (a few cm), not by the 0.5 m wide band.
+  PP and PPi are mirror images (swap the pair and one becomes the other), so no size or distance can tell them
+  apart; what can is who moves: the contained object is the one being handled (a spoon in a pot, a cup in the
+  sink) and the container the one that rarely moves, so in PP (the subject inside the object) the subject's
+  rate m5 has 1.3 x the typical speed and the object's rate m4 0.7 x, and in PPi the converse.
+  A contact relation with D beyond very_close is physically inconsistent but reachable (R and D move
+  independently given Q); there m2 keeps the same offsets above the band's lower edge, so both stay readable.
+* QTC: each rate (q1 <- m5, q2 <- m4, q3 <- m3) has mean -RATE, 0 or +RATE for "-", "0", "+" and spread 0.08 m/s.
+* Dynamics: sticky rows; D follows the sign of q3 (x' = x + dt v); R: DC -> PO when approaching (q3 "-"),
+  PO -> DC when receding, PO -> PP when the subject moves in (q1 "-") and -> PPi when the object does (q2 "-"),
+  PP / PPi -> PO when receding, PP / PPi -> EQ when approaching and EQ -> PO when receding.
+* Initial: a random joint table that rarely starts a contact relation beyond very_close.
+"""
 
 from __future__ import annotations
 
@@ -19,7 +43,17 @@ from .params import (
 from .spec import ModelSpec
 
 RATE = 0.3  # m/s: typical speed of an approaching / receding symbol in the semantic means
-METRIC_STD = {"m1": 0.05, "m2": 0.12, "m3": 0.1, "m4": 0.1, "m5": 0.1}
+METRIC_STD = {"m1": 0.05, "m2": 0.12, "m3": 0.08, "m4": 0.08, "m5": 0.08}
+CONTACT_SIZE = 0.3  # m: s, a typical sum of the two objects' half extents
+MIN_GAP = 0.1       # m: the smallest typical gap m1 of disconnected objects
+RCC_MOVE_WEIGHTS = {"touch": 0.5, "enter": 3.0, "match": 1.0, "release": 40.0, "leave": 30.0}
+# RCC-5 contact relations: (m2 offset in units of s, m2 spread in m, m1 spread in m, (m5, m4) speed factors)
+CONTACT_SIGNATURE = {
+    "PO": (0.8, 0.05, 0.005, (1.0, 1.0)),
+    "PP": (0.3, 0.04, 0.005, (1.3, 0.7)),
+    "PPi": (0.3, 0.04, 0.005, (0.7, 1.3)),
+    "EQ": (0.0, 0.02, 0.005, (1.0, 1.0)),
+}
 
 
 def _calculus(spec: ModelSpec, v: int) -> str | None:
@@ -36,41 +70,47 @@ def _qtc_symbols(label: str) -> tuple[str, str, str] | None:
     return None
 
 
-def _semantic_mean(spec: ModelSpec, group_metrics, given, config, rng) -> np.ndarray:
-    """A plausible mean of the group's metrics for one configuration of its given variables."""
+def _qdc_band(labels: tuple[str, ...], label: str) -> tuple[float, float]:
+    """(lower edge, centre) in metres of a QDC relation's band of m2 (the last band is open: 0.3 m past)."""
+    edges = np.concatenate([[0.0], QDC_BOUNDARIES[: len(labels) - 1]])
+    i = labels.index(label)
+    if i + 1 < len(edges):
+        return float(edges[i]), float(0.5 * (edges[i] + edges[i + 1]))
+    return float(edges[i]), float(edges[i] + 0.3)
+
+
+def _semantic_signature(spec: ModelSpec, group_metrics, given, config, rng) -> tuple[np.ndarray, np.ndarray]:
+    """(mean [d], spread [d]) of the group's metrics for one configuration of its given variables (module
+    docstring: the signature of each relation)."""
     labels = {_calculus(spec, v): spec.variables[v].labels[i] for v, i in zip(given, config, strict=True)}
     qdc_labels = next((spec.variables[v].labels for v in given if _calculus(spec, v) == "qdc"), None)
     if "qdc" in labels and qdc_labels is not None:
-        edges = np.concatenate([[0.0], QDC_BOUNDARIES[: len(qdc_labels) - 1]])
-        i = qdc_labels.index(labels["qdc"])
-        width = 0.5 if i + 1 >= len(edges) else edges[min(i + 1, len(edges) - 1)] - edges[i]
-        centre = edges[i] + 0.5 * width if i + 1 < len(edges) else edges[-1] + 0.3
+        low, centre = _qdc_band(qdc_labels, labels["qdc"])
     else:
-        centre = 1.2
+        low, centre = 0.0, 1.2
+    spread = dict(METRIC_STD)
+    speed = (1.0, 1.0)  # (subject m5, object m4)
     rcc = labels.get("rcc")
-    if rcc is None:
-        m1 = max(centre - 0.3, 0.0)
-    elif rcc == "DC":
-        m1 = max(centre - 0.3, 0.08)
-    else:
-        m1 = 0.0
-    m2 = centre  # m1 cannot tell PO, PP, PPi and EQ apart; only the dynamics can
+    if rcc in CONTACT_SIGNATURE:
+        level, spread["m2"], spread["m1"], speed = CONTACT_SIGNATURE[rcc]
+        m1, m2 = 0.0, low + level * CONTACT_SIZE
+    else:  # DC or no RCC variable: a gap, and the centres at least s further apart
+        m1 = max(centre - CONTACT_SIZE, MIN_GAP)
+        m2 = max(centre, m1 + CONTACT_SIZE)
     sym = _qtc_symbols(labels["qtc"]) if "qtc" in labels else None
     rate = {"-": -RATE, "0": 0.0, "+": RATE}
     q1, q2, q3 = sym if sym else ("0", "0", "0")
-    values = {"m1": m1, "m2": m2, "m3": rate[q3], "m4": rate[q2], "m5": rate[q1]}
-    out = []
-    for m in group_metrics:
-        base = values.get(m, rng.normal())
-        out.append(base + rng.normal(0.0, 0.3 * METRIC_STD.get(m, 0.3)))
-    return np.array(out)
+    values = {"m1": m1, "m2": m2, "m3": rate[q3], "m4": speed[1] * rate[q2], "m5": speed[0] * rate[q1]}
+    mean = np.array([values.get(m, rng.normal()) for m in group_metrics])
+    std = np.array([spread.get(m, 0.3) for m in group_metrics])
+    return mean + rng.normal(0.0, 0.3 * std), std
 
 
 def _transition_prior(spec: ModelSpec, v: int, parent_config: tuple[int, ...]) -> np.ndarray:
     """Dirichlet concentration of one CPT row: sticky, with kinematic drift from a QTC parent."""
     var = spec.variables[v]
     n = len(var.labels)
-    alpha = np.full(n, 0.3)
+    alpha = np.full(n, 0.02 if _calculus(spec, v) in ("rcc", "qdc") else 0.3)  # few jumps but by motion
     parents = [spec.index(p) for p in var.parents]
     cfg = dict(zip(parents, parent_config, strict=True))
     own = cfg.get(v)
@@ -80,23 +120,65 @@ def _transition_prior(spec: ModelSpec, v: int, parent_config: tuple[int, ...]) -
     sym = _qtc_symbols(spec.variables[qtc_parent].labels[cfg[qtc_parent]]) if qtc_parent is not None else None
     kind = _calculus(spec, v)
     if own is not None and sym is not None:
-        q3 = sym[2]
+        q1, q2, q3 = sym
         if kind == "qdc":  # distance follows the sign of its rate (kinematics: x' = x + dt v)
             step = {"-": -1, "0": 0, "+": 1}[q3]
             alpha[int(np.clip(own + step, 0, n - 1))] += 6.0 if step else 0.0
-        elif kind == "rcc" and "DC" in var.labels and "PO" in var.labels:
-            dc, po = var.labels.index("DC"), var.labels.index("PO")
-            if own == dc and q3 == "-":
-                alpha[po] += 5.0
-            if own == po and q3 == "+":
-                alpha[dc] += 5.0
+        elif kind == "rcc":
+            for to, weight in _rcc_moves(var.labels[own], q1, q2, q3):
+                if to in var.labels:
+                    alpha[var.labels.index(to)] += weight
     return alpha
 
 
+def _rcc_moves(rel: str, q1: str, q2: str, q3: str) -> list[tuple[str, float]]:
+    """Kinematically plausible RCC-5 changes from `rel` under QTC (q1, q2, q3), with Dirichlet weights."""
+    w = RCC_MOVE_WEIGHTS
+    if q3 == "-":  # approaching: into contact, and the one moving in becomes the contained one
+        return {"DC": [("PO", w["touch"])],
+                "PO": [("PP", w["enter"] if q1 == "-" else 0.0), ("PPi", w["enter"] if q2 == "-" else 0.0)],
+                "PP": [("EQ", w["match"])], "PPi": [("EQ", w["match"])]}.get(rel, [])
+    if q3 == "+":  # receding: out of containment, out of contact
+        return {"PO": [("DC", w["release"])], "PP": [("PO", w["leave"])], "PPi": [("PO", w["leave"])],
+                "EQ": [("PO", w["leave"])]}.get(rel, [])
+    return []
+
+
+def _initial_prior(spec: ModelSpec, shape: tuple[int, ...]) -> np.ndarray:
+    """Dirichlet concentration of the joint initial table: a contact relation beyond very_close is rare."""
+    alpha = np.ones(shape)
+    rcc = next((v for v in range(len(spec.variables)) if _calculus(spec, v) == "rcc"), None)
+    qdc = next((v for v in range(len(spec.variables)) if _calculus(spec, v) == "qdc"), None)
+    if spec.initial != "joint" or rcc is None or qdc is None:
+        return alpha
+    contact = np.array([lab in CONTACT_SIGNATURE for lab in spec.variables[rcc].labels])
+    beyond = np.arange(len(spec.variables[qdc].labels)) > 0
+    shape_r = [1] * len(shape)
+    shape_r[rcc] = len(contact)
+    shape_d = [1] * len(shape)
+    shape_d[qdc] = len(beyond)
+    inconsistent = contact.reshape(shape_r) & beyond.reshape(shape_d)
+    return np.where(inconsistent, 0.05, alpha)
+
+
+def _random_cov(rng, std: np.ndarray) -> np.ndarray:
+    """A random covariance [d, d]: mild random correlations, standard deviations std [d] x U(0.7, 1.3)."""
+    d = len(std)
+    a = rng.normal(size=(d, d)) * 0.3
+    corr = a @ a.T + np.eye(d)
+    dinv = 1 / np.sqrt(np.diag(corr))
+    corr = corr * dinv[:, None] * dinv[None, :]
+    s = std * rng.uniform(0.7, 1.3, size=d)
+    return corr * s[:, None] * s[None, :]
+
+
 def random_params(spec: ModelSpec, seed: int = 0) -> Params:
-    """A random model that behaves like the calculi it names (rcc/qtc/qdc label columns); any spec works."""
+    """A random model that behaves like the calculi it names (rcc/qtc/qdc label columns); any spec works.
+
+    Deterministic per seed; the metric signatures, dynamics and their physical reasons: the module docstring.
+    """
     rng = np.random.default_rng(seed)
-    initial = tuple(rng.dirichlet(np.ones(int(np.prod(s)))).reshape(s).astype(np.float32)
+    initial = tuple(rng.dirichlet(_initial_prior(spec, s).reshape(-1)).reshape(s).astype(np.float32)
                     for s in initial_shapes(spec))
     zero_masks = transition_zero_masks(spec)
     transitions = []
@@ -113,23 +195,14 @@ def random_params(spec: ModelSpec, seed: int = 0) -> Params:
         given = tuple(spec.index(x) for x in group.given)
         d = len(group.metrics)
         mean = np.empty(cfg_shape + (d,))
+        spread = np.empty(cfg_shape + (d,))
         for cfg in np.ndindex(*cfg_shape):
-            mean[cfg] = _semantic_mean(spec, group.metrics, given, cfg, rng)
-        std = np.array([METRIC_STD.get(m, 0.3) for m in group.metrics])
+            mean[cfg], spread[cfg] = _semantic_signature(spec, group.metrics, given, cfg, rng)
         n_cfg = int(np.prod(cfg_shape))
-
-        def random_cov(std=std, d=d):
-            a = rng.normal(size=(d, d)) * 0.3
-            corr = a @ a.T + np.eye(d)
-            dinv = 1 / np.sqrt(np.diag(corr))
-            corr = corr * dinv[:, None] * dinv[None, :]
-            s = std * rng.uniform(0.7, 1.3, size=d)
-            return corr * s[:, None] * s[None, :]
-
-        if group.covariance == "tied":
-            cov = random_cov()
+        if group.covariance == "tied":  # one covariance for all configurations: the typical spreads
+            cov = _random_cov(rng, np.array([METRIC_STD.get(m, 0.3) for m in group.metrics]))
         else:
-            full = np.stack([random_cov() for _ in range(n_cfg)]).reshape(cfg_shape + (d, d))
+            full = np.stack([_random_cov(rng, s) for s in spread.reshape(n_cfg, d)]).reshape(cfg_shape + (d, d))
             cov = {"full": full, "diag": np.diagonal(full, axis1=-2, axis2=-1),
                    "spherical": np.mean(np.diagonal(full, axis1=-2, axis2=-1), axis=-1)}[group.covariance]
         observations.append(Gaussian(mean.astype(np.float32), np.asarray(cov, dtype=np.float32)))
