@@ -182,36 +182,47 @@ def _input_size(card: ModelCard) -> tuple[int, int]:
 # ----------------------------------------------------------------------------------------------- class_logits
 
 
-class ClassMaps(NamedTuple):
-    """Resampled logits at the image size: planes[c] [H, W] float32, label = argmax_c [H, W], top = max_c."""
-
-    planes: list[np.ndarray]
-    label: np.ndarray
-    top: np.ndarray
-
-    def prob(self) -> np.ndarray:
-        """Softmax probability of the winning class, 1 / sum_k exp(l_k - l_label), [H, W] float32."""
-        total = np.zeros_like(self.top)
-        for plane in self.planes:
-            total += cv2.exp(cv2.subtract(plane, self.top))
-        return 1.0 / total
+STRIP_ROWS = 32  # class_maps works in bands of image rows so that the C resampled planes stay in cache
 
 
-def class_maps(logits: np.ndarray, resized: Resized, input_size: tuple[int, int]) -> ClassMaps:
-    """Logits [C, h, w] -> their bilinear samples at the image pixels, the argmax label and the max.
+def class_maps(logits: np.ndarray, resized: Resized,
+               input_size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """Logits [C, h, w] -> (label [H, W], prob [H, W] float32) at the image size: the logits l are resampled
+    bilinearly at the image pixels (`image_affine`), label = argmax_c l_c and prob = its softmax probability
+    1 / sum_k exp(l_k - l_label).
 
-    One channel plane at a time: planar maps keep every step a contiguous vector operation."""
+    Band by band of STRIP_ROWS image rows, one channel plane at a time: the full-size [C, H, W] planes are
+    never made (memory traffic, not arithmetic, is what this step costs)."""
     C, h, w = logits.shape
     M = image_affine((w, h), resized, input_size)
-    planes = [_warp(np.ascontiguousarray(logits[c], dtype=np.float32), M, resized) for c in range(C)]
-    top = planes[0].copy()
-    label = np.zeros(top.shape, np.uint8 if C <= 256 else np.int32)
-    above = np.empty(top.shape, bool)
-    for c in range(1, C):
-        np.greater(planes[c], top, out=above)  # strict: ties go to the first class, as argmax
-        label[above] = c
-        np.maximum(top, planes[c], out=top)
-    return ClassMaps(planes, label, top)
+    H, W = resized.image_height, resized.image_width
+    src = [np.ascontiguousarray(logits[c], dtype=np.float32) for c in range(C)]
+    label = np.empty((H, W), np.uint8 if C <= 256 else np.int32)
+    prob = np.empty((H, W), np.float32)
+    planes = np.empty((C, STRIP_ROWS, W), np.float32)
+    top_buf, tmp_buf = np.empty((STRIP_ROWS, W), np.float32), np.empty((STRIP_ROWS, W), np.float32)
+    above_buf = np.empty((STRIP_ROWS, W), bool)
+    for y0 in range(0, H, STRIP_ROWS):
+        rows = min(STRIP_ROWS, H - y0)
+        band = M.copy()
+        band[:, 2] += M[:, 1] * y0  # the band's row v' is image row y0 + v'
+        for c in range(C):
+            cv2.warpAffine(src[c], band, (W, rows), dst=planes[c, :rows],
+                           flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REPLICATE)
+        top, tmp, above = top_buf[:rows], tmp_buf[:rows], above_buf[:rows]
+        lab, total = label[y0:y0 + rows], prob[y0:y0 + rows]
+        np.copyto(top, planes[0, :rows])
+        lab.fill(0)
+        for c in range(1, C):
+            np.greater(planes[c, :rows], top, out=above)  # strict: ties go to the first class, as argmax
+            lab[above] = c
+            np.maximum(top, planes[c, :rows], out=top)
+        total.fill(0.0)
+        for c in range(C):
+            np.subtract(planes[c, :rows], top, out=tmp)
+            total += cv2.exp(tmp, dst=tmp)
+        np.divide(1.0, total, out=total)
+    return label, prob
 
 
 def _detection(name, score, comp_roi, x, y, shape) -> Detection:
@@ -237,13 +248,12 @@ def decode_class_logits(outputs: dict[str, np.ndarray], card: ModelCard, resized
     if logits.ndim != 4 or logits.shape[0] != 1:
         raise QSRKError(f"{model}: class_logits: expected an output [1, C, h, w], got shape {logits.shape}")
     check_class_count(card, {"logits": logits.shape}, model)
-    maps = class_maps(logits[0], resized, _input_size(card))
-    label, shape, names = maps.label, maps.label.shape, card.classes
+    label, prob = class_maps(logits[0], resized, _input_size(card))
+    shape, names = label.shape, card.classes
     bg = names.index(card.background) if card.background is not None else -1
     min_area = max(card.min_area, 1)
     dets = []
     if card.instances == "one_per_class":
-        prob = maps.prob()
         count = np.bincount(label.ravel(), minlength=len(names))
         mean = np.bincount(label.ravel(), weights=prob.ravel(), minlength=len(names)) / np.maximum(count, 1)
         for c in np.flatnonzero((count >= min_area) & (mean >= card.score_threshold)):
@@ -260,7 +270,6 @@ def decode_class_logits(outputs: dict[str, np.ndarray], card: ModelCard, resized
     cand = cand[cand != 0] if bg >= 0 else cand  # blob label 0 is the background
     if len(cand) == 0:
         return []
-    prob = maps.prob()
     # per blob, vectorised: its best probability (no component inside it can score more) and its class range
     flat_blob, flat_label = blob.ravel(), label.ravel()
     best, lo, hi = np.zeros(n, np.float32), np.full(n, len(names), label.dtype), np.zeros(n, label.dtype)

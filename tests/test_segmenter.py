@@ -180,7 +180,7 @@ def brute_components(planes, classes, background, min_area, threshold):
 
 
 def test_class_logits_components_match_brute_force():
-    from perception.decoders import class_maps, decode_class_logits
+    from perception.decoders import class_maps, decode_class_logits, to_image
     rng = np.random.default_rng(7)
     classes = ["bg", "a", "b", "c"]
     card = card_from_dict({"convention": "class_logits", "input": {"width": 32, "height": 24},
@@ -190,7 +190,9 @@ def test_class_logits_components_match_brute_force():
         logits = np.kron(rng.normal(0, 2, (1, 4, 6, 8)), np.ones((1, 1, 4, 4))).astype(np.float32)
         logits[0, 0] += 1.0
         _, resized = preprocess(card, np.zeros((48, 64, 3), np.uint8))
-        planes = np.stack(class_maps(logits[0], resized, (32, 24)).planes)
+        planes = np.moveaxis(to_image(np.moveaxis(logits[0], 0, -1), resized, (32, 24)), -1, 0)
+        label, prob = class_maps(logits[0], resized, (32, 24))
+        np.testing.assert_array_equal(label, planes.argmax(axis=0))
         got = sorted(decode_class_logits({"logits": logits}, card, resized),
                      key=lambda d: (d.class_name, np.flatnonzero(d.mask)[0]))
         ref = brute_components(planes, classes, "bg", 5, 0.4)
