@@ -18,3 +18,11 @@ def test_readme_links_resolve():
     readme = (DOCS.parent / "README.md").read_text()
     for link in re.findall(r"\]\((docs/[^)]+)\)", readme):
         assert (DOCS.parent / link).exists(), link
+
+
+def test_api_md_lists_every_public_perception_name():
+    import perception
+
+    text = (DOCS / "api.md").read_text()
+    missing = [n for n in perception.__all__ if f"`{n}" not in text]
+    assert not missing, f"docs/api.md lacks {missing}"
