@@ -163,12 +163,28 @@ def to_image(maps: np.ndarray, resized: Resized, input_size: tuple[int, int]) ->
                           axis=2)
 
 
-def _stack_to_masks(probs: np.ndarray, resized: Resized, input_size, threshold: float) -> np.ndarray:
-    """Probability maps [K, h, w] -> bool masks [K, H, W] at the image size (> threshold)."""
-    if len(probs) == 0:
-        return np.zeros((0, resized.image_height, resized.image_width), bool)
-    img = to_image(np.moveaxis(probs, 0, -1), resized, input_size)
-    return np.moveaxis(img.reshape(resized.image_height, resized.image_width, -1) > threshold, -1, 0)
+def mask_to_image(prob: np.ndarray, resized: Resized, input_size: tuple[int, int], threshold: float,
+                  box: np.ndarray | None = None) -> np.ndarray:
+    """A probability map [h, w] on a grid covering the input -> bool mask [H, W] of the image (> threshold).
+
+    With a box (x0, y0, x1, y1) in image pixels, only the pixels whose centre lies inside it
+    (x0 <= u + 1/2 < x1) are sampled and can be in the mask: the mask is cut to the box at full resolution, for
+    the cost of the box alone."""
+    H, W = resized.image_height, resized.image_width
+    mask = np.zeros((H, W), bool)
+    if box is None:
+        c0, r0, c1, r1 = 0, 0, W, H
+    else:
+        c0, c1 = (int(np.clip(np.ceil(t - 0.5), 0, W)) for t in (box[0], box[2]))
+        r0, r1 = (int(np.clip(np.ceil(t - 0.5), 0, H)) for t in (box[1], box[3]))
+    if c1 <= c0 or r1 <= r0:
+        return mask
+    M = image_affine((prob.shape[1], prob.shape[0]), resized, input_size)
+    M[:, 2] += M[:, 0] * c0 + M[:, 1] * r0  # the ROI's pixel (0, 0) is image pixel (c0, r0)
+    roi = cv2.warpAffine(np.ascontiguousarray(prob, dtype=np.float32), M, (c1 - c0, r1 - r0),
+                         flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REPLICATE)
+    mask[r0:r1, c0:c1] = roi > threshold
+    return mask
 
 
 def _sorted(dets: list[Detection]) -> list[Detection]:
@@ -361,15 +377,10 @@ def decode_yolo_seg(outputs: dict[str, np.ndarray], card: ModelCard, resized: Re
     Hp, Wp = protos.shape[2:]
     lin = pred[idx, 4 + nc:4 + nc + nm] @ protos[0].reshape(nm, -1).astype(np.float32, copy=False)
     probs = (1.0 / (1.0 + np.exp(-lin))).reshape(-1, Hp, Wp)
-    masks = _stack_to_masks(probs, resized, _input_size(card), card.mask_threshold)
     img_boxes = resized.to_image_boxes(boxes)
-    u, v = np.arange(resized.image_width) + 0.5, np.arange(resized.image_height) + 0.5
-    dets = []
-    for k, i in enumerate(idx):
-        x0, y0, x1, y1 = img_boxes[k]
-        mask = masks[k] & ((v >= y0) & (v < y1))[:, None] & ((u >= x0) & (u < x1))[None, :]
-        dets.append(Detection(card.classes[cls[i]], float(score[i]), mask, img_boxes[k]))
-    return _sorted(dets)
+    return _sorted([Detection(card.classes[cls[i]], float(score[i]), mask_to_image(
+        probs[k], resized, _input_size(card), card.mask_threshold, img_boxes[k]), img_boxes[k])
+        for k, i in enumerate(idx)])
 
 
 # --------------------------------------------------------------------------------------------------- maskrcnn
@@ -398,10 +409,10 @@ def decode_maskrcnn(outputs: dict[str, np.ndarray], card: ModelCard, resized: Re
     keep = np.flatnonzero(scores >= card.score_threshold)
     if card.background is not None:
         keep = keep[labels[keep] != card.classes.index(card.background)]
-    probs = masks[keep, 0].astype(np.float32, copy=False)
-    img_masks = _stack_to_masks(probs, resized, (masks.shape[3], masks.shape[2]), card.mask_threshold)
+    size = (masks.shape[3], masks.shape[2])  # the masks are at the input size
     img_boxes = resized.to_image_boxes(boxes[keep])
-    return _sorted([Detection(card.classes[labels[i]], float(scores[i]), img_masks[k], img_boxes[k])
+    return _sorted([Detection(card.classes[labels[i]], float(scores[i]),
+                              mask_to_image(masks[i, 0], resized, size, card.mask_threshold), img_boxes[k])
                     for k, i in enumerate(keep)])
 
 
