@@ -168,8 +168,8 @@ def mask_to_image(prob: np.ndarray, resized: Resized, input_size: tuple[int, int
     """A probability map [h, w] on a grid covering the input -> bool mask [H, W] of the image (> threshold).
 
     With a box (x0, y0, x1, y1) in image pixels, only the pixels whose centre lies inside it
-    (x0 <= u + 1/2 < x1) are sampled and can be in the mask: the mask is cut to the box at full resolution, for
-    the cost of the box alone."""
+    (x0 <= u + 1/2 < x1) are sampled and can be in the mask: the mask is cut to the box at full resolution,
+    for the cost of the box alone."""
     H, W = resized.image_height, resized.image_width
     mask = np.zeros((H, W), bool)
     if box is None:
