@@ -14,8 +14,8 @@ Every decoder is a pure function of the model's raw outputs, the card and the `R
 
 Mapping back to the image: image pixel (u, v) sits at input pixel (scale_x u + pad_x, scale_y v + pad_y)
 (`Resized`), and an output grid of size (w, h) covers the input (W_in, H_in) uniformly, so every output map is
-sampled once, bilinearly, at the image pixels' centres (`to_image`): one affine warp serves stretch, letterbox
-and any output stride.
+sampled once, bilinearly, at the image pixels' centres through one affine map (`image_affine`), which serves
+stretch, letterbox and any output stride alike.
 """
 
 from __future__ import annotations
@@ -288,7 +288,8 @@ def decode_class_logits(outputs: dict[str, np.ndarray], card: ModelCard, resized
         return []
     # per blob, vectorised: its best probability (no component inside it can score more) and its class range
     flat_blob, flat_label = blob.ravel(), label.ravel()
-    best, lo, hi = np.zeros(n, np.float32), np.full(n, len(names), label.dtype), np.zeros(n, label.dtype)
+    best, hi = np.zeros(n, np.float32), np.zeros(n, label.dtype)
+    lo = np.full(n, np.iinfo(label.dtype).max, label.dtype)
     np.maximum.at(best, flat_blob, prob.ravel())
     np.minimum.at(lo, flat_blob, flat_label)
     np.maximum.at(hi, flat_blob, flat_label)
@@ -349,10 +350,10 @@ def decode_yolo_seg(outputs: dict[str, np.ndarray], card: ModelCard, resized: Re
                     model: str = "<model>", max_candidates: int = 3000) -> list[Detection]:
     """YOLO-seg: best class per candidate, score >= threshold, per-class NMS, masks from the prototypes.
 
-    mask = sigmoid(coeffs @ protos) [Hp, Wp], sampled at the image pixels through the letterbox (`to_image`),
-    > card.mask_threshold, and cropped to the box there (pixel centres inside it): ultralytics' retina-mask
-    path. Cropping the prototypes first (its low-resolution path) would round the box's corners off by up to
-    one prototype pixel (stride 4 input pixels) after the bilinear upsampling."""
+    mask = sigmoid(coeffs @ protos) [Hp, Wp], sampled at the image pixels through the letterbox
+    (`mask_to_image`), > card.mask_threshold, and cropped to the box there (pixel centres inside it):
+    ultralytics' retina-mask path. Cropping the prototypes first (its low-resolution path) would round the
+    box's corners off by up to one prototype pixel (stride 4 input pixels) after the bilinear upsampling."""
     out0, protos = np.asarray(outputs["output0"]), np.asarray(outputs["output1"])
     if out0.ndim != 3 or out0.shape[0] != 1 or protos.ndim != 4 or protos.shape[0] != 1:
         raise QSRKError(f"{model}: yolo_seg: expected output0 [1, 4 + nc + 32, N] and output1 "
