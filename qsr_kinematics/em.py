@@ -28,6 +28,7 @@ from tqdm.auto import tqdm
 
 from . import emissions
 from .errors import QSRKError
+from .expected_counts import chunk_statistics
 from .inference import Engine, engine_for
 from .params import Params, full_covariance, group_config_shape
 from .priors import (
@@ -43,8 +44,6 @@ from .priors import (
     metric_moments,
 )
 from .spec import ModelSpec
-
-ROBUST_FLOOR = 1e-30  # probabilities floored in the log-space rerun so its adjoint stays finite
 
 
 class Chunk(NamedTuple):
@@ -137,62 +136,9 @@ def _pad_batch(chunk: Chunk, multiple: int, nvar: int):
 
 
 # ---- the E-step -------------------------------------------------------------------------------------------
-def _floor(x):
-    return jnp.maximum(x, ROBUST_FLOOR)
-
-
-def _estep_impl(engine: Engine, params: Params, metrics, lengths, labels, weights, centres, patterns, robust):
-    """Weighted expected statistics of one chunk (device arrays; see Stats)."""
-    spec = engine.spec
-    le = engine._scan_emissions(params, metrics, patterns, labels)
-
-    def objective(transitions, initial, le):
-        if robust:
-            transitions = tuple(_floor(t) for t in transitions)
-            initial = tuple(_floor(p) for p in initial)
-        p = params._replace(transitions=transitions, initial=initial)
-        _, logcs, under = engine._forward(p, le, lengths, keep="none", robust=robust)
-        ll = jnp.sum(logcs, axis=0)
-        return jnp.sum(weights * ll), (jnp.sum(weights * ll), under)
-
-    grads, (ll, under) = jax.grad(objective, argnums=(0, 1, 2), has_aux=True)(
-        tuple(params.transitions), tuple(params.initial), le)
-    g_trans, g_init, gamma = grads
-    trans_counts = tuple(t * g for t, g in zip(params.transitions, g_trans, strict=True))
-    init_counts = tuple(p * g for p, g in zip(params.initial, g_init, strict=True))
-    gamma = engine.from_carry(gamma, lead=1)  # [T, B, n_1..n_V]
-    t_len, b = gamma.shape[:2]
-    nvar = len(spec.variables)
-    x_tb = jnp.swapaxes(metrics, 0, 1)
-    groups = []
-    for g in range(len(spec.observations)):
-        given = engine.group_given_index[g]
-        others = tuple(2 + v for v in range(nvar) if v not in given)
-        gam = jnp.sum(gamma, axis=others) if others else gamma
-        kept = sorted(given)
-        gam = jnp.transpose(gam, (0, 1) + tuple(2 + kept.index(v) for v in given))
-        gam = gam.reshape(t_len * b, -1)
-        x = x_tb[..., engine.group_metric_index[g]].reshape(t_len * b, -1)
-        d = x.shape[-1]
-        observed = ~jnp.isnan(x)
-        xc = jnp.where(observed, x - centres[g], 0.0)
-        feats = jnp.concatenate([jnp.ones((x.shape[0], 1), x.dtype), xc,
-                                 (xc[:, :, None] * xc[:, None, :]).reshape(-1, d * d)], axis=-1)
-        pat = emissions.pattern_index(observed)
-        per = {}
-        for p in patterns[g]:
-            if p == 0:
-                continue
-            w = jnp.where((pat == p)[:, None], gam, 0.0)
-            s = w.T @ feats  # [S, 1 + d + d^2]
-            per[p] = (s[:, 0], s[:, 1:1 + d], s[:, 1 + d:].reshape(-1, d, d))
-        groups.append(per)
-    return init_counts, trans_counts, tuple(groups), ll, under
-
-
 @functools.lru_cache(maxsize=16)
 def _estep_jit(engine: Engine):
-    return jax.jit(functools.partial(_estep_impl, engine), static_argnames=("patterns", "robust"))
+    return jax.jit(functools.partial(chunk_statistics, engine), static_argnames=("patterns", "robust"))
 
 
 def _as_host(tree):

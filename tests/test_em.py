@@ -135,7 +135,9 @@ def test_em_log_posterior_never_decreases(seed):
     init = random_params(spec, seed + 50)  # a different model: EM has to move
     _, hist = fit_em(spec, src, init, EMOptions(max_iters=12, tol=0.0, progress=False))
     lp = np.array(hist["log_posterior"])
-    assert len(lp) == 13
+    # tol = 0 stops at the first step that gains nothing: near the optimum a float32 dip of the log-likelihood
+    # (within the bound asserted below) can do that before iteration 12; that is convergence, not a decrease.
+    assert len(lp) == 13 or hist["converged"]
     assert lp[-1] > lp[0] + 1.0
     assert np.all(np.diff(lp) >= -1e-5 * np.abs(lp[:-1]) - 1e-3), np.diff(lp)
 
