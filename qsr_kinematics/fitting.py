@@ -3,8 +3,10 @@
 methods: "supervised" (Dirichlet-smoothed counting, learning.fit_supervised), "em" (MAP-EM, semi-supervised
 whenever some label columns are present), "gradient" (optax on the marginal or conditional log-likelihood),
 "bayes" (NUTS over the CPTs with the engine's marginal likelihood; small data only).
-init: "thresholds" (fit_supervised on the deterministic calculi's labels of m1..m5), "labels" (fit_supervised on
-the data's own labels), "random" (random_params), or a Params. Restart r > 0 starts from random_params(seed + r);
+init: "thresholds" (fit_supervised on rule-based labels of m1..m5: QDC from m2, QTC from the rates with a dead
+zone fitted to them (calculi.dead_zone_from_rates), RCC-5 from m1, m2 and the rates (calculi.rcc_from_centre_
+distance: EQ, PP, PPi and PO told apart, not only DC / PO); true labels override them where present), "labels"
+(fit_supervised on the data's own labels), "random" (random_params), or a Params. Restart r > 0 starts from random_params(seed + r);
 the fit with the best log-posterior (objective) is kept.
 """
 
@@ -72,8 +74,8 @@ def _first_chunk(source: Callable[[], Iterable[Chunk]]) -> Chunk:
 
 
 def threshold_pseudo_labels(spec: ModelSpec, metrics: np.ndarray, seed: int = 0) -> np.ndarray:
-    """labels [B, T, V] from the deterministic calculi of m1..m5 for variables whose label column is rcc, qtc or
-    qdc (unknown or missing labels: -1); other variables get random labels (seeded)."""
+    """labels [B, T, V] from rules on m1..m5 for variables whose label column is rcc, qtc or qdc (unknown or
+    missing labels: -1; see the module docstring); other variables get random labels (seeded)."""
     cols = spec.metric_columns
     need = ("m1", "m2", "m3", "m4", "m5")
     if not all(m in cols for m in need):

@@ -1,6 +1,7 @@
 """Supervised fitting from labelled sequences: Dirichlet-smoothed counts and shrunk Gaussian moments.
 
-CPT row:  T_v(. | pa) = (N(pa, .) + a) / (N(pa) + a n_v) from steps where the child and its parents are labelled.
+CPT row:  T_v(. | pa) = (N(pa, .) + a) / (N(pa) + a n_v) from steps where the child and its parents are labelled
+(priors.map_transitions, shared with EM's M-step; optionally shrunk toward a back-off row, e.g. R' | R).
 Gaussian for configuration s of a group, from its complete rows (all group metrics observed):
   mean_s = (n_s xbar_s + k mu0_s) / (n_s + k),   cov_s = (S_s + k_c Sigma_w) / (n_s + k_c) + floor I
 where mu0_s is the additive back-off (global mean plus one main effect per given variable, fitted by least
@@ -21,14 +22,15 @@ from .params import (
     group_config_shape,
     initial_shapes,
     transition_shape,
-    transition_zero_masks,
 )
+from .priors import PriorOptions, map_initial, map_transitions
 from .spec import ModelSpec
 
 
 @dataclass(frozen=True)
 class SupervisedOptions:
     pseudo_count: float = 1.0       # Dirichlet pseudo-count a per CPT entry
+    backoff_strength: float = 0.0   # b: pseudo-counts of the back-off row (priors.map_transitions)
     mean_strength: float = 1.0      # k: pseudo-samples of the back-off mean
     cov_strength: float | None = None  # k_c, default d + 2 pseudo-samples of the pooled covariance
     covariance_floor: float = 1e-4  # added to every variance (metric units squared)
@@ -86,12 +88,10 @@ def fit_supervised(spec: ModelSpec, labels: np.ndarray, metrics: np.ndarray, len
     init_counts, trans_counts = count_statistics(spec, labels, lengths)
     if sum(c.sum() for c in trans_counts) == 0:
         raise QSRKError("fit: no labelled transitions (need sequences of at least 2 labelled steps)")
-    zero_masks = transition_zero_masks(spec)
-    initial = tuple(((c + opt.pseudo_count) / (c + opt.pseudo_count).sum()).astype(np.float32) for c in init_counts)
-    transitions = []
-    for c, mask in zip(trans_counts, zero_masks, strict=True):
-        a = (c + opt.pseudo_count) * mask
-        transitions.append((a / a.sum(-1, keepdims=True)).astype(np.float32))
+    # the CPT estimator EM's M-step uses too, so fully labelled EM is exactly this counting
+    cpt_prior = PriorOptions(pseudo_count=opt.pseudo_count, backoff_strength=opt.backoff_strength)
+    initial = tuple(t.astype(np.float32) for t in map_initial(spec, init_counts, cpt_prior))
+    transitions = [t.astype(np.float32) for t in map_transitions(spec, trans_counts, cpt_prior)]
     t_len = labels.shape[1]
     valid = np.arange(t_len)[None, :] < lengths[:, None]
     cols = spec.metric_columns

@@ -36,12 +36,15 @@ class PriorOptions:
     mean_strength: float = 0.01
     cov_strength: float = 1.0
     cov_scale: float = 1e-3
+    backoff_strength: float = 0.0  # b >= 0: pseudo-counts of a CPT row's back-off row (map_transitions)
 
     def __post_init__(self):
         for name in ("pseudo_count", "mean_strength", "cov_strength", "cov_scale"):
             value = getattr(self, name)
             if not np.isfinite(value) or value <= 0:
                 raise QSRKError(f"prior.{name}: expected a finite number > 0, got {value!r}")
+        if not np.isfinite(self.backoff_strength) or self.backoff_strength < 0:
+            raise QSRKError(f"prior.backoff_strength: expected a finite number >= 0, got {self.backoff_strength!r}")
 
 
 class GroupHyper(NamedTuple):
@@ -123,7 +126,27 @@ def map_initial(spec: ModelSpec, counts, prior: PriorOptions) -> tuple[np.ndarra
 
 
 def map_transitions(spec: ModelSpec, counts, prior: PriorOptions) -> tuple[np.ndarray, ...]:
-    return tuple(map_table(c, m, prior) for c, m in zip(counts, transition_zero_masks(spec), strict=True))
+    """CPTs from (expected) counts [*parents, n_v] per variable: the one estimator of fit_supervised and EM.
+
+    backoff_strength b = 0: the Dirichlet MAP (N + a) mask / sum. b > 0, for a variable that is its own parent
+    and has others: T(. | own, rest) = (N(own, rest, .) + a + b B(. | own)) mask / sum, with the back-off row
+    B(. | own) = map_table(N summed over the other parents), e.g. R' | R, Q shrunk toward R' | R, so a rarely
+    seen row keeps its variable's stickiness instead of being flattened by the uniform pseudo-counts. (An
+    empirical-Bayes prior: B follows the counts, so log_prior, which scores b = 0, is not what EM then climbs.)
+    """
+    out = []
+    for v, (c, mask) in enumerate(zip(counts, transition_zero_masks(spec), strict=True)):
+        c = np.asarray(c, dtype=np.float64)
+        var = spec.variables[v]
+        if prior.backoff_strength == 0 or var.name not in var.parents or len(var.parents) < 2:
+            out.append(map_table(c, mask, prior))
+            continue
+        own = var.parents.index(var.name)
+        rest = tuple(i for i in range(len(var.parents)) if i != own)
+        backoff = map_table(c.sum(rest, keepdims=True), None if mask is None else mask.max(rest, keepdims=True),
+                            prior)
+        out.append(map_table(c + prior.backoff_strength * backoff, mask, prior))
+    return tuple(out)
 
 
 def map_gaussian(kind: str, n: np.ndarray, ex: np.ndarray, exx: np.ndarray, hyper: GroupHyper,

@@ -15,12 +15,17 @@ metric signature it has in real RGB-D data and a model sampled here is identifia
   apart; what can is who moves: the contained object is the one being handled (a spoon in a pot, a cup in the
   sink) and the container the one that rarely moves, so in PP (the subject inside the object) the subject's
   rate m5 has 1.3 x the typical speed and the object's rate m4 0.7 x, and in PPi the converse.
-  A contact relation with D beyond very_close is physically inconsistent but reachable (R and D move
-  independently given Q); there m2 keeps the same offsets above the band's lower edge, so both stay readable.
-* QTC: each rate (q1 <- m5, q2 <- m4, q3 <- m3) has mean -RATE, 0 or +RATE for "-", "0", "+" and spread 0.08 m/s.
-* Dynamics: sticky rows; D follows the sign of q3 (x' = x + dt v); R: DC -> PO when approaching (q3 "-"),
-  PO -> DC when receding, PO -> PP when the subject moves in (q1 "-") and -> PPi when the object does (q2 "-"),
-  PP / PPi -> PO when receding, PP / PPi -> EQ when approaching and EQ -> PO when receding.
+  A contact relation with D beyond very_close needs large objects (PO) or is impossible (EQ), but the DBN
+  cannot forbid it (R and D move independently given Q); the dynamics below keep it rare (about 1 % of the
+  steps are EQ, PP or PPi beyond very_close), and there m2 keeps the same offsets above the band's lower edge.
+* QTC: each rate (q1 <- m5, q2 <- m4, q3 <- m3) has mean -RATE, 0 or +RATE for "-", "0", "+" and spread 0.08
+  m/s; since m3 ~ m4 + m5 to first order, triples whose q3 contradicts q1, q2 (e.g. "+,+,-") are rarely
+  entered or started in (13 of the 27 are consistent).
+* Dynamics: sticky rows, and R and D change by motion, hardly by jumps: D follows the sign of q3 (x' = x + dt v);
+  R: DC -> PO when approaching (q3 "-"; rare per step, as touching needs the objects close), PO -> DC when
+  receding (fast: contact ends as soon as the objects part), PO -> PP when the subject moves in (q1 "-") and
+  -> PPi when the object does (q2 "-"), PP / PPi -> PO when receding, PP / PPi -> EQ when approaching and
+  EQ -> PO when receding (weights RCC_MOVE_WEIGHTS).
 * Initial: a random joint table that rarely starts a contact relation beyond very_close.
 """
 
@@ -46,7 +51,7 @@ RATE = 0.3  # m/s: typical speed of an approaching / receding symbol in the sema
 METRIC_STD = {"m1": 0.05, "m2": 0.12, "m3": 0.08, "m4": 0.08, "m5": 0.08}
 CONTACT_SIZE = 0.3  # m: s, a typical sum of the two objects' half extents
 MIN_GAP = 0.1       # m: the smallest typical gap m1 of disconnected objects
-RCC_MOVE_WEIGHTS = {"touch": 0.5, "enter": 3.0, "match": 1.0, "release": 40.0, "leave": 30.0}
+RCC_MOVE_WEIGHTS = {"touch": 0.2, "enter": 3.0, "match": 1.0, "release": 40.0, "leave": 30.0}
 # RCC-5 contact relations: (m2 offset in units of s, m2 spread in m, m1 spread in m, (m5, m4) speed factors)
 CONTACT_SIGNATURE = {
     "PO": (0.8, 0.05, 0.005, (1.0, 1.0)),
@@ -68,6 +73,21 @@ def _qtc_symbols(label: str) -> tuple[str, str, str] | None:
     if label in QTC_SYMBOLS:  # one-symbol QTC: the distance symbol
         return ("0", "0", label)
     return None
+
+
+def _qtc_consistent(labels: tuple[str, ...]) -> np.ndarray:
+    """[n] bool: QTC triples whose q3 can follow from q1, q2 (m3 ~ m4 + m5 to first order: "+,+" recede, "-,0"
+    approach, only "+,-" / "-,+" leave q3 free); labels that are not triples count as consistent."""
+    sign = {"-": -1, "0": 0, "+": 1}
+    out = []
+    for label in labels:
+        sym = label.split(",")
+        if len(sym) != 3 or not all(x in sign for x in sym):
+            out.append(True)
+            continue
+        a, b, c = (sign[x] for x in sym)
+        out.append(a * b < 0 or c == int(np.sign(a + b)))
+    return np.array(out)
 
 
 def _qdc_band(labels: tuple[str, ...], label: str) -> tuple[float, float]:
@@ -110,7 +130,10 @@ def _transition_prior(spec: ModelSpec, v: int, parent_config: tuple[int, ...]) -
     """Dirichlet concentration of one CPT row: sticky, with kinematic drift from a QTC parent."""
     var = spec.variables[v]
     n = len(var.labels)
-    alpha = np.full(n, 0.02 if _calculus(spec, v) in ("rcc", "qdc") else 0.3)  # few jumps but by motion
+    # RCC and QDC change by motion (below), hardly by jumps; a jump into contact would mostly land far apart
+    alpha = np.full(n, {"rcc": 0.002, "qdc": 0.02}.get(_calculus(spec, v), 0.3))
+    if _calculus(spec, v) == "qtc":  # hardly ever into a triple whose distance symbol contradicts q1, q2
+        alpha = np.where(_qtc_consistent(var.labels), alpha, 0.01)
     parents = [spec.index(p) for p in var.parents]
     cfg = dict(zip(parents, parent_config, strict=True))
     own = cfg.get(v)
@@ -145,20 +168,27 @@ def _rcc_moves(rel: str, q1: str, q2: str, q3: str) -> list[tuple[str, float]]:
 
 
 def _initial_prior(spec: ModelSpec, shape: tuple[int, ...]) -> np.ndarray:
-    """Dirichlet concentration of the joint initial table: a contact relation beyond very_close is rare."""
+    """Dirichlet concentration of the joint initial table: rarely a contradictory QTC triple, rarely a contact
+    relation beyond very_close."""
     alpha = np.ones(shape)
-    rcc = next((v for v in range(len(spec.variables)) if _calculus(spec, v) == "rcc"), None)
-    qdc = next((v for v in range(len(spec.variables)) if _calculus(spec, v) == "qdc"), None)
-    if spec.initial != "joint" or rcc is None or qdc is None:
+    if spec.initial != "joint":
         return alpha
-    contact = np.array([lab in CONTACT_SIGNATURE for lab in spec.variables[rcc].labels])
-    beyond = np.arange(len(spec.variables[qdc].labels)) > 0
-    shape_r = [1] * len(shape)
-    shape_r[rcc] = len(contact)
-    shape_d = [1] * len(shape)
-    shape_d[qdc] = len(beyond)
-    inconsistent = contact.reshape(shape_r) & beyond.reshape(shape_d)
-    return np.where(inconsistent, 0.05, alpha)
+    kinds = [_calculus(spec, v) for v in range(len(spec.variables))]
+
+    def along(v, values):  # values [n_v] broadcast along variable v's axis
+        index = [1] * len(shape)
+        index[v] = len(values)
+        return np.asarray(values).reshape(index)
+
+    if "qtc" in kinds:
+        q = kinds.index("qtc")
+        alpha = np.where(along(q, _qtc_consistent(spec.variables[q].labels)), alpha, 0.01)
+    if "rcc" in kinds and "qdc" in kinds:
+        r, d = kinds.index("rcc"), kinds.index("qdc")
+        contact = along(r, [lab in CONTACT_SIGNATURE for lab in spec.variables[r].labels])
+        beyond = along(d, np.arange(len(spec.variables[d].labels)) > 0)
+        alpha = np.where(contact & beyond, 0.01, alpha)
+    return alpha
 
 
 def _random_cov(rng, std: np.ndarray) -> np.ndarray:

@@ -106,3 +106,20 @@ def _marginal_backoff(xs, ls, shape):
             idx[i] = lab
             out[tuple(idx)] += xs[ls[:, i] == lab].mean(0) - mu0
     return out
+
+
+def test_sampled_dynamics_keep_relations_physical():
+    """QTC triples whose distance symbol contradicts q1, q2 and contact far apart are rare; D follows q3."""
+    from qsr_kinematics.sampling import _qtc_consistent
+
+    spec = qsrnet()
+    qtc = spec.variables[1].labels
+    consistent = _qtc_consistent(qtc)
+    assert consistent.sum() == 13 and not consistent[qtc.index("+,+,-")] and consistent[qtc.index("+,-,-")]
+    labels, _, _ = sample(spec, random_params(spec, 1), 200, 60, seed=0)
+    r, q, d = labels[..., 0], labels[..., 1], labels[..., 2]
+    assert np.mean(consistent[q]) > 0.9
+    assert np.mean((r >= 2) & (d > 0)) < 0.03  # EQ, PP, PPi beyond very_close
+    step = np.diff(d, axis=1)
+    q3 = np.array([lab[-1] for lab in qtc])[q[:, :-1]]
+    assert (step[q3 == "+"] >= 0).mean() > 0.95 and (step[q3 == "-"] <= 0).mean() > 0.95

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from qsr_kinematics.errors import QSRKError
-from qsr_kinematics.learning import fit_supervised
+from qsr_kinematics.learning import SupervisedOptions, fit_supervised
 from qsr_kinematics.model_io import Model
 from qsr_kinematics.pipeline import evaluate, fit, predict, sample_tracks, thresholds_predict
 from qsr_kinematics.sampling import random_params, sample
@@ -66,3 +66,49 @@ def test_evaluate_is_per_pair_then_averaged():
     # pair (a, o): 1/2 correct; pair (b, o): 1/1 (the unlabelled step is not scored) -> mean 75 %
     assert evaluate(pred, truth) == {"rcc": 75.0}
     assert evaluate(pred.iloc[:1], truth)["rcc"] == pytest.approx(100 * (0.5 + 0) / 2)
+
+
+def test_cpt_backoff_shrinks_rows_toward_the_own_parent_row():
+    from specs import small_dbn
+
+    from qsr_kinematics.priors import PriorOptions, map_table, map_transitions
+
+    spec = small_dbn("full")  # R | R, Q (3 x 3 -> 3);  Q | Q;  D | D, Q
+    rng = np.random.default_rng(0)
+    counts = [rng.integers(0, 6, size=(3, 3, 3)).astype(float), rng.integers(0, 6, size=(3, 3)).astype(float),
+              rng.integers(0, 6, size=(2, 3, 2)).astype(float)]
+    a, b = 0.5, 3.0
+    plain = map_transitions(spec, counts, PriorOptions(pseudo_count=a))
+    shrunk = map_transitions(spec, counts, PriorOptions(pseudo_count=a, backoff_strength=b))
+    for c, p in zip(counts, plain, strict=True):
+        np.testing.assert_allclose(p, map_table(c, None, PriorOptions(pseudo_count=a)))
+    np.testing.assert_allclose(shrunk[1], plain[1])  # Q has no other parent: nothing to back off to
+    for v in (0, 2):  # own parent first: R | R, Q and D | D, Q
+        c = counts[v]
+        for own in range(c.shape[0]):
+            reduced = c[own].sum(0)  # N(own, .) summed over Q
+            backoff = (reduced + a) / (reduced + a).sum()
+            for q in range(c.shape[1]):
+                row = c[own, q] + a + b * backoff
+                np.testing.assert_allclose(shrunk[v][own, q], row / row.sum(), rtol=1e-12)
+
+
+def test_cpt_backoff_recovers_sticky_rows_from_little_data():
+    spec = qsrnet()
+    truth = random_params(spec, 0)
+    labels, x, _ = sample(spec, truth, 5, 40, seed=1)
+    visits, _, _ = sample(spec, truth, 100, 60, seed=5)
+    prev = visits[:, :-1].reshape(-1, 3)
+
+    def weighted_tv(params, v):
+        parents = [spec.index(p) for p in spec.variables[v].parents]
+        shape = [spec.sizes[u] for u in parents]
+        w = np.bincount(np.ravel_multi_index(tuple(prev[:, u] for u in parents), shape), minlength=np.prod(shape))
+        f, t = (np.asarray(p.transitions[v]).reshape(len(w), -1) for p in (params, truth))
+        return float(np.sum(w * 0.5 * np.abs(f - t).sum(-1)) / w.sum())
+
+    plain, _ = fit_supervised(spec, labels, x, np.full(5, 40))
+    shrunk, _ = fit_supervised(spec, labels, x, np.full(5, 40), SupervisedOptions(backoff_strength=10.0))
+    for v in (0, 2):  # R' | R, Q and D' | D, Q: 200 transitions for 135 rows
+        assert weighted_tv(shrunk, v) < 0.75 * weighted_tv(plain, v)
+    np.testing.assert_allclose(shrunk.transitions[1], plain.transitions[1])
