@@ -49,12 +49,6 @@ jax.tree_util.register_pytree_node(
 )
 
 
-def _he_conv(key, k: int, c_in: int, c_out: int) -> Conv:
-    """He-normal weights (variance 2 / fan_in, right for ReLU without normalisation), zero bias."""
-    std = np.sqrt(2.0 / (k * k * c_in))
-    return Conv(jax.random.normal(key, (k, k, c_in, c_out), jnp.float32) * std, jnp.zeros((c_out,), jnp.float32))
-
-
 def init_segnet(key, in_channels: int, n_classes: int, widths=DEFAULT_WIDTHS, stem_stride: int = 2) -> SegNetParams:
     """Random parameters for `len(widths)` levels (>= 1) of widths[l] channels."""
     widths = tuple(int(w) for w in widths)
@@ -64,16 +58,25 @@ def init_segnet(key, in_channels: int, n_classes: int, widths=DEFAULT_WIDTHS, st
         raise QSRKError(f"stem_stride: expected 1 or 2, got {stem_stride!r}")
     if in_channels < 1 or n_classes < 1:
         raise QSRKError(f"in_channels, n_classes: expected >= 1, got {in_channels}, {n_classes}")
-    keys = iter(jax.random.split(key, 3 * len(widths) + 1))
-    encoder, c = [], in_channels
+    shapes, c = [], in_channels  # encoder level by level (conv_a, conv_b), then the decoder, then the head
     for w in widths:
-        encoder.append((_he_conv(next(keys), 3, c, w), _he_conv(next(keys), 3, w, w)))
+        shapes += [(3, 3, c, w), (3, 3, w, w)]
         c = w
-    decoder = [_he_conv(next(keys), 3, widths[lev + 1] + widths[lev], widths[lev])
-               for lev in range(len(widths) - 1)]
-    head = _he_conv(next(keys), 1, widths[0], n_classes)
+    shapes += [(3, 3, widths[lev + 1] + widths[lev], widths[lev]) for lev in range(len(widths) - 1)]
+    shapes.append((1, 1, widths[0], n_classes))
+    # one draw for all the weights, sliced: a jax.random call per shape compiles once per shape (slow on CPU)
+    z = np.asarray(jax.random.normal(key, (sum(int(np.prod(s)) for s in shapes),), jnp.float32))
+    convs, at = [], 0
+    for shape in shapes:
+        size = int(np.prod(shape))
+        std = np.sqrt(2.0 / np.prod(shape[:3]))  # He-normal: variance 2 / fan_in, right for ReLU, no norm layers
+        convs.append(Conv(jnp.asarray(z[at:at + size].reshape(shape) * std), jnp.zeros((shape[3],), jnp.float32)))
+        at += size
+    n = len(widths)
+    encoder = tuple((convs[2 * lev], convs[2 * lev + 1]) for lev in range(n))
+    head = convs[-1]
     head = Conv(head.w * 0.1, head.b)  # near-uniform class scores at the start
-    return SegNetParams(tuple(encoder), tuple(decoder), head, int(stem_stride))
+    return SegNetParams(encoder, tuple(convs[2 * n:-1]), head, int(stem_stride))
 
 
 def conv_nhwc(x: jax.Array, conv: Conv, stride: int = 1) -> jax.Array:
@@ -112,8 +115,12 @@ def apply_segnet(params: SegNetParams, x: jax.Array) -> jax.Array:
     x = jnp.asarray(x, jnp.float32)
     if x.ndim != 4 or x.shape[1] != params.encoder[0][0].w.shape[2]:
         raise QSRKError(f"segnet input: expected [B, {params.encoder[0][0].w.shape[2]}, H, W], got {x.shape}")
-    y = apply_segnet_nhwc(params, jnp.transpose(x, (0, 2, 3, 1)))
-    return jnp.transpose(y, (0, 3, 1, 2))
+    return _apply_nchw(params, x)
+
+
+@jax.jit
+def _apply_nchw(params: SegNetParams, x: jax.Array) -> jax.Array:
+    return jnp.transpose(apply_segnet_nhwc(params, jnp.transpose(x, (0, 2, 3, 1))), (0, 3, 1, 2))
 
 
 def widths_of(params: SegNetParams) -> tuple[int, ...]:

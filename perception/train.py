@@ -32,6 +32,7 @@ from tqdm import tqdm
 
 from qsr_kinematics.errors import QSRKError
 
+from .decoders import class_maps
 from .model_card import InputSpec, ModelCard, preprocess, save_card
 from .segnet import (
     DEFAULT_WIDTHS,
@@ -219,22 +220,16 @@ def confusion_iou(inter: np.ndarray, union: np.ndarray, classes) -> dict[str, fl
     return {c: (float(inter[i] / union[i]) if union[i] > 0 else float("nan")) for i, c in enumerate(classes)}
 
 
-def decode_labels(logits_chw: np.ndarray, width: int, height: int) -> np.ndarray:
-    """The class_logits decode: logits [C, h, w] -> bilinear resize to width x height -> argmax [H, W]."""
-    up = cv2.resize(np.ascontiguousarray(logits_chw.transpose(1, 2, 0)), (width, height),
-                    interpolation=cv2.INTER_LINEAR)
-    return np.argmax(up.reshape(height, width, -1), axis=-1)
-
-
 def evaluate(predict, videos: list[VideoFolder], card: ModelCard, every: int = 1, desc: str = "val"):
-    """Per-class IoU at the frames' own size: predict(x [1, C, h, w]) -> logits [C, h', w'] (numpy)."""
+    """Per-class IoU at the frames' own size after the runtime's class_logits decode (decoders.class_maps:
+    logits resampled bilinearly to the frame, argmax); predict(x [1, C, h, w]) -> logits [C, h', w'] (numpy)."""
     n = len(card.classes)
     inter, union = np.zeros(n), np.zeros(n)
     frames = [(v, k) for v in videos for k in range(0, len(v), every)]
     for v, k in tqdm(frames, desc=desc, unit="frame", leave=False):
         rgb, depth = v.frame(k)
-        x, _ = preprocess(card, rgb, depth, source=str(v.rgb_files[k]))
-        pred = decode_labels(predict(x), rgb.shape[1], rgb.shape[0])
+        x, resized = preprocess(card, rgb, depth, source=str(v.rgb_files[k]))
+        pred, _ = class_maps(predict(x), resized, (card.input.width, card.input.height))  # the runtime's decode
         true = labels(v, k, n)
         for c in range(n):
             p, t = pred == c, true == c

@@ -14,6 +14,7 @@ import pytest
 from perception import train as T
 from perception.model_card import load_card, preprocess
 from perception.onnx_export import export_segnet, segnet_graph  # needs onnx: the dev and train extras
+from perception.segmenter import Segmenter
 from perception.segnet import apply_segnet, init_segnet, params_from_arrays, params_to_arrays
 from qsr_kinematics.errors import QSRKError
 
@@ -47,7 +48,7 @@ def test_onnx_matches_apply_segnet(widths, stride, c_in, n_classes, height, widt
 
 def test_upsample2_linear_is_the_bilinear_resize():
     x = np.random.default_rng(0).standard_normal((2, 7, 9, 5)).astype(np.float32)
-    up = np.asarray(T.upsample2_linear(T.upsample2_linear(jnp.asarray(x), 1), 2))
+    up = np.asarray(jax.jit(lambda v: T.upsample2_linear(T.upsample2_linear(v, 1), 2))(x))
     for b in range(2):
         ref = cv2.resize(x[b], (18, 14), interpolation=cv2.INTER_LINEAR)
         np.testing.assert_allclose(up[b], ref, atol=1e-5)
@@ -134,7 +135,8 @@ def test_smoke_end_to_end(tmp_path):
     sess = ort.InferenceSession(str(out), providers=["CPUExecutionProvider"])
     (logits,) = sess.run(None, {card.input.name: x})
     assert logits.shape == (1, 10, card.input.height // 2, card.input.width // 2)
-    assert T.decode_labels(logits[0], 160, 120).shape == (120, 160)
+    segments = Segmenter(out).segment(rgb, depth)  # the runtime reads the pair
+    assert all(d.class_name in T.CLASSES for d in segments)
 
 
 def test_bad_training_folder_names_it(tmp_path):
