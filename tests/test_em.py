@@ -2,18 +2,31 @@
 
 import itertools
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 import reference as ref
-from specs import ALL_SMALL, small_dbn
+from specs import ALL_SMALL, small_dbn, three_parents
 
 from qsr_kinematics import emissions
-from qsr_kinematics.em import EMOptions, array_source, estep, expected_moments, fit_em, mstep, prepare_source
+from qsr_kinematics.em import (
+    EMOptions,
+    _estep_jit,
+    array_source,
+    estep,
+    expected_moments,
+    fit_em,
+    mstep,
+    prepare_source,
+)
 from qsr_kinematics.errors import QSRKError
+from qsr_kinematics.inference import engine_for
 from qsr_kinematics.learning import SupervisedOptions, fit_supervised
 from qsr_kinematics.params import full_covariance, group_config_shape, transition_zero_masks, validate_params
 from qsr_kinematics.priors import PriorOptions
 from qsr_kinematics.sampling import random_params, sample
+from qsr_kinematics.spec import ModelSpec, ObservationGroup, Variable, qsrnet
 
 GENERATIVE = [s for s in ALL_SMALL if s.name != "custom"]  # custom scores no metric twice but has 'contain'
 
@@ -27,8 +40,9 @@ def _data(spec, seed, b=4, t=7, missing=True):
     return params, labels, m
 
 
-def _brute_stats(spec, params, metrics, lengths, centres):
-    """Dense float64: log-likelihood, initial counts, transition counts per variable, group pattern sums."""
+def _brute_stats(spec, params, metrics, lengths, centres, labels=None):
+    """Dense float64: log-likelihood, initial counts, transition counts per variable, group pattern sums
+    (labels [B, T, V], -1 = free, clamp variables: log 1[z_v = label] is added to the emissions)."""
     states, init, trans = ref.dense_model(spec, params)
     k = len(states)
     sizes = spec.sizes
@@ -41,6 +55,11 @@ def _brute_stats(spec, params, metrics, lengths, centres):
     for b in range(metrics.shape[0]):
         x = metrics[b, : lengths[b]].astype(float)
         ll = ref.emission_loglik(spec, params, states, x)
+        if labels is not None:
+            allowed = np.array([[all(lab[v] < 0 or lab[v] == z[v] for v in range(len(sizes))) for z in states]
+                                for lab in labels[b, : lengths[b]]])
+            with np.errstate(divide="ignore"):
+                ll = ll + np.log(allowed)
         t_len = len(x)
         alpha, beta, c, e, _ = ref.scaled_messages(init, trans, ll)
         ll_total += np.sum(np.log(c) + ll.max(1))
@@ -79,14 +98,8 @@ def _brute_stats(spec, params, metrics, lengths, centres):
     return ll_total, init_out, trans_counts, groups
 
 
-@pytest.mark.parametrize("spec", GENERATIVE, ids=lambda s: f"{s.name}-{s.observations[0].covariance}-{s.initial}")
-def test_estep_matches_brute_force(spec):
-    params, _, m = _data(spec, 3)
-    lengths = np.array([7, 5, 2, 7], np.int32)
-    src = array_source(m, lengths, batch_size=3)
-    prep = prepare_source(spec, src)
-    st = estep(spec, params, src, prep.centres, shard=False)
-    ll, init_c, trans_c, groups = _brute_stats(spec, params, m, lengths, prep.centres)
+def _assert_stats_equal(st, brute, rtol=1e-5):
+    ll, init_c, trans_c, groups = brute
     assert st.log_likelihood == pytest.approx(ll, rel=1e-5, abs=1e-3)
     for a, b in zip(st.initial, init_c, strict=True):
         np.testing.assert_allclose(a, b, atol=2e-4)
@@ -96,8 +109,155 @@ def test_estep_matches_brute_force(spec):
         assert set(ours) == set(theirs)
         for p in theirs:
             for a, b in zip(ours[p], theirs[p], strict=True):
-                np.testing.assert_allclose(a, b, atol=5e-4)
+                np.testing.assert_allclose(a, b, rtol=rtol, atol=5e-4)
+
+
+@pytest.mark.parametrize("spec", GENERATIVE, ids=lambda s: f"{s.name}-{s.observations[0].covariance}-{s.initial}")
+def test_estep_matches_brute_force(spec):
+    params, _, m = _data(spec, 3)
+    lengths = np.array([7, 5, 2, 7], np.int32)
+    src = array_source(m, lengths, batch_size=3)
+    prep = prepare_source(spec, src)
+    st = estep(spec, params, src, prep.centres, shard=False)
+    _assert_stats_equal(st, _brute_stats(spec, params, m, lengths, prep.centres))
     assert st.sequences == 4 and st.steps == int(lengths.sum())
+
+
+def _with_zero_rows(spec, params, seed):
+    """Exact zeros in every CPT outside any structural zero (a fitted model has them): the backward pass
+    divides by the prediction only where the filter holds mass."""
+    rng = np.random.default_rng(seed)
+    trans = []
+    for t in params.transitions:
+        t = np.array(t, np.float64)
+        cut = rng.random(t.shape) < 0.3
+        cut &= t < t.max(-1, keepdims=True)  # keep every row proper
+        t = np.where(cut, 0.0, t)
+        trans.append((t / t.sum(-1, keepdims=True)).astype(np.float32))
+    return params._replace(transitions=tuple(trans))
+
+
+def _no_zeros(params):
+    """Every transition and initial probability mixed with 10 % uniform: any label sequence is possible."""
+    trans = tuple((0.9 * np.asarray(t) + 0.1 / t.shape[-1]).astype(np.float32) for t in params.transitions)
+    init = tuple((0.9 * np.asarray(p) + 0.1 / np.asarray(p).size).astype(np.float32) for p in params.initial)
+    return params._replace(transitions=trans, initial=init)
+
+
+def independent_nine():
+    """Independent chains R(3), Q(9), D(2), one group per variable: a two-stage plan whose carry puts the batch
+    axis before Q (not minor), like the independent-HMM preset's."""
+    return ModelSpec(
+        "ind9",
+        (Variable("R", ("DC", "PO", "PP"), ("R",), "rcc"), Variable("Q", tuple("abcdefghi"), ("Q",), "qtc"),
+         Variable("D", ("near", "far"), ("D",), "qdc")),
+        (ObservationGroup("a", ("m1", "m2"), ("R",), "full"), ObservationGroup("b", ("m1", "m3"), ("Q",), "diag"),
+         ObservationGroup("c", ("m2",), ("D",), "spherical")),
+        initial="independent")
+
+
+@pytest.mark.parametrize("case", ["joint-zeros", "independent", "two-stage", "parentless"])
+def test_estep_labels_and_zero_transitions_match_brute_force(case):
+    """Clamped labels (semi-supervised evidence), padding, missing metrics, CPTs with exact zeros (sampled
+    cases), multi-stage plans and a batch axis that is not minor in the carry (random-data cases)."""
+    rng = np.random.default_rng(6)
+    b, t = 5, 8
+    if case in ("joint-zeros", "independent"):
+        spec = small_dbn("full", zeros=True) if case == "joint-zeros" else small_dbn("tied", "independent")
+        params = _with_zero_rows(spec, random_params(spec, 5), 5)
+        labels, m, _ = sample(spec, params, b, t, seed=106)
+    else:  # not generative (a metric scored twice, or 'contain'): any data, any labels (no zero rows)
+        spec = independent_nine() if case == "two-stage" else three_parents()
+        params = _no_zeros(random_params(spec, 5))
+        m = rng.normal(size=(b, t, len(spec.metric_columns))).astype(np.float32)
+        labels = np.stack([rng.integers(0, n, size=(b, t)) for n in spec.sizes], axis=-1)
+    m[rng.random(m.shape) < 0.15] = np.nan
+    labels = np.where(rng.random(labels.shape) < 0.3, labels, -1).astype(np.int32)
+    lengths = np.array([8, 3, 1, 8, 6], np.int32)
+    src = array_source(m, lengths, labels, batch_size=5)
+    prep = prepare_source(spec, src)
+    st = estep(spec, params, src, prep.centres, shard=False)
+    _assert_stats_equal(st, _brute_stats(spec, params, m, lengths, prep.centres, labels))
+
+
+def test_estep_underflowing_step_matches_brute_force():
+    """At t = 2 only R = PP explains m1 = 40 m, but the model predicts PP with probability 1e-32: the fast
+    pass underflows (flagged), the log-space rerun gives the exact statistics (ratios up to 1e32 inside)."""
+    spec = ALL_SMALL[0]  # R(DC, PO, PP) | R, Q; group (m1, m2) | R, D
+    params = random_params(spec, 2)
+    t_r = np.array(params.transitions[0], np.float64)
+    t_r[:2, :, 2] = 1e-32
+    t_r[:2, :, :2] /= t_r[:2, :, :2].sum(-1, keepdims=True) / (1 - 1e-32)
+    init = np.array(params.initial[0], np.float64)
+    init[2] = 1e-32
+    init /= init.sum()
+    obs = params.observations[0]
+    cov = np.array(obs.cov)
+    cov[2] *= 1e4  # PP's m1, m2 spread: the only configuration within reach of 40 m
+    params = params._replace(transitions=(t_r.astype(np.float32),) + params.transitions[1:],
+                             initial=(init.astype(np.float32),),
+                             observations=(obs._replace(cov=cov),) + params.observations[1:])
+    x = np.full((2, 5, 3), np.nan, dtype=np.float32)
+    x[:, :, 0] = [0.1, 0.1, 40.0, 0.1, 0.1]
+    x[:, :, 1] = 0.5
+    x[1, :, 2] = 0.2
+    lengths = np.array([5, 4], np.int32)
+    src = array_source(x, lengths)
+    prep = prepare_source(spec, src)
+    engine = engine_for(spec)
+    mp, lp, patterns = engine.prepare(x, lengths)
+    labels = engine.prepare_labels(np.full((2, 5, 3), -1, np.int32), mp.shape[:2])
+    fast = _estep_jit(engine)(params, mp, lp, labels, np.ones(2, np.float32), prep.centres, patterns=patterns,
+                              robust=False)
+    assert bool(fast[-1])
+    st = estep(spec, params, src, prep.centres, shard=False)
+    # float32 rounds le ~ -3000 nats at the 40 m step by ~2e-4, so posteriors there are good to ~1e-4
+    _assert_stats_equal(st, _brute_stats(spec, params, x, lengths, prep.centres), rtol=1e-4)
+
+
+def test_estep_qsrnet_matches_gradient_and_smoother():
+    """The 675-state preset (fused two-CPT stage, then Q), too large for the dense reference: transition counts
+    equal T dL/dT by reverse mode through the engine's log-likelihood, initial and group statistics follow
+    from the engine's smoothed joint marginals."""
+    spec = qsrnet()
+    params, _, m = _data(spec, 4, b=3, t=6)
+    params = _no_zeros(params)  # reverse mode through the filter needs them (0 * inf)
+    lengths = np.array([6, 4, 6], np.int32)
+    src = array_source(m, lengths)
+    prep = prepare_source(spec, src)
+    st = estep(spec, params, src, prep.centres, shard=False)
+    engine = engine_for(spec)
+    mp, lp, patterns = engine.prepare(m, lengths)
+
+    def total_ll(transitions):
+        p = params._replace(transitions=transitions)
+        return jnp.sum(engine._log_likelihood_impl(p, mp, lp, None, patterns=patterns, robust=False)[0])
+
+    grads = jax.grad(total_ll)(tuple(jnp.asarray(t) for t in params.transitions))
+    for ours, t, g in zip(st.transitions, params.transitions, grads, strict=True):
+        np.testing.assert_allclose(ours, np.asarray(t) * np.asarray(g), atol=2e-4)
+    gamma = np.asarray(engine.smooth_joint(params, m, lengths), np.float64)  # [B, T, K]
+    gamma = gamma * (np.arange(6)[None, :] < lengths[:, None])[..., None]
+    init = gamma[:, 0].sum(0).reshape(spec.sizes)
+    if spec.initial == "joint":
+        np.testing.assert_allclose(st.initial[0], init, atol=2e-4)
+    else:
+        for v, counts in enumerate(st.initial):
+            np.testing.assert_allclose(counts, init.sum(tuple(u for u in range(3) if u != v)), atol=2e-4)
+    gamma = gamma.reshape((3, 6) + spec.sizes)
+    for g, group in enumerate(spec.observations):
+        given = [spec.index(n) for n in group.given]
+        gam = gamma.sum(tuple(2 + u for u in range(3) if u not in given)).reshape(3, 6, -1)
+        x = m[..., [spec.metric_columns.index(c) for c in group.metrics]].astype(np.float64)
+        observed = (np.arange(6)[None, :] < lengths[:, None])[..., None] & ~np.isnan(x)
+        xc = np.where(observed, x - prep.centres[g], 0.0)
+        pat = observed.astype(int) @ (2 ** np.arange(x.shape[-1]))
+        assert set(st.groups[g]) == set(np.unique(pat)) - {0}
+        for p, (n, s1, s2) in st.groups[g].items():
+            w = gam * (pat == p)[..., None]
+            np.testing.assert_allclose(n, w.sum((0, 1)), atol=2e-4)
+            np.testing.assert_allclose(s1, np.einsum("bts,btd->sd", w, xc), atol=1e-3)
+            np.testing.assert_allclose(s2, np.einsum("bts,btd,bte->sde", w, xc, xc), atol=1e-3)
 
 
 def test_expected_moments_conditional_gaussian():
