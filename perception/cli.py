@@ -56,9 +56,9 @@ def register(subparsers) -> None:
                                     "labelled table, or a metric table (then --qsr-model or the thresholds); "
                                     "default: the video's own tracks.parquet labels when present")
     o.add_argument("--qsr-model", help="with --tracks: filter the metrics with this fitted model (.npz)")
-    o.add_argument("--show", nargs="+", default=["hand:bottle", "hand:refrigerator", "refrigerator:bottle"],
+    o.add_argument("--show", nargs="+", default=None,
                    help="pairs to list, as subject:object (default: hand:bottle hand:refrigerator "
-                        "refrigerator:bottle)")
+                        "refrigerator:bottle when they are among the pairs, else the first three pairs)")
     o.add_argument("--fps", type=float, default=None, help="frames per second of the output (default: the "
                                                             "video's, divided by --every)")
     o.add_argument("--every", type=int, default=1, help="keep every N-th frame (default 1)")
@@ -166,7 +166,11 @@ def run_overlay(args) -> int:
     video = Path(args.video)
     segmenter = _segmenter(args)
     pairs = _pairs(args, segmenter, [video])
-    show = _parse_show(args.show)
+    if args.show is None:
+        preferred = [("hand", "bottle"), ("hand", "refrigerator"), ("refrigerator", "bottle")]
+        show = [p for p in preferred if p in pairs.pairs] or list(pairs.pairs[:3])
+    else:
+        show = _parse_show(args.show)
     relations = _relations(args, video)
     times = camera_views(video)[0].times
     fps = args.fps or (1.0 / float(times[1] - times[0]) / args.every if len(times) > 1 else 1.0)
