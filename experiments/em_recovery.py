@@ -89,6 +89,9 @@ def main(argv=None):
     res["em_iterations"] = hist["iterations"]
     res["em_log_posterior_monotone"] = bool(np.all(np.diff(hist["log_posterior"]) >= -1e-6 * abs(
         hist["log_posterior"][0])))
+    # float32 E-steps: near convergence the log-posterior (~1e5) moves by its rounding noise
+    res["em_log_posterior_largest_drop"] = float(max(0.0, -np.min(np.diff(hist["log_posterior"]))))
+    res["em_log_posterior_total_gain"] = float(hist["log_posterior"][-1] - hist["log_posterior"][0])
     res["em_accuracy"] = viterbi_accuracy(spec, em, test_metrics, test_labels)
     res["em_cpt_tv"] = cpt_tv(spec, em, truth, labels)
     res["em_accuracy_gap_points"] = {k: res["true_model_accuracy"][k] - res["em_accuracy"][k]

@@ -5,7 +5,8 @@ whenever some label columns are present), "gradient" (optax on the marginal or c
 "bayes" (NUTS over the CPTs with the engine's marginal likelihood; small data only).
 init: "thresholds" (fit_supervised on rule-based labels of m1..m5: QDC from m2, QTC from the rates with a dead
 zone fitted to them (calculi.dead_zone_from_rates), RCC-5 from m1, m2 and the rates (calculi.rcc_from_centre_
-distance: EQ, PP, PPi and PO told apart, not only DC / PO); true labels override them where present), "labels"
+distance: EQ, PP, PPi and PO told apart, not only DC / PO; PP or PPi decided once per containment episode);
+true labels override them where present), "labels"
 (fit_supervised on the data's own labels), "random" (random_params), or a Params. Restart r > 0 starts from random_params(seed + r);
 the fit with the best log-posterior (objective) is kept.
 """
@@ -87,6 +88,8 @@ def threshold_pseudo_labels(spec: ModelSpec, metrics: np.ndarray, seed: int = 0)
     th = threshold_labels(flat, Thresholds(qtc_dead_zone=dead_zone_from_rates(flat[:, 2:5])))
     # m1 alone calls every contact PO; the centre distance and the rates also tell EQ, PP and PPi apart
     th["rcc"] = rcc_from_centre_distance(flat[:, 0], flat[:, 1], flat[:, 3], flat[:, 4])
+    th["rcc"] = _one_container_per_episode(th["rcc"].reshape(b, t_len), flat[:, 3].reshape(b, t_len),
+                                           flat[:, 4].reshape(b, t_len)).reshape(-1)
     rng = np.random.default_rng(seed)
     out = np.full((b, t_len, len(spec.variables)), -1, np.int32)
     for v, var in enumerate(spec.variables):
@@ -95,6 +98,25 @@ def threshold_pseudo_labels(spec: ModelSpec, metrics: np.ndarray, seed: int = 0)
             out[..., v] = np.array([lookup.get(s, -1) for s in th[var.label_column]], np.int32).reshape(b, t_len)
         else:
             out[..., v] = rng.integers(0, len(var.labels), size=(b, t_len))
+    return out
+
+
+def _one_container_per_episode(rcc: np.ndarray, m4: np.ndarray, m5: np.ndarray) -> np.ndarray:
+    """RCC labels [B, T] (object array) with each run of consecutive PP / PPi steps of a track relabelled as a
+    whole: PP when the subject's speed summed over the run, sum |m5|, is at least the object's, sum |m4|.
+
+    Containment lasts, and one object is the container throughout; step by step the two speeds are equal
+    (both noise) whenever neither object moves, so a per-step choice would flip at random within an episode.
+    """
+    inside = (rcc == "PP") | (rcc == "PPi")
+    if not inside.any():
+        return rcc
+    starts = inside & ~np.pad(inside, ((0, 0), (1, 0)))[:, :-1]  # a run starts at t = 0 or after a gap
+    run = np.cumsum(starts.reshape(-1)).reshape(rcc.shape) - 1
+    lead = np.nan_to_num(np.abs(m5)) - np.nan_to_num(np.abs(m4))
+    score = np.bincount(run[inside], weights=lead[inside], minlength=int(starts.sum()))
+    out = rcc.copy()
+    out[inside] = np.where(score[run[inside]] >= 0, "PP", "PPi")
     return out
 
 

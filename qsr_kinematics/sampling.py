@@ -16,16 +16,16 @@ metric signature it has in real RGB-D data and a model sampled here is identifia
   sink) and the container the one that rarely moves, so in PP (the subject inside the object) the subject's
   rate m5 has 1.3 x the typical speed and the object's rate m4 0.7 x, and in PPi the converse.
   A contact relation with D beyond very_close needs large objects (PO) or is impossible (EQ), but the DBN
-  cannot forbid it (R and D move independently given Q); the dynamics below keep it rare (about 1 % of the
-  steps are EQ, PP or PPi beyond very_close), and there m2 keeps the same offsets above the band's lower edge.
+  cannot forbid it (R and D move independently given Q); the dynamics below keep it rare (about 0.5 % of
+  the steps are EQ, PP or PPi beyond very_close), and there m2 keeps the same offsets above the band's lower edge.
 * QTC: each rate (q1 <- m5, q2 <- m4, q3 <- m3) has mean -RATE, 0 or +RATE for "-", "0", "+" and spread 0.08
   m/s; since m3 ~ m4 + m5 to first order, triples whose q3 contradicts q1, q2 (e.g. "+,+,-") are rarely
   entered or started in (13 of the 27 are consistent).
 * Dynamics: sticky rows, and R and D change by motion, hardly by jumps: D follows the sign of q3 (x' = x + dt v);
   R: DC -> PO when approaching (q3 "-"; rare per step, as touching needs the objects close), PO -> DC when
   receding (fast: contact ends as soon as the objects part), PO -> PP when the subject moves in (q1 "-") and
-  -> PPi when the object does (q2 "-"), PP / PPi -> PO when receding, PP / PPi -> EQ when approaching and
-  EQ -> PO when receding (weights RCC_MOVE_WEIGHTS).
+  -> PPi when the object does (q2 "-"), the other one still, PP / PPi -> PO when receding, PP / PPi -> EQ when
+  approaching and EQ -> PO when receding (weights RCC_MOVE_WEIGHTS).
 * Initial: a random joint table that rarely starts a contact relation beyond very_close.
 """
 
@@ -131,7 +131,7 @@ def _transition_prior(spec: ModelSpec, v: int, parent_config: tuple[int, ...]) -
     var = spec.variables[v]
     n = len(var.labels)
     # RCC and QDC change by motion (below), hardly by jumps; a jump into contact would mostly land far apart
-    alpha = np.full(n, {"rcc": 0.002, "qdc": 0.02}.get(_calculus(spec, v), 0.3))
+    alpha = np.full(n, {"rcc": 0.002, "qdc": 0.002}.get(_calculus(spec, v), 0.3))
     if _calculus(spec, v) == "qtc":  # hardly ever into a triple whose distance symbol contradicts q1, q2
         alpha = np.where(_qtc_consistent(var.labels), alpha, 0.01)
     parents = [spec.index(p) for p in var.parents]
@@ -159,7 +159,8 @@ def _rcc_moves(rel: str, q1: str, q2: str, q3: str) -> list[tuple[str, float]]:
     w = RCC_MOVE_WEIGHTS
     if q3 == "-":  # approaching: into contact, and the one moving in becomes the contained one
         return {"DC": [("PO", w["touch"])],
-                "PO": [("PP", w["enter"] if q1 == "-" else 0.0), ("PPi", w["enter"] if q2 == "-" else 0.0)],
+                "PO": [("PP", w["enter"] if (q1, q2) == ("-", "0") else 0.0),
+                       ("PPi", w["enter"] if (q1, q2) == ("0", "-") else 0.0)],
                 "PP": [("EQ", w["match"])], "PPi": [("EQ", w["match"])]}.get(rel, [])
     if q3 == "+":  # receding: out of containment, out of contact
         return {"PO": [("DC", w["release"])], "PP": [("PO", w["leave"])], "PPi": [("PO", w["leave"])],

@@ -123,3 +123,18 @@ def test_sampled_dynamics_keep_relations_physical():
     step = np.diff(d, axis=1)
     q3 = np.array([lab[-1] for lab in qtc])[q[:, :-1]]
     assert (step[q3 == "+"] >= 0).mean() > 0.95 and (step[q3 == "-"] <= 0).mean() > 0.95
+
+
+def test_init_decides_the_container_once_per_containment_episode():
+    from qsr_kinematics.fitting import _one_container_per_episode
+
+    rcc = np.array([["DC", "PP", "PPi", "PP", "PO", "PPi", "PP"],
+                    ["PP", "PPi", "DC", "PPi", "PPi", "EQ", "PP"]], dtype=object)
+    m5 = np.array([[0, 0.3, 0.01, 0.0, 0, 0.01, 0.0], [np.nan, 0.0, 0, 0.4, 0.0, 0, 0.0]])
+    m4 = np.array([[0, 0.0, 0.02, 0.05, 0, 0.30, 0.0], [np.nan, 0.1, 0, 0.0, 0.1, 0, 0.1]])
+    out = _one_container_per_episode(rcc, m4, m5)
+    # runs: (0, 1..3) subject leads -> PP; (0, 5..6) object leads -> PPi; (1, 0..1) object -> PPi;
+    # (1, 3..4) subject -> PP; (1, 6) object -> PPi; other relations unchanged
+    assert out.tolist() == [["DC", "PP", "PP", "PP", "PO", "PPi", "PPi"],
+                            ["PPi", "PPi", "DC", "PP", "PP", "EQ", "PPi"]]
+    assert _one_container_per_episode(rcc[:, :1], m4[:, :1], m5[:, :1]).tolist() == [["DC"], ["PP"]]

@@ -41,7 +41,7 @@ def test_kinematic_dbn_beats_the_ablation_and_thresholds_on_its_own_data():
     thr = evaluate(thresholds_predict(test), test)
     for c in ("rcc", "qtc", "qdc"):
         assert dbn[c] > ind[c] - 0.5 and dbn[c] > thr[c]
-    assert dbn["rcc"] > ind["rcc"] + 5  # the coupling to Q is what tells PO/PP/PPi/EQ apart here
+    assert dbn["rcc"] > ind["rcc"] + 5  # R' | R, Q: lasting containment, PP vs PPi by who moves (q1 / q2)
 
 
 def test_bad_input():
