@@ -120,17 +120,18 @@ def _mesh(shard: bool):
     return jax.sharding.Mesh(np.array(devices), ("batch",))
 
 
-def _pad_batch(chunk: Chunk, multiple: int, nvar: int):
-    """Pad the batch to a multiple of `multiple` with length-1, all-NaN, weight-0 sequences."""
+def _pad_batch(chunk: Chunk, multiple: int):
+    """Pad the batch to a multiple of `multiple` with length-1, all-NaN, weight-0 sequences (labels -1)."""
     b, t_len, m = chunk.metrics.shape
     pad = (-b) % multiple
-    labels = chunk.labels if chunk.labels is not None else np.full((b, t_len, nvar), -1, np.int32)
+    labels = chunk.labels
     weights = np.ones(b + pad, np.float32)
     if pad:
         weights[b:] = 0.0
         metrics = np.concatenate([chunk.metrics, np.full((pad, t_len, m), np.nan, np.float32)])
         lengths = np.concatenate([chunk.lengths, np.ones(pad, np.int32)])
-        labels = np.concatenate([labels, np.full((pad, t_len, nvar), -1, np.int32)])
+        if labels is not None:
+            labels = np.concatenate([labels, np.full((pad,) + np.shape(labels)[1:], -1, np.int32)])
         return Chunk(metrics, lengths, labels), weights
     return Chunk(chunk.metrics, chunk.lengths, labels), weights
 
@@ -152,15 +153,16 @@ def estep(spec: ModelSpec, params: Params, source: Callable[[], Iterable[Chunk]]
     fn = _estep_jit(engine)
     mesh = _mesh(shard)
     ndev = 1 if mesh is None else mesh.size
-    nvar = len(spec.variables)
     total = None
     ll_total, seqs, steps = 0.0, 0, 0
     centres = tuple(jnp.asarray(c, jnp.float32) for c in centres)
     for chunk in source():
         n_real = len(chunk.lengths)
-        chunk, weights = _pad_batch(chunk, ndev, nvar)
+        chunk, weights = _pad_batch(chunk, ndev)
         m, lengths, patterns = engine.prepare(chunk.metrics, chunk.lengths)
         labels = engine.prepare_labels(chunk.labels, m.shape[:2])
+        if labels is not None and not (np.asarray(chunk.labels) >= 0).any():
+            labels = None  # nothing clamped: skip the clamping potentials
         w = jnp.asarray(weights)
         if mesh is not None:
             sh = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("batch"))
