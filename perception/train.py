@@ -380,7 +380,7 @@ def parse_args(argv=None):
     ap.add_argument("--train", nargs="+", required=True, help="video folders or folders of them")
     ap.add_argument("--val", nargs="+", required=True, help="held-out video folders or folders of them")
     ap.add_argument("--out", required=True, help="the .onnx to write (its card: same name, .json)")
-    ap.add_argument("--epochs", type=int, default=40)
+    ap.add_argument("--epochs", type=int, default=12)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--smoke", action="store_true", help="a tiny network, 2 epochs of 2 steps: checks the pipeline")
     ap.add_argument("--minutes", type=float, default=None, help="stop after the epoch that passes this budget")
