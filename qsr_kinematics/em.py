@@ -1,12 +1,10 @@
-"""Batched EM (MAP) for any spec: exact E-step from the engine by differentiation, conjugate M-step.
+"""Batched EM (MAP) for any spec: exact E-step from the engine's filter and a backward pass, conjugate M-step.
 
-E-step. With L(T, pi, le) = sum_b w_b log p(m_b) computed by the engine's forward pass from the CPTs T_v, the
-initial table pi and the per-step emission log-likelihoods le [T, *carry]:
+E-step (expected_counts.py). With L = sum_b w_b log p(m_b): the engine's forward filter, then one backward scan
+whose per-step vjp of the factored predict yields, summed over batch and time,
     E[N_v(pa, v')] = T_v[pa, v'] dL/dT_v[pa, v']     (expected transition counts of each factor family)
-    E[N_1(z)]      = pi(z) dL/dpi(z)                  (expected initial counts)
-    gamma_t(z)     = dL/dle_t(z)                      (smoothed joint marginals, never stored as K x K)
-One forward scan and its reverse-mode adjoint; nothing K x K is formed. Per group, gamma is summed to the
-group's configurations and, per missingness pattern, turned into sums N, sum x, sum x x^T by one matrix product.
+and gamma_t = alpha_t beta_t (smoothed joint marginals, never a K x K array) for the initial counts and, per
+group and missingness pattern, the sums N, sum x, sum x x^T. Nothing K x K is formed.
 Missing metrics: the exact conditional-expectation M-step (E[x_mis | x_obs, s] and its covariance under the
 current parameters), so EM is exact and monotone also with the NaN rates at a track's first step.
 Labels [B, T, V] (-1 = free) clamp variables as evidence: full labels reduce EM to counting, none to plain EM.
