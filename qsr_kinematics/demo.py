@@ -2,11 +2,14 @@
 
 Part 1: sample labelled sequences from the qsrnet preset, fit the kinematic DBN and the independent-HMM
 comparison model, filter held-out sequences online, print accuracies.
-Part 2: the paper's kitchen scenario (SimKitchen, exact metrics from the geometry; perception is not yet in
-the loop): fit both models on set-A videos, filter held-out set-A and set-B videos, print accuracies.
+Part 2: the paper's kitchen scenario (SimKitchen, exact metrics from the geometry): fit both models on set-A
+videos, filter held-out set-A and set-B videos, print accuracies.
+Part 3: the whole QSRNet pipeline on RGB-D video: SimKitchen renders (640 x 480) -> the shipped ONNX segmenter ->
+tracked point clouds -> perceived m1..m5 -> both models fitted on perceived set-A videos, evaluated on held-out
+perceived set-A and set-B videos against the exact labels.
 
     python -m qsr_kinematics.demo [--train 200] [--test 100] [--steps 120] [--seed 0] [--out out/demo]
-                                  [--kitchen-videos 12] [--no-kitchen]
+                                  [--kitchen-videos 12] [--no-kitchen] [--perceive-videos 4] [--no-perception]
 """
 
 from __future__ import annotations
@@ -32,6 +35,10 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default="out/demo", help="folder for the tables and fitted models")
     ap.add_argument("--kitchen-videos", type=int, default=12, help="SimKitchen videos per object set (default 12)")
     ap.add_argument("--no-kitchen", action="store_true", help="skip part 2 (SimKitchen)")
+    ap.add_argument("--perceive-videos", type=int, default=4,
+                    help="part 3: rendered videos per object set (default 4: 3 to fit, 1 held out in set A)")
+    ap.add_argument("--perceive-duration", type=float, default=30.0, help="part 3: seconds per video (default 30)")
+    ap.add_argument("--no-perception", action="store_true", help="skip part 3 (perception)")
     args = ap.parse_args(argv)
     out = Path(args.out)
     t0 = time.perf_counter()
@@ -58,6 +65,8 @@ def main(argv=None) -> int:
     _table("Part 1: sequences sampled from a random qsrnet model", rows)
     if not args.no_kitchen:
         _kitchen(args, out, say)
+    if not args.no_perception:
+        _perceived(args, out, say)
     say("done")
     return 0
 
@@ -80,10 +89,9 @@ def _kitchen(args, out, say):
                                    object_set=object_set, width=160, height=120, progress=False)
         tables[object_set] = pd.read_parquet(summary["tracks"])
     say(f"generated {args.kitchen_videos} SimKitchen videos per object set (30 s at 4 Hz, 20 pairs) -> {out}")
-    a = tables["A"]
-    names = sorted(a["sequence"].unique())
+    names = sorted(tables["A"]["sequence"].unique())
     n_train = max(1, (2 * len(names)) // 3)
-    train, test_a = a[a["sequence"].isin(names[:n_train])], a[a["sequence"].isin(names[n_train:])]
+    train, test_a = _split(tables["A"], n_train)
     models = {"qsrnet (fitted DBN)": fit(qsrnet(), train), "independent HMMs (fitted)": fit(independent_hmms(),
                                                                                              train)}
     say(f"fitted both models on {n_train} set-A videos")
@@ -94,7 +102,42 @@ def _kitchen(args, out, say):
         _table(f"Part 2: SimKitchen exact metrics, {label}", rows)
     print("QTC and QDC ground truth are the calculi's thresholds applied to these exact metrics, so the baseline\n"
           "is exact there by construction; the models earn their keep on RCC (PPi/PP from m1 = 0 contacts) and on\n"
-          "noisy perceived metrics (the perception issue).\n")
+          "noisy perceived metrics (part 3).\n")
+
+
+def _split(table, n_train):
+    names = sorted(table["sequence"].unique())
+    return table[table["sequence"].isin(names[:n_train])], table[table["sequence"].isin(names[n_train:])]
+
+
+def _perceived(args, out, say):
+    from experiments.simkitchen import generate_dataset
+    from perception import load_default, pair_set, perceive
+
+    segmenter = load_default()
+    tables = {}
+    for object_set in ("A", "B"):
+        summary = generate_dataset(out / f"rgbd_{object_set}", videos=args.perceive_videos, seed=args.seed + 7,
+                                   object_set=object_set, duration=args.perceive_duration, progress=False)
+        say(f"rendered {args.perceive_videos} set-{object_set} RGB-D videos at 640 x 480 -> {out}/rgbd_{object_set}")
+        folders = [Path(summary["out_dir"]) / n for n in summary["names"]]
+        tables[object_set] = perceive(folders, pair_set(), segmenter, progress=False)
+        write_tracks(tables[object_set], out / f"perceived_{object_set}.parquet")
+        frames = int(tables[object_set].groupby("sequence")["frame"].nunique().sum())
+        say(f"perceived them ({frames} frames: segmenter -> tracks -> point clouds -> m1..m5) "
+            f"-> {out}/perceived_{object_set}.parquet")
+    n_train = max(1, args.perceive_videos - 1)
+    train, test_a = _split(tables["A"], n_train)
+    models = {"qsrnet (fitted DBN)": fit(qsrnet(), train),
+              "independent HMMs (fitted)": fit(independent_hmms(), train)}
+    say(f"fitted both models on {n_train} perceived set-A videos")
+    for label, test in ((f"held-out set A ({args.perceive_videos - n_train} videos)", test_a),
+                        (f"set B ({args.perceive_videos} videos)", tables["B"])):
+        if test.empty:
+            continue
+        rows = {name: evaluate(predict(m, test, "filter"), test) for name, m in models.items()}
+        rows["thresholds baseline"] = evaluate(thresholds_predict(test), test)
+        _table(f"Part 3: perceived metrics (ONNX segmenter + point clouds), {label}", rows)
 
 
 if __name__ == "__main__":
