@@ -41,7 +41,8 @@ def main():
                        (emissions, ["features", "pattern_coefficients", "group_coefficients", "loglik_selected",
                                     "loglik_gathered", "group_loglik", "present_patterns"]),
                        (params, ["full_covariance", "transition_zero_masks", "state_zero_mask", "validate_params"]),
-                       (calculi, ["centre_rates", "qtc_from_rates", "qdc_from_distance", "rcc_from_metrics"]),
+                       (calculi, ["centre_rates", "qtc_from_rates", "qdc_from_distance", "rcc_from_metrics",
+                                  "rcc_from_centre_distance", "dead_zone_from_rates"]),
                        (tracks, ["TrackBatch", "KEY_COLUMNS"])):
         for n in names:
             o = getattr(mod, n)
