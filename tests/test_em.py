@@ -23,7 +23,13 @@ from qsr_kinematics.em import (
 from qsr_kinematics.errors import QSRKError
 from qsr_kinematics.inference import engine_for
 from qsr_kinematics.learning import SupervisedOptions, fit_supervised
-from qsr_kinematics.params import full_covariance, group_config_shape, transition_zero_masks, validate_params
+from qsr_kinematics.params import (
+    full_covariance,
+    group_config_shape,
+    state_zero_mask,
+    transition_zero_masks,
+    validate_params,
+)
 from qsr_kinematics.priors import PriorOptions
 from qsr_kinematics.sampling import random_params, sample
 from qsr_kinematics.spec import ModelSpec, ObservationGroup, Variable, qsrnet
@@ -137,10 +143,17 @@ def _with_zero_rows(spec, params, seed):
     return params._replace(transitions=tuple(trans))
 
 
-def _no_zeros(params):
-    """Every transition and initial probability mixed with 10 % uniform: any label sequence is possible."""
-    trans = tuple((0.9 * np.asarray(t) + 0.1 / t.shape[-1]).astype(np.float32) for t in params.transitions)
-    init = tuple((0.9 * np.asarray(p) + 0.1 / np.asarray(p).size).astype(np.float32) for p in params.initial)
+def _no_zeros(params, spec=None):
+    """Every transition and initial probability mixed with 10 % uniform over the entries the spec allows (its
+    structural zeros stay 0): any label sequence the spec allows is possible and the Dirichlet prior is finite."""
+    masks = transition_zero_masks(spec) if spec is not None else [np.ones(np.shape(t)) for t in params.transitions]
+    trans = tuple((0.9 * np.asarray(t) + 0.1 * k / k.sum(-1, keepdims=True)).astype(np.float32)
+                  for t, k in zip(params.transitions, masks, strict=True))
+    allowed = [np.ones(np.shape(p)) for p in params.initial]
+    if spec is not None and spec.initial == "joint":
+        allowed = [state_zero_mask(spec).reshape(np.shape(params.initial[0]))]
+    init = tuple((0.9 * np.asarray(p) + 0.1 * k / k.sum()).astype(np.float32)
+                 for p, k in zip(params.initial, allowed, strict=True))
     return params._replace(transitions=trans, initial=init)
 
 
@@ -307,7 +320,8 @@ def test_full_labels_reduce_to_counting():
     params, labels, m = _data(spec, 7, b=8, t=10, missing=False)
     src = array_source(m, None, labels, batch_size=8)
     prior = PriorOptions(pseudo_count=0.5)
-    fitted, hist = fit_em(spec, src, random_params(spec, 1), EMOptions(max_iters=3, tol=0.0, progress=False,
+    # init without exact zeros: random_params may draw them, and then the labelled paths are impossible
+    fitted, hist = fit_em(spec, src, _no_zeros(random_params(spec, 1), spec), EMOptions(max_iters=3, tol=0.0, progress=False,
                                                                        prior=prior))
     sup, _ = fit_supervised(spec, labels, m, np.full(8, 10), SupervisedOptions(pseudo_count=0.5))
     for a, b in zip(fitted.transitions, sup.transitions, strict=True):
