@@ -203,13 +203,21 @@ def _random_cov(rng, std: np.ndarray) -> np.ndarray:
     return corr * s[:, None] * s[None, :]
 
 
+PROBABILITY_FLOOR = 1e-6  # smallest probability of an allowed entry of a sampled table
+
+
+def _floored(p: np.ndarray) -> np.ndarray:
+    p = np.maximum(p, PROBABILITY_FLOOR)
+    return p / p.sum()
+
+
 def random_params(spec: ModelSpec, seed: int = 0) -> Params:
     """A random model that behaves like the calculi it names (rcc/qtc/qdc label columns); any spec works.
 
     Deterministic per seed; the metric signatures, dynamics and their physical reasons: the module docstring.
     """
     rng = np.random.default_rng(seed)
-    initial = tuple(rng.dirichlet(_initial_prior(spec, s).reshape(-1)).reshape(s).astype(np.float32)
+    initial = tuple(_floored(rng.dirichlet(_initial_prior(spec, s).reshape(-1))).reshape(s).astype(np.float32)
                     for s in initial_shapes(spec))
     zero_masks = transition_zero_masks(spec)
     transitions = []
@@ -217,7 +225,9 @@ def random_params(spec: ModelSpec, seed: int = 0) -> Params:
         shape = transition_shape(spec, v)
         table = np.empty(shape)
         for cfg in np.ndindex(*shape[:-1]):
-            row = rng.dirichlet(_transition_prior(spec, v, cfg)) * zero_masks[v][cfg]
+            # a floor: Dirichlet draws with small concentrations underflow to exact zeros, which would be
+            # structural zeros the spec does not declare (and -inf under the Dirichlet priors of learning)
+            row = np.maximum(rng.dirichlet(_transition_prior(spec, v, cfg)), PROBABILITY_FLOOR) * zero_masks[v][cfg]
             table[cfg] = row / row.sum()
         transitions.append(table.astype(np.float32))
     observations = []

@@ -107,10 +107,11 @@ def _brute_stats(spec, params, metrics, lengths, centres, labels=None):
 def _assert_stats_equal(st, brute, rtol=1e-5):
     ll, init_c, trans_c, groups = brute
     assert st.log_likelihood == pytest.approx(ll, rel=1e-5, abs=1e-3)
+    # float32 sums of posteriors against a float64 reference: a relative and an absolute slack
     for a, b in zip(st.initial, init_c, strict=True):
-        np.testing.assert_allclose(a, b, atol=2e-4)
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=2e-4)
     for a, b in zip(st.transitions, trans_c, strict=True):
-        np.testing.assert_allclose(a, b, atol=2e-4)
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=2e-4)
     for ours, theirs in zip(st.groups, groups, strict=True):
         assert set(ours) == set(theirs)
         for p in theirs:

@@ -33,8 +33,9 @@ def test_gradient_fit_increases_objective_and_stays_valid(objective):
     labels, m, _ = sample(spec, truth, 6, 10, seed=1)
     labels = np.where(np.random.default_rng(0).random(labels.shape) < 0.5, labels, -1).astype(np.int32)
     src = array_source(m, None, labels)
+    # the sampled contact metrics spread by millimetres: Adam steps of 0.05 overshoot them at first
     params, hist = fit_gradient(spec, src, random_params(spec, 3),
-                                GradientOptions(max_iters=15, learning_rate=0.05, objective=objective,
+                                GradientOptions(max_iters=15, learning_rate=0.01, objective=objective,
                                                 progress=False))
     obj = np.array(hist["objective"])
     assert hist["best_objective"] > obj[0] + 1.0
