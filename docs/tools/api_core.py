@@ -20,14 +20,19 @@ def first(o):
     return (inspect.getdoc(o) or "").split("\n")[0].replace("|", "/")
 
 
-def main():
-    print("## Core (`qsr_kinematics`)\n\n| name | signature | what it does |\n|---|---|---|")
-    for n in q.__all__:
-        o = getattr(q, n)
+def names_table(title, module, constant="the {} labels"):
+    """A markdown table of a module's public names (__all__): signature and first docstring line."""
+    print(f"## {title}\n\n| name | signature | what it does |\n|---|---|---|")
+    for n in module.__all__:
+        o = getattr(module, n)
         if inspect.isclass(o) or inspect.isfunction(o):
             print(f"| `{n}` | `{n}{sig(o)}` | {first(o)} |")
         else:
-            print(f"| `{n}` | constant | the {len(o)} labels |")
+            print(f"| `{n}` | constant | {constant.format(len(o))} |")
+
+
+def main():
+    names_table("Core (`qsr_kinematics`)", q)
     for cls, names in ((q.Engine, ["log_likelihood", "filter", "filter_joint", "smooth", "smooth_joint", "viterbi",
                                    "emission_log_likelihoods", "variable_marginals", "unravel", "initial_joint",
                                    "prepare", "prepare_labels", "to_carry", "from_carry"]),

@@ -3,25 +3,18 @@
     python docs/tools/api_perception.py > /tmp/perception.md
 """
 
-import inspect
 import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).parent))
 
-from api_core import first, sig  # noqa: E402
+from api_core import first, names_table, sig  # noqa: E402
 
 import perception as p  # noqa: E402
 
 
 def main():
-    print("## Perception (`perception`, docs/perception.md)\n\n| name | signature | what it does |\n|---|---|---|")
-    for n in p.__all__:
-        o = getattr(p, n)
-        if inspect.isclass(o) or inspect.isfunction(o):
-            print(f"| `{n}` | `{n}{sig(o)}` | {first(o)} |")
-        else:
-            print(f"| `{n}` | constant | {len(o)} entries |")
+    names_table("Perception (`perception`, docs/perception.md)", p, "{} entries")
     print("\n### `Segmenter` methods\n\n| method | what it does |\n|---|---|")
     for n in ("segment", "raw"):
         print(f"| `{n}{sig(getattr(p.Segmenter, n))}` | {first(getattr(p.Segmenter, n))} |")
