@@ -19,10 +19,13 @@ def test_online_equals_batch_filter_and_never_recompiles(spec):
     x[0, 0] = np.nan
     batch = engine_for(spec).filter(params, x)
     f = OnlineFilter(Model(spec, params), num_pairs=6)
+    # float32 both ways, in different layouts and orders: with metric spreads of millimetres the per-step
+    # normalisers span many orders of magnitude, so marginals agree to about 1e-4, not to the last bit
+    tol = 2e-4
     for t in range(15):
         out = f.step(x[:, t])
         for v, var in enumerate(spec.variables):
-            np.testing.assert_allclose(out.marginals[var.name], np.asarray(batch.marginals[v])[:, t], atol=5e-5)
+            np.testing.assert_allclose(out.marginals[var.name], np.asarray(batch.marginals[v])[:, t], atol=tol)
         labels = out.labels["rcc"]
         assert set(labels) <= set(spec.variables[0].labels)
         np.testing.assert_array_equal(labels, np.asarray(spec.variables[0].labels)[
@@ -30,7 +33,7 @@ def test_online_equals_batch_filter_and_never_recompiles(spec):
     # reset starts again from the initial distribution
     f.reset()
     again = f.step(x[:, 0])
-    np.testing.assert_allclose(again.marginals["R"], np.asarray(batch.marginals[0])[:, 0], atol=5e-5)
+    np.testing.assert_allclose(again.marginals["R"], np.asarray(batch.marginals[0])[:, 0], atol=tol)
     # the step functions were compiled once, ahead of time: feeding another shape is refused, not recompiled
     with pytest.raises(QSRKError, match="expected shape"):
         f.step(x[:3, 0])
