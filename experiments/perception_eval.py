@@ -17,6 +17,7 @@ each is generated when its folder is missing (`qsrk simulate --seed 0 --object-s
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import time
 from pathlib import Path
@@ -27,7 +28,7 @@ import pandas as pd
 from perception.pairs import pair_set
 from perception.perceive import perceive
 from perception.segmenter import Segmenter, default_model_path
-from perception.video import read_image
+from perception.video import VideoFolder, read_image
 
 METRICS = ("m1", "m2", "m3", "m4", "m5")
 TARGET_CLASSES = ("refrigerator", "dining_table", "bottle", "bowl", "apple", "cracker", "human", "hand")
@@ -68,14 +69,9 @@ class IoUSegmenter:
         return {c: self.inter[c] / self.union[c] if self.union[c] else float("nan") for c in self.classes}
 
 
-_NAMES: dict[Path, dict[int, str]] = {}
-
-
+@functools.cache
 def _names(video: Path) -> dict[int, str]:
-    if video not in _NAMES:
-        obj = json.loads((video / "objects.json").read_text())
-        _NAMES[video] = {int(e["id"]): e["name"] for e in obj["instances"]}
-    return _NAMES[video]
+    return VideoFolder(video).instance_names
 
 
 def metric_errors(perceived: pd.DataFrame, exact: pd.DataFrame) -> dict[str, dict[str, float]]:

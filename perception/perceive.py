@@ -70,7 +70,8 @@ def camera_views(path) -> list[VideoFolder]:
     return views
 
 
-def _labels(path: Path, frames: np.ndarray, times: np.ndarray) -> pd.DataFrame | None:
+def _labels(path: Path) -> tuple[str, pd.DataFrame] | None:
+    """The label columns of <path>/tracks.parquet with their row key ("frame", else "t"), or None."""
     gt = path / "tracks.parquet"
     if not gt.is_file():
         return None
@@ -79,7 +80,7 @@ def _labels(path: Path, frames: np.ndarray, times: np.ndarray) -> pd.DataFrame |
     if not cols:
         return None
     key = "frame" if "frame" in df.columns else "t"
-    return df[[key, "subject", "object", *cols]]
+    return key, df[[key, "subject", "object", *cols]]
 
 
 class TrackedFrame(NamedTuple):
@@ -132,15 +133,17 @@ def frame_metrics(views: list[VideoFolder], frame: list[TrackedFrame], pairs: Pa
 
 
 def perceive_video(path, pairs: PairSet, segmenter=None, options: PerceptionOptions | None = None,
-                   progress: Callable[[int], None] | None = None) -> pd.DataFrame:
+                   progress: Callable[[int], None] | None = None,
+                   views: list[VideoFolder] | None = None) -> pd.DataFrame:
     """The metric-track table of one video folder (one or several cameras); see the module docstring.
 
-    segmenter: a perception.segmenter.Segmenter, or None to read each camera's masks/ folder."""
+    segmenter: a perception.segmenter.Segmenter, or None to read each camera's masks/ folder;
+    views: the folder's `camera_views`, when the caller has opened them already."""
     options = options or PerceptionOptions()
     check_cloud_options(options.clouds)
     check_rate_options(options.rates)
     path = Path(path)
-    views = camera_views(path)
+    views = views if views is not None else camera_views(path)
     T = len(views[0])
     times = views[0].times
     names = pairs.names
@@ -167,9 +170,9 @@ def perceive_video(path, pairs: PairSet, segmenter=None, options: PerceptionOpti
         "m1": m1.reshape(-1),
         **{f"m{i + 2}": rates[:, :, i].reshape(-1) for i in range(4)},
     })
-    labels = _labels(path, np.arange(T), times)
-    if labels is not None:
-        key = "frame" if "frame" in labels.columns else "t"
+    found = _labels(path)
+    if found is not None:
+        key, labels = found
         df = df.merge(labels, on=[key, "subject", "object"], how="left", validate="one_to_one")
         for c in LABEL_COLUMNS:
             if c in df.columns:
@@ -195,7 +198,8 @@ def perceive(video_dirs: Sequence, pairs: PairSet | None = None, segmenter=None,
 
         bar = tqdm(total=sum(len(v[0]) for v in views), unit="frame", desc="perceive")
     try:
-        tables = [perceive_video(v, pairs, segmenter, options, bar.update if bar else None) for v in video_dirs]
+        tables = [perceive_video(v, pairs, segmenter, options, bar.update if bar else None, views=w)
+                  for v, w in zip(video_dirs, views, strict=True)]
     finally:
         if bar:
             bar.close()
