@@ -21,9 +21,11 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from qsr_kinematics.inference import engine_for  # noqa: E402
+from qsr_kinematics.inference import (
+    OnlineFilter,  # noqa: E402
+    engine_for,  # noqa: E402
+)
 from qsr_kinematics.model_io import Model  # noqa: E402
-from qsr_kinematics.online import OnlineFilter  # noqa: E402
 from qsr_kinematics.params import full_covariance  # noqa: E402
 from qsr_kinematics.sampling import random_params, sample  # noqa: E402
 from qsr_kinematics.spec import qsrnet  # noqa: E402

@@ -40,7 +40,7 @@ from qsr_kinematics.spec import qsrnet  # noqa: E402
 
 def viterbi_accuracy(spec, params, metrics, labels):
     eng = engine_for(spec)
-    path = np.asarray(eng.unravel(eng.viterbi(params, metrics)))
+    path = np.asarray(eng.unravel(eng.viterbi(params, metrics).states))
     return {v.name: float(100.0 * np.mean(path[..., i] == labels[..., i])) for i, v in enumerate(spec.variables)}
 
 

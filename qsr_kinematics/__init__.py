@@ -2,9 +2,8 @@
 
 from .calculi import QDC_LABELS, QTC27, RCC5, Thresholds, threshold_labels
 from .errors import QSRKError
-from .inference import Engine, FilterResult, engine_for
+from .inference import Engine, FilterResult, OnlineFilter, OnlineResult, engine_for
 from .model_io import Model, load_model, save_model
-from .online import OnlineFilter, OnlineResult
 from .params import Gaussian, Params
 from .pipeline import evaluate, fit, predict, sample_tracks, thresholds_predict
 from .sampling import random_params, sample

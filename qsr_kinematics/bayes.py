@@ -18,7 +18,7 @@ import numpyro.distributions as dist
 from numpyro.infer import MCMC, NUTS
 
 from .em import Chunk, EMOptions, Prepared, array_source, fit_em, prepare_source
-from .inference import engine_for
+from .inference import check_inputs, engine_for, log_likelihood
 from .params import Params, transition_zero_masks
 from .priors import PriorOptions, log_prior
 from .spec import ModelSpec
@@ -65,8 +65,7 @@ def fit_bayes(spec: ModelSpec, chunk: Chunk, init: Params, options: BayesOptions
     map_params, map_hist = fit_em(spec, source, init, EMOptions(opt.em_iters, opt.tol, len(chunk.lengths),
                                                                 opt.prior, False, False), prepared)
     engine = engine_for(spec)
-    m, lengths, patterns = engine.prepare(chunk.metrics, chunk.lengths)
-    labels = engine.prepare_labels(chunk.labels, m.shape[:2])
+    m, lengths, labels = check_inputs(engine, chunk.metrics, chunk.lengths, chunk.labels)
     masks = transition_zero_masks(spec)
     a = opt.prior.pseudo_count
     observations = jax.tree.map(jnp.asarray, map_params.observations)
@@ -81,7 +80,7 @@ def fit_bayes(spec: ModelSpec, chunk: Chunk, init: Params, options: BayesOptions
         for i, p in enumerate(initial):
             numpyro.deterministic(f"init_{i}", p)
         params = Params(initial, trans, observations)
-        ll, _ = engine._log_likelihood(params, m, lengths, labels, patterns=patterns, robust=False)
+        ll = log_likelihood(engine, params, m, lengths, labels)  # exact (log space) where float32 underflows
         numpyro.factor("loglik", jnp.sum(ll))
 
     # start the chain at the MAP CPTs

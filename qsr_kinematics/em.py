@@ -24,10 +24,9 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm.auto import tqdm
 
-from . import emissions
 from .errors import QSRKError
 from .expected_counts import chunk_statistics
-from .inference import Engine, engine_for
+from .inference import Engine, check_inputs, emissions, engine_for
 from .params import Params, full_covariance, group_config_shape
 from .priors import (
     GroupHyper,
@@ -154,11 +153,15 @@ def estep(spec: ModelSpec, params: Params, source: Callable[[], Iterable[Chunk]]
     total = None
     ll_total, seqs, steps = 0.0, 0, 0
     centres = tuple(jnp.asarray(c, jnp.float32) for c in centres)
+    seen = [set() for _ in spec.observations]  # patterns met so far: a new chunk recompiles only for new ones
     for chunk in source():
         n_real = len(chunk.lengths)
         chunk, weights = _pad_batch(chunk, ndev)
-        m, lengths, patterns = engine.prepare(chunk.metrics, chunk.lengths)
-        labels = engine.prepare_labels(chunk.labels, m.shape[:2])
+        m, lengths, labels = check_inputs(engine, chunk.metrics, chunk.lengths, chunk.labels)
+        host = np.asarray(m)
+        for g, idx in enumerate(engine.group_metric_index):
+            seen[g].update(emissions.present_patterns(host[..., idx]))
+        patterns = tuple(tuple(sorted(s)) for s in seen)
         if labels is not None and not (np.asarray(chunk.labels) >= 0).any():
             labels = None  # nothing clamped: skip the clamping potentials
         w = jnp.asarray(weights)

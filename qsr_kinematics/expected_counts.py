@@ -22,9 +22,8 @@ import string
 import jax
 import jax.numpy as jnp
 
-from . import emissions
-from .factored import stage_factors
-from .inference import Engine
+from .inference import Engine, emissions, messages
+from .inference.factored import stage_factors
 from .params import Params
 
 
@@ -93,19 +92,29 @@ def _initial_counts(engine: Engine, params: Params, gamma0):
 
 def chunk_statistics(engine: Engine, params: Params, metrics, lengths, labels, weights, centres, patterns,
                      robust: bool):
-    """Weighted expected statistics of one chunk: metrics [B, T, M] (prepared), lengths [B], labels [B, T, V]
-    or None, weights [B]. Returns (initial counts, transition counts [*parents, n_v] per variable, per group
-    {pattern: (N, S1, S2)}, sum_b w_b log p(m_b), underflowed)."""
+    """Weighted expected statistics of one chunk: metrics [B, T, M] (checked), lengths [B], labels [B, T, V]
+    or None, weights [B]; patterns: per group, the missingness patterns whose sums are kept. Returns (initial
+    counts, transition counts [*parents, n_v] per variable, per group {pattern: (N, S1, S2)},
+    sum_b w_b log p(m_b), underflowed). With robust, the forward pass runs in log space."""
     spec = engine.spec
-    le = engine._scan_emissions(params, metrics, patterns, labels)
-    alphas, logcs, under = engine._forward(params, le, lengths, keep="joint", robust=robust)
+    tables = engine.tables(params)
+    x = jnp.swapaxes(metrics, 0, 1)
+    valid = jnp.arange(x.shape[0])[:, None] < lengths[None, :]
+    lab = None if labels is None else jnp.swapaxes(labels, 0, 1)
+    if robust:
+        log_alphas, logcs, le = messages.forward_log(engine, tables, x, valid, lab, "joint")
+        alphas, le, under = engine.to_carry(jnp.exp(log_alphas), lead=1), engine.to_carry(le, lead=1), False
+    else:
+        alphas, logcs, under, le = messages.forward_linear(engine, tables, x, valid, lab, "joint")
     plan, schedule = engine.forward_plan, engine.forward_schedule
     factors, factors_vjp = jax.vjp(lambda tr: stage_factors(plan, spec, tr, schedule=schedule),
                                    tuple(params.transitions))
-    t_len = le.shape[0]
-    valid = jnp.arange(t_len)[:, None] < lengths[None, :]
+
+    def predict(f, alpha):  # N(z) is held fixed: the counts are those of the pairwise posterior
+        return engine.predict(tables._replace(factors=f), alpha)
+
     feats = group_features(engine, metrics, centres, patterns)
-    per_seq, sum_states = engine._per_sequence, engine._sum_states
+    per_seq, sum_states = engine.per_sequence, engine.sum_states
     ones = jnp.ones(le.shape[1:], le.dtype)  # beta after a sequence's last step
 
     def posterior(alpha, beta, valid_t):
@@ -113,7 +122,7 @@ def chunk_statistics(engine: Engine, params: Params, metrics, lengths, labels, w
         so that rounding cannot accumulate over long sequences)."""
         g = alpha * beta
         z = sum_states(g)
-        return g * per_seq(jnp.where(valid_t, weights / z, 0.0)), z
+        return g * per_seq(jnp.where(valid_t, weights / jnp.where(z > 0, z, 1.0), 0.0)), z
 
     def step(carry, xs):
         # Pair (t, t + 1): carry holds beta_t+1 and alpha_t+1.
@@ -123,8 +132,8 @@ def chunk_statistics(engine: Engine, params: Params, metrics, lengths, labels, w
         acc_g = jax.tree.map(jnp.add, acc_g, _group_sums(engine, gamma_next, feats_next))
         # r = alpha_t+1 / pred_t; 0 where the filter holds no mass (pred = 0: unreachable or masked states)
         r = jnp.where(alpha_next > 0, jnp.exp(le_next - per_seq(logc_next)), 0.0)
-        ct = jnp.where(per_seq(valid_next), r * beta_next * per_seq(weights / z), 0.0)
-        _, vjp = jax.vjp(engine._predict, factors, alpha_t)
+        ct = jnp.where(per_seq(valid_next), r * beta_next * per_seq(weights / jnp.where(z > 0, z, 1.0)), 0.0)
+        _, vjp = jax.vjp(predict, factors, alpha_t)
         d_f, d_alpha = vjp(ct)  # d_alpha = w_b beta_t, with alpha_t . beta_t = 1
         keep = valid_next & (weights > 0)
         beta_t = jnp.where(per_seq(keep), d_alpha / per_seq(jnp.where(keep, weights, 1.0)), 1.0)

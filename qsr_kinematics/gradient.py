@@ -23,7 +23,7 @@ from tqdm.auto import tqdm
 
 from .em import Chunk, Prepared, prepare_source
 from .errors import QSRKError
-from .inference import Engine, engine_for
+from .inference import Engine, check_inputs, engine_for, log_likelihood
 from .params import Gaussian, Params, full_covariance, group_config_shape, transition_zero_masks
 from .priors import PriorOptions, log_prior
 from .spec import ModelSpec
@@ -84,20 +84,20 @@ def to_params(spec: ModelSpec, u: dict) -> Params:
     return Params(initial, transitions, tuple(obs))
 
 
-def _chunk_objective(engine: Engine, spec, u, metrics, lengths, labels, patterns, objective):
+def _chunk_objective(engine: Engine, spec, u, metrics, lengths, labels, objective):
+    """The chunk's objective through the engine's public log-likelihood, so that underflowing chunks take
+    its exact log-space pass (finite values and gradients) instead of giving non-finite gradients."""
     params = to_params(spec, u)
-    ll, _ = engine._log_likelihood_impl(params, metrics, lengths, None, patterns=patterns, robust=False)
+    ll = log_likelihood(engine, params, metrics, lengths)
     if objective == "generative":
         return jnp.sum(ll)
-    ll_lab, _ = engine._log_likelihood_impl(params, metrics, lengths, labels, patterns=patterns, robust=False)
-    return jnp.sum(ll_lab - ll)
+    return jnp.sum(log_likelihood(engine, params, metrics, lengths, labels) - ll)
 
 
 @functools.lru_cache(maxsize=16)
 def _value_and_grad(engine: Engine, objective: str):
     fn = functools.partial(_chunk_objective, engine, engine.spec)
-    return jax.jit(jax.value_and_grad(lambda u, m, n, lab, patterns: fn(u, m, n, lab, patterns, objective)),
-                   static_argnames="patterns")
+    return jax.jit(jax.value_and_grad(lambda u, m, n, lab: fn(u, m, n, lab, objective)))
 
 
 def objective_value(spec, u, source, prepared, opt: GradientOptions, engine=None):
@@ -106,11 +106,10 @@ def objective_value(spec, u, source, prepared, opt: GradientOptions, engine=None
     vg = _value_and_grad(engine, opt.objective)
     total, grad, steps = 0.0, None, 0
     for chunk in source():
-        m, lengths, patterns = engine.prepare(chunk.metrics, chunk.lengths)
-        labels = engine.prepare_labels(chunk.labels, m.shape[:2])
+        m, lengths, labels = check_inputs(engine, chunk.metrics, chunk.lengths, chunk.labels)
         if opt.objective == "discriminative" and labels is None:
             raise QSRKError("objective 'discriminative' needs label columns in the data")
-        v, g = vg(u, m, lengths, labels, patterns=patterns)
+        v, g = vg(u, m, lengths, labels)
         total += float(v)
         grad = g if grad is None else jax.tree.map(jnp.add, grad, g)
         steps += int(np.sum(chunk.lengths))

@@ -77,15 +77,17 @@ def predict(model: Model, tracks: pd.DataFrame, mode: str = "filter", source: st
     out = tracks.loc[:, ["sequence", "t", "subject", "object"]].copy()
     cols = label_columns(spec)
     if mode == "viterbi":
-        path = np.asarray(engine.unravel(engine.viterbi(model.params, batch.metrics, batch.lengths)))
+        path = np.asarray(engine.viterbi(model.params, batch.metrics, batch.lengths).states)
+        path = np.asarray(engine.unravel(path))
         for v, var in enumerate(spec.variables):
             lab = np.empty(len(tracks), dtype=object)
             lab[rows] = np.asarray(var.labels, dtype=object)[path[..., v][valid]]
             out[cols[v]] = lab
         return out
-    marginals = (engine.filter(model.params, batch.metrics, batch.lengths).marginals if mode == "filter"
-                 else engine.smooth(model.params, batch.metrics, batch.lengths))
-    for v, (var, marg) in enumerate(zip(spec.variables, marginals, strict=True)):
+    run = engine.filter if mode == "filter" else engine.smooth
+    marginals = run(model.params, batch.metrics, batch.lengths).marginals
+    for v, var in enumerate(spec.variables):
+        marg = marginals[var.name]
         p = np.zeros((len(tracks), len(var.labels)), dtype=np.float32)
         p[rows] = np.asarray(marg)[valid]
         lab = np.asarray(var.labels, dtype=object)[p.argmax(-1)]

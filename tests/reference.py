@@ -29,7 +29,11 @@ def dense_model(spec, params):
         for i, z in enumerate(states):
             if all(spec.variables[spec.index(n)].labels[z[spec.index(n)]] == lab for n, lab in zero.state.items()):
                 allowed[i] = 0.0
-    return states, init * allowed, trans * allowed[None, :]
+    # the model renormalises over allowed states: p(z_1) and every row p(z' | z) (what `sample` draws)
+    init = init * allowed
+    trans = trans * allowed[None, :]
+    rows = trans.sum(axis=1, keepdims=True)
+    return states, init / init.sum(), trans / np.where(rows > 0, rows, 1.0)
 
 
 def full_cov(kind, cov, d):
@@ -131,3 +135,31 @@ def path_log_prob(init, trans, ll, path):
             lp += np.log(trans[path[t - 1], path[t]]) + ll[t, path[t]]
     return float(lp)
 
+
+
+def log_forward_backward(init, trans, ll):
+    """The same in log space (float64 logsumexp): exact where scaled messages under- or overflow.
+
+    Returns (loglik, filtered [T, K], smoothed [T, K])."""
+    from scipy.special import logsumexp
+
+    with np.errstate(divide="ignore"):
+        lt, li = np.log(trans), np.log(init)
+    t_len, k = ll.shape
+    la = np.zeros((t_len, k))
+    a = li + ll[0]
+    for t in range(t_len):
+        if t:
+            a = logsumexp(la[t - 1][:, None] + lt, axis=0) + ll[t]
+        la[t] = a - logsumexp(a)
+        if t == 0:
+            total = logsumexp(a)
+        else:
+            total += logsumexp(logsumexp(la[t - 1][:, None] + lt, axis=0) + ll[t])
+    lb = np.zeros((t_len, k))
+    for t in range(t_len - 2, -1, -1):
+        lb[t] = logsumexp(lt + (ll[t + 1] + lb[t + 1])[None, :], axis=1)
+        lb[t] -= np.max(lb[t])
+    lg = la + lb
+    lg -= logsumexp(lg, axis=1, keepdims=True)
+    return float(total), np.exp(la), np.exp(lg)

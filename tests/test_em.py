@@ -9,7 +9,6 @@ import pytest
 import reference as ref
 from specs import ALL_SMALL, small_dbn, three_parents
 
-from qsr_kinematics import emissions
 from qsr_kinematics.em import (
     EMOptions,
     _estep_jit,
@@ -21,7 +20,7 @@ from qsr_kinematics.em import (
     prepare_source,
 )
 from qsr_kinematics.errors import QSRKError
-from qsr_kinematics.inference import engine_for
+from qsr_kinematics.inference import check_inputs, emissions, engine_for, log_likelihood
 from qsr_kinematics.learning import SupervisedOptions, fit_supervised
 from qsr_kinematics.params import (
     full_covariance,
@@ -219,8 +218,8 @@ def test_estep_underflowing_step_matches_brute_force():
     src = array_source(x, lengths)
     prep = prepare_source(spec, src)
     engine = engine_for(spec)
-    mp, lp, patterns = engine.prepare(x, lengths)
-    labels = engine.prepare_labels(np.full((2, 5, 3), -1, np.int32), mp.shape[:2])
+    mp, lp, labels = check_inputs(engine, x, lengths, np.full((2, 5, 3), -1, np.int32))
+    patterns = tuple(emissions.present_patterns(np.asarray(mp)[..., i]) for i in engine.group_metric_index)
     fast = _estep_jit(engine)(params, mp, lp, labels, np.ones(2, np.float32), prep.centres, patterns=patterns,
                               robust=False)
     assert bool(fast[-1])
@@ -241,16 +240,15 @@ def test_estep_qsrnet_matches_gradient_and_smoother():
     prep = prepare_source(spec, src)
     st = estep(spec, params, src, prep.centres, shard=False)
     engine = engine_for(spec)
-    mp, lp, patterns = engine.prepare(m, lengths)
 
     def total_ll(transitions):
         p = params._replace(transitions=transitions)
-        return jnp.sum(engine._log_likelihood_impl(p, mp, lp, None, patterns=patterns, robust=False)[0])
+        return jnp.sum(log_likelihood(engine, p, m, lengths))
 
     grads = jax.grad(total_ll)(tuple(jnp.asarray(t) for t in params.transitions))
     for ours, t, g in zip(st.transitions, params.transitions, grads, strict=True):
         np.testing.assert_allclose(ours, np.asarray(t) * np.asarray(g), atol=2e-4)
-    gamma = np.asarray(engine.smooth_joint(params, m, lengths), np.float64)  # [B, T, K]
+    gamma = np.asarray(engine.smooth_joint(params, m, lengths).marginals, np.float64)  # [B, T, K]
     gamma = gamma * (np.arange(6)[None, :] < lengths[:, None])[..., None]
     init = gamma[:, 0].sum(0).reshape(spec.sizes)
     if spec.initial == "joint":

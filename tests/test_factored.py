@@ -7,8 +7,14 @@ import numpy as np
 import pytest
 from specs import ALL_SMALL
 
-from qsr_kinematics.factored import make_plan, make_schedule, max_product, stage_factors, sum_product
 from qsr_kinematics.inference import engine_for
+from qsr_kinematics.inference.factored import (
+    make_plan,
+    make_schedule,
+    max_product,
+    stage_factors,
+    sum_product,
+)
 from qsr_kinematics.params import transition_shape
 from qsr_kinematics.sampling import random_params
 from qsr_kinematics.spec import independent_hmms, qsrnet

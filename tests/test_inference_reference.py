@@ -38,13 +38,16 @@ def test_engine_matches_brute_force(spec, seed):
     params, x, lengths = _data(spec, seed)
     engine = engine_for(spec)
     filt = engine.filter_joint(params, x, lengths)
-    smooth = np.asarray(engine.smooth_joint(params, x, lengths))
+    smooth = np.asarray(engine.smooth_joint(params, x, lengths).marginals)
     filt_vars = engine.filter(params, x, lengths).marginals
-    smooth_vars = engine.smooth(params, x, lengths)
+    smooth_vars = engine.smooth(params, x, lengths).marginals
     for joint, per_var in ((np.asarray(filt.marginals), filt_vars), (smooth, smooth_vars)):
-        for v, reduced in enumerate(engine.variable_marginals(joint)):
-            np.testing.assert_allclose(np.asarray(per_var[v]), np.asarray(reduced), atol=1e-5)
-    path = np.asarray(engine.viterbi(params, x, lengths))
+        for name, reduced in zip(spec.variable_names, engine.variable_marginals(joint), strict=True):
+            np.testing.assert_allclose(np.asarray(per_var[name]), np.asarray(reduced), atol=1e-5)
+    vit = engine.viterbi(params, x, lengths)
+    path = np.asarray(vit.states)
+    np.testing.assert_array_equal(np.stack([vit.labels[n] for n in spec.variable_names], -1),
+                                  np.asarray(engine.unravel(path)))
     loglik = np.asarray(engine.log_likelihood(params, x, lengths))
     states, init, trans = ref.dense_model(spec, params)
     for b in range(x.shape[0]):
@@ -58,6 +61,7 @@ def test_engine_matches_brute_force(spec, seed):
         best_path, best_lp = ref.viterbi(init, trans, ll)
         # ties aside, the engine's path must be optimal: its log-probability equals the maximum
         np.testing.assert_allclose(ref.path_log_prob(init, trans, ll, path[b, :n]), best_lp, rtol=1e-5, atol=1e-3)
+        np.testing.assert_allclose(float(vit.log_probability[b]), best_lp, rtol=1e-5, atol=1e-3)
 
 
 def test_emissions_match_reference_with_missing_patterns():
@@ -87,7 +91,7 @@ def test_long_sequence_is_finite_and_correct():
     assert np.isfinite(np.asarray(filt.marginals)).all()
     np.testing.assert_allclose(float(filt.log_likelihood[0]), lik, rtol=1e-4)
     np.testing.assert_allclose(np.asarray(filt.marginals[0, -50:]), alpha[-50:], atol=1e-4)
-    smooth = np.asarray(engine.smooth_joint(params, x))
+    smooth = np.asarray(engine.smooth_joint(params, x).marginals)
     assert np.isfinite(smooth).all()
     np.testing.assert_allclose(smooth.sum(-1), 1.0, atol=1e-4)
 
@@ -117,8 +121,8 @@ def test_clamped_labels_are_evidence():
     labels = np.where(rng.random((2, 7, 3)) < 0.4, rng.integers(0, 2, size=(2, 7, 3)), -1).astype(np.int32)
     engine = engine_for(spec)
     loglik = np.asarray(engine.log_likelihood(params, x, lengths, labels=labels))
-    smooth = np.asarray(engine.smooth_joint(params, x, lengths, labels=labels))
-    path = np.asarray(engine.viterbi(params, x, lengths, labels=labels))
+    smooth = np.asarray(engine.smooth_joint(params, x, lengths, labels=labels).marginals)
+    path = np.asarray(engine.viterbi(params, x, lengths, labels=labels).states)
     states, init, trans = ref.dense_model(spec, params)
     for b in range(2):
         n = lengths[b]

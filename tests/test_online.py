@@ -2,9 +2,8 @@ import numpy as np
 import pytest
 
 from qsr_kinematics.errors import QSRKError
-from qsr_kinematics.inference import engine_for
+from qsr_kinematics.inference import OnlineFilter, engine_for
 from qsr_kinematics.model_io import Model
-from qsr_kinematics.online import OnlineFilter
 from qsr_kinematics.sampling import random_params, sample
 from qsr_kinematics.spec import independent_hmms, qsrnet
 
@@ -24,17 +23,17 @@ def test_online_equals_batch_filter_and_never_recompiles(spec):
     tol = 2e-4
     for t in range(15):
         out = f.step(x[:, t])
-        for v, var in enumerate(spec.variables):
-            np.testing.assert_allclose(out.marginals[var.name], np.asarray(batch.marginals[v])[:, t], atol=tol)
+        for _v, var in enumerate(spec.variables):
+            np.testing.assert_allclose(out.marginals[var.name], np.asarray(batch.marginals[var.name])[:, t], atol=tol)
         labels = out.labels["rcc"]
         assert set(labels) <= set(spec.variables[0].labels)
         np.testing.assert_array_equal(labels, np.asarray(spec.variables[0].labels)[
-            np.asarray(batch.marginals[0])[:, t].argmax(-1)])
+            np.asarray(batch.marginals["R"])[:, t].argmax(-1)])
     # reset starts again from the initial distribution
     f.reset()
     again = f.step(x[:, 0])
-    np.testing.assert_allclose(again.marginals["R"], np.asarray(batch.marginals[0])[:, 0], atol=tol)
-    # the step functions were compiled once, ahead of time: feeding another shape is refused, not recompiled
+    np.testing.assert_allclose(again.marginals["R"], np.asarray(batch.marginals["R"])[:, 0], atol=tol)
+    # the step function has fixed shapes: feeding another shape is refused, not recompiled
     with pytest.raises(QSRKError, match="expected shape"):
         f.step(x[:3, 0])
 

@@ -26,12 +26,12 @@ def data(seed, b=3, t=8, holes=0.25):
 def test_marginals_are_distributions(seed):
     params, x = data(seed)
     engine = engine_for(SPEC)
-    for joint in (engine.filter_joint(params, x).marginals, engine.smooth_joint(params, x)):
+    for joint in (engine.filter_joint(params, x).marginals, engine.smooth_joint(params, x).marginals):
         j = np.asarray(joint)
         assert (j >= -1e-7).all()
         np.testing.assert_allclose(j.sum(-1), 1.0, atol=1e-5)
-    for per_var in (engine.filter(params, x).marginals, engine.smooth(params, x)):
-        for p in per_var:
+    for per_var in (engine.filter(params, x).marginals, engine.smooth(params, x).marginals):
+        for p in per_var.values():
             np.testing.assert_allclose(np.asarray(p).sum(-1), 1.0, atol=1e-5)
 
 
@@ -46,10 +46,10 @@ def test_padded_steps_change_nothing(seed, pad):
     a, b = engine.filter_joint(params, x), engine.filter_joint(params, padded, lengths)
     np.testing.assert_allclose(np.asarray(a.log_likelihood), np.asarray(b.log_likelihood), rtol=1e-6)
     np.testing.assert_allclose(np.asarray(a.marginals), np.asarray(b.marginals)[:, :6], atol=1e-6)
-    np.testing.assert_allclose(np.asarray(engine.smooth_joint(params, x)),
-                               np.asarray(engine.smooth_joint(params, padded, lengths))[:, :6], atol=1e-6)
-    np.testing.assert_array_equal(np.asarray(engine.viterbi(params, x)),
-                                  np.asarray(engine.viterbi(params, padded, lengths))[:, :6])
+    np.testing.assert_allclose(np.asarray(engine.smooth_joint(params, x).marginals),
+                               np.asarray(engine.smooth_joint(params, padded, lengths).marginals)[:, :6], atol=1e-6)
+    np.testing.assert_array_equal(np.asarray(engine.viterbi(params, x).states),
+                                  np.asarray(engine.viterbi(params, padded, lengths).states)[:, :6])
 
 
 @SETTINGS
@@ -61,7 +61,7 @@ def test_fully_missing_step_applies_the_transition_only(seed, step):
     filt = np.asarray(engine.filter_joint(params, x).marginals)[0]
     from reference import dense_model
 
-    _, _, trans = dense_model(SPEC, params)
+    _, _, trans = dense_model(SPEC, params)  # the chain renormalised over allowed states
     predicted = filt[step - 1] @ trans
     np.testing.assert_allclose(filt[step], predicted / predicted.sum(), atol=1e-5)
 
@@ -111,8 +111,8 @@ def test_independent_preset_is_three_independent_hmms():
         f1 = e1.filter(p1, x, lengths)
         total = total + np.asarray(f1.log_likelihood)
         for b, n in enumerate(lengths):
-            np.testing.assert_allclose(np.asarray(filt.marginals[v])[b, :n], np.asarray(f1.marginals[0])[b, :n],
-                                       atol=2e-5)
-            np.testing.assert_allclose(np.asarray(smooth[v])[b, :n], np.asarray(e1.smooth(p1, x, lengths)[0])[b, :n],
-                                       atol=2e-5)
+            np.testing.assert_allclose(np.asarray(filt.marginals[var.name])[b, :n],
+                                       np.asarray(f1.marginals[var.name])[b, :n], atol=2e-5)
+            np.testing.assert_allclose(np.asarray(smooth.marginals[var.name])[b, :n],
+                                       np.asarray(e1.smooth(p1, x, lengths).marginals[var.name])[b, :n], atol=2e-5)
     np.testing.assert_allclose(np.asarray(filt.log_likelihood), total, rtol=1e-5)

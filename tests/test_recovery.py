@@ -68,7 +68,7 @@ def test_sampled_model_is_identifiable_and_the_init_reads_the_metrics():
     truth = random_params(spec, 0)
     labels, metrics, _ = sample(spec, truth, 150, 100, seed=3)
     eng = engine_for(spec)
-    path = np.asarray(eng.unravel(eng.viterbi(truth, metrics)))
+    path = np.asarray(eng.unravel(eng.viterbi(truth, metrics).states))
     for v in range(3):
         assert np.mean(path[..., v] == labels[..., v]) > 0.97
     init = threshold_pseudo_labels(spec, metrics)

@@ -13,9 +13,10 @@ import math
 import string
 from dataclasses import dataclass
 
+import jax
 import jax.numpy as jnp
 
-from .spec import ModelSpec
+from ..spec import ModelSpec
 
 FUSE_FACTOR_BUDGET = 64  # a fused stage's factor may hold at most this many times K entries
 FUSE_COST_RATIO = 3.0    # ... and cost at most this many times the stages it replaces
@@ -136,7 +137,7 @@ def stage_factors(plan: Plan, spec: ModelSpec, transitions: tuple, log: bool = F
         if not st.factors:
             out.append(None)
             continue
-        ops = [jnp.log(transitions[v]) if log else transitions[v] for v in st.factors]
+        ops = [safe_log(transitions[v]) if log else transitions[v] for v in st.factors]
         if len(ops) == 1 and factor_axes(spec, st.factors[0]) == st.factor_axes:
             f = ops[0]
         elif log:
@@ -290,6 +291,50 @@ def _to_out_axes(x, axes, plan):
     return jnp.transpose(x, perm)
 
 
+def _stage_input(plan: Plan, st: Stage, f, x, axes):
+    """One (sum or max, +) stage's operand: [B, *kept axes, *eliminated axes] = x (+ the stage's log factor)."""
+    keep = list(st.result_axes)
+    union = keep + list(st.eliminate)
+    xb = _expand_batched(x, axes, union, plan)
+    if f is not None:
+        xb = xb + _expand(f, st.factor_axes, union, plan)[None]
+    xb = jnp.broadcast_to(xb, (x.shape[0],) + tuple(plan.size(a) for a in union))
+    return xb.reshape(xb.shape[: 1 + len(keep)] + (-1,)), keep
+
+
+def safe_logsumexp(x, axis):
+    """log sum exp over `axis`, -inf where every term is -inf, with finite gradients there too (the double
+    `where` keeps 0 * inf out of the backward pass)."""
+    mx = jnp.max(x, axis=axis, keepdims=True)
+    mx = jax.lax.stop_gradient(jnp.where(jnp.isfinite(mx), mx, 0.0))
+    s = jnp.sum(jnp.exp(x - mx), axis=axis, keepdims=True)
+    pos = s > 0
+    out = jnp.where(pos, jnp.log(jnp.where(pos, s, 1.0)) + mx, -jnp.inf)
+    return jnp.squeeze(out, axis=axis)
+
+
+def safe_log(x):
+    """log x with -inf at exact zeros and a zero (not NaN) gradient there."""
+    pos = x > 0
+    return jnp.where(pos, jnp.log(jnp.where(pos, x, 1.0)), -jnp.inf)
+
+
+def log_sum_product(plan: Plan, log_factors: tuple, log_message: jnp.ndarray) -> jnp.ndarray:
+    """The predict step in log space: log_message [B, *state sizes] -> [B, *out sizes].
+
+    Each stage is a log-sum-exp over its eliminated axes with the shift taken per output entry, so a state
+    whose probability is far below float32's range keeps its exact (finite) log and is never lost.
+    log_factors: from stage_factors(..., log=True).
+    """
+    axes = list(plan.state_axes)
+    x = log_message
+    for st, f in zip(plan.stages, log_factors, strict=True):
+        flat, keep = _stage_input(plan, st, f, x, axes)
+        x = safe_logsumexp(flat, axis=-1) if st.eliminate else flat.reshape(flat.shape[:-1])
+        axes = keep
+    return _to_out_axes(x, axes, plan)
+
+
 def max_product(plan: Plan, log_factors: tuple, log_message: jnp.ndarray):
     """(max, +) predict: log_message [B, *state sizes] -> ([B, *out sizes], backpointers [B, *out sizes]).
 
@@ -299,19 +344,13 @@ def max_product(plan: Plan, log_factors: tuple, log_message: jnp.ndarray):
     x = log_message
     pointers = []
     for st, f in zip(plan.stages, log_factors, strict=True):
-        keep = [a for a in st.result_axes]
-        union = keep + list(st.eliminate)
-        xb = _expand_batched(x, axes, union, plan)
-        if f is not None:
-            xb = xb + _expand(f, st.factor_axes, union, plan)[None]
-        xb = jnp.broadcast_to(xb, (x.shape[0],) + tuple(plan.size(a) for a in union))
+        flat, keep = _stage_input(plan, st, f, x, axes)
         if st.eliminate:
-            flat = xb.reshape(xb.shape[: 1 + len(keep)] + (-1,))
             pointers.append(jnp.argmax(flat, axis=-1).astype(jnp.int32))
             x = jnp.max(flat, axis=-1)
         else:
             pointers.append(None)
-            x = xb
+            x = flat.reshape(flat.shape[:-1])
         axes = keep
     x = _to_out_axes(x, axes, plan)
     # Compose the stage pointers into one joint backpointer per output state.

@@ -1,0 +1,118 @@
+"""Gaussian observation log-likelihoods for every configuration at once, with exact missing-data marginals.
+
+For one group over d metrics and an observed subset o (a missingness pattern), the marginal over x_o is
+N(mu_o, S_oo). Its log-density is quadratic in x, so for all S configurations at once
+    log N(x_o | mu_o[s], S_oo[s]) = phi(x) @ W_o[:, s],   phi(x) = [1, x_i, x_i x_j (i <= j)]
+with x centred (for float32 accuracy) and unobserved entries set to 0. The coefficients of all 2^d patterns
+are computed at once (`pattern_table`); scoring does one matrix product per pattern present, chosen at run
+time (`loglik_any_pattern`), so missingness is data, never a compile-time constant. A fully missing group
+contributes 0.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+LOG_2PI = math.log(2 * math.pi)
+
+
+def num_features(d: int) -> int:
+    return 1 + d + d * (d + 1) // 2
+
+
+def _pairs(d: int) -> tuple[np.ndarray, np.ndarray]:
+    ij = np.array(list(itertools.combinations_with_replacement(range(d), 2)), dtype=np.int32).reshape(-1, 2)
+    return ij[:, 0], ij[:, 1]
+
+
+def pattern_index(observed: np.ndarray | jnp.ndarray) -> jnp.ndarray:
+    """observed [..., d] bool -> pattern id [...] = sum_i observed_i 2^i."""
+    d = observed.shape[-1]
+    return jnp.sum(observed.astype(jnp.int32) * (2 ** jnp.arange(d, dtype=jnp.int32)), axis=-1)
+
+
+def pattern_members(pattern: int, d: int) -> tuple[int, ...]:
+    return tuple(i for i in range(d) if (pattern >> i) & 1)
+
+
+def features(x: jnp.ndarray, centre: jnp.ndarray) -> jnp.ndarray:
+    """x [..., d] with NaN = missing -> phi [..., 1 + d + d(d+1)/2] of the centred, zero-filled x."""
+    d = x.shape[-1]
+    xc = jnp.where(jnp.isnan(x), 0.0, x - centre)
+    i, j = _pairs(d)
+    return jnp.concatenate([jnp.ones(x.shape[:-1] + (1,), x.dtype), xc, xc[..., i] * xc[..., j]], axis=-1)
+
+
+def group_centre(mean: jnp.ndarray) -> jnp.ndarray:
+    """A fixed point to centre features on (mean of the means; no gradient flows through it)."""
+    return jax.lax.stop_gradient(jnp.mean(mean, axis=0))
+
+
+def pattern_table(mean: jnp.ndarray, cov: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """(centre [d], W [2^d, F, S]): the coefficients of every missingness pattern at once (pattern 0: W = 0).
+
+    For pattern p with observed set o, the masked covariance  C_p = D S D + (I - D)  (D = diag(o)) is block
+    diagonal with S_oo and an identity, so one batched Cholesky gives log det S_oo and inv(S_oo) embedded.
+    mean [S, d], cov [S, d, d].
+    """
+    s, d = mean.shape
+    centre = group_centre(mean)
+    observed = jnp.asarray([[(p >> i) & 1 for i in range(d)] for p in range(2**d)], mean.dtype)  # [P, d]
+    outer = observed[:, :, None] * observed[:, None, :]
+    eye = jnp.eye(d, dtype=mean.dtype)
+    masked = cov[None] * outer[:, None] + (eye - jnp.eye(d) * observed[:, :, None])[:, None]  # [P, S, d, d]
+    chol = jnp.linalg.cholesky(masked)
+    prec = jax.scipy.linalg.cho_solve((chol, True), jnp.broadcast_to(eye, masked.shape)) * outer[:, None]
+    mu = mean - centre
+    p_mu = jnp.einsum("psij,sj->psi", prec, mu)
+    logdet = 2.0 * jnp.sum(jnp.log(jnp.diagonal(chol, axis1=-2, axis2=-1)), axis=-1)
+    const = -0.5 * jnp.sum(mu * p_mu, axis=-1) - 0.5 * logdet - 0.5 * jnp.sum(observed, -1)[:, None] * LOG_2PI
+    i, j = _pairs(d)
+    quad = jnp.where(i == j, -0.5, -1.0) * prec[:, :, i, j]
+    w = jnp.concatenate([const[..., None], p_mu, quad], axis=-1)  # [P, S, F]
+    w = w * (jnp.arange(2**d) > 0).astype(w.dtype)[:, None, None]  # a fully missing group scores 0
+    return centre, jnp.swapaxes(w, 1, 2)
+
+
+def loglik_any_pattern(x: jnp.ndarray, centre: jnp.ndarray, table: jnp.ndarray, batch_last: bool = False):
+    """log p(x_observed | s) for x [T, B, d] with any missingness: [T, B, S], or [T, S, B] with batch_last.
+
+    table [2^d, F, S] from `pattern_table`. Patterns are data, not compile-time constants: one matrix
+    product per pattern present (a `lax.cond` skips absent ones), so new occlusion patterns never recompile.
+    Small inputs (online steps) gather each row's coefficients instead: work N x F x S whatever the patterns.
+    """
+    t, b, _ = x.shape
+    phi = features(x, centre)  # [T, B, F]
+    pat = pattern_index(~jnp.isnan(x))  # [T, B]
+    if t * b <= 64:
+        ll = jnp.einsum("tbf,tbfs->tbs", phi, table[pat])
+        return jnp.swapaxes(ll, 1, 2) if batch_last else ll
+
+    def product(w):  # w [F, S]
+        if not batch_last:
+            return phi @ w
+        return jax.lax.dot_general(jnp.broadcast_to(w.T, (t,) + w.T.shape), phi, (((2,), (2,)), ((0,), (0,))))
+
+    sel = pat[:, None, :] if batch_last else pat[..., None]
+    full = table.shape[0] - 1
+
+    def add_pattern(p, out):
+        here = pat == p
+        return jax.lax.cond(jnp.any(here), lambda o: jnp.where(sel == p, product(table[p]), o), lambda o: o, out)
+
+    # the fully observed pattern is the common case: scored for every row first, the others patched in
+    out = jnp.where(sel == full, product(table[full]), 0.0)
+    return jax.lax.fori_loop(1, full, add_pattern, out)
+
+
+def present_patterns(x: np.ndarray) -> tuple[int, ...]:
+    """The missingness patterns of x [..., d] (host-side, concrete data), sorted."""
+    x = np.asarray(x)
+    d = x.shape[-1]
+    pat = (~np.isnan(x.reshape(-1, d))).astype(np.int64) @ (2 ** np.arange(d))
+    return tuple(int(p) for p in np.unique(pat))

@@ -1,0 +1,210 @@
+"""Exact inference as pure functions of (engine, params, arrays): they work inside `jax.jit`, `vmap` and `grad`.
+
+    log_likelihood(engine, params, metrics, lengths=None, labels=None)  -> [B]        log p(m_1:T_b)
+    filter(engine, params, metrics, ...)   -> FilterResult   marginals p(v_t | m_1:t)
+    smooth(engine, params, metrics, ...)   -> SmoothResult   marginals p(v_t | m_1:T)
+    viterbi(engine, params, metrics, ...)  -> ViterbiResult  argmax_z p(z_1:T | m_1:T)
+
+Shapes: metrics [B, T, M] in the spec's metric column order (a single sequence [T, M] is promoted), NaN =
+not observed; lengths [B] (steps t >= lengths[b] are padding and change nothing; default T); labels
+[B, T, V] int clamping variables (-1 = free). The engine is static: close over it, or pass it as a static
+argument, when jitting.
+
+Exactness: each function first runs the fast linear-space pass; if any step's normaliser fell below float32's
+safe range, the same computation runs in log space throughout (log-sum-exp contractions), selected by
+`lax.cond`, so there is no host round trip and gradients are those of the pass used. The result says which
+(`log_space`). Under `vmap` a `cond` becomes a select and both passes run.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..errors import QSRKError
+from . import messages
+from .engine import Engine
+
+
+class FilterResult(NamedTuple):
+    """Filtering output.
+
+    marginals: {variable name: [B, T, n_v]} = p(v_t | m_1:t), or the joint [B, T, K] (joint=True; K in C
+    order over the spec's variables); log_likelihood: [B]; log_space: [] bool, the log-space pass was used.
+    """
+
+    marginals: dict | jnp.ndarray
+    log_likelihood: jnp.ndarray
+    log_space: jnp.ndarray
+
+
+class SmoothResult(NamedTuple):
+    """Smoothing output: marginals p(v_t | m_1:T) ({name: [B, T, n_v]} or joint [B, T, K]), log p(m) [B],
+    log_space [] bool."""
+
+    marginals: dict | jnp.ndarray
+    log_likelihood: jnp.ndarray
+    log_space: jnp.ndarray
+
+
+class ViterbiResult(NamedTuple):
+    """The joint MAP path: labels {variable name: [B, T] int32 label indices}, states [B, T] joint indices,
+    log_probability [B] = max_z log p(z_1:T, m_1:T)."""
+
+    labels: dict
+    states: jnp.ndarray
+    log_probability: jnp.ndarray
+
+
+def _concrete(x) -> bool:
+    return not isinstance(x, jax.core.Tracer)
+
+
+def check_inputs(engine: Engine, metrics, lengths=None, labels=None):
+    """Validate shapes always and values when concrete; return (metrics [B, T, M] float32 with padding set
+    to NaN, lengths [B] int32, labels [B, T, V] int32 or None)."""
+    m = metrics if isinstance(metrics, jax.Array) else np.asarray(metrics, dtype=np.float32)
+    if m.ndim == 2:
+        m = m[None]
+    cols = list(engine.metric_columns)
+    if m.ndim != 3 or m.shape[-1] != len(cols):
+        raise QSRKError(f"metrics: expected shape [batch, time, {len(cols)}] for columns {cols}, "
+                        f"got {list(np.shape(metrics))}")
+    b, t_len = m.shape[:2]
+    if b < 1 or t_len < 1:
+        raise QSRKError(f"metrics: expected at least one sequence and one step, got shape {list(m.shape)}")
+    if _concrete(m) and np.isinf(np.asarray(m)).any():
+        raise QSRKError("metrics: contains inf; use NaN for a missing metric")
+    m = jnp.asarray(m, jnp.float32)
+    if lengths is None:
+        lengths = jnp.full((b,), t_len, jnp.int32)
+    else:
+        if np.shape(lengths) != (b,):
+            raise QSRKError(f"lengths: expected shape [{b}], got {list(np.shape(lengths))}")
+        if _concrete(lengths):
+            n = np.asarray(lengths)
+            if not np.issubdtype(n.dtype, np.integer) or n.min() < 1 or n.max() > t_len:
+                raise QSRKError(f"lengths: expected [{b}] integers in 1..{t_len}, got {n.dtype} in "
+                                f"{n.min()}..{n.max()}")
+        lengths = jnp.asarray(lengths, jnp.int32)
+    valid = jnp.arange(t_len)[None, :] < lengths[:, None]
+    m = jnp.where(valid[..., None], m, jnp.nan)
+    if labels is not None:
+        want = (b, t_len, len(engine.sizes))
+        if tuple(np.shape(labels)) != want or not jnp.issubdtype(jnp.result_type(labels), jnp.integer):
+            raise QSRKError(f"labels: expected integers of shape {list(want)} (-1 = free), got "
+                            f"{jnp.result_type(labels)} {list(np.shape(labels))}")
+        if _concrete(labels):
+            lab, high = np.asarray(labels), np.asarray(engine.sizes)
+            bad = (lab < -1) | (lab >= high)
+            if bad.any():
+                v = int(np.argwhere(bad)[0, -1])
+                raise QSRKError(f"labels: variable {engine.variable_names[v]} takes indices -1..{high[v] - 1}, "
+                                f"got {int(lab[..., v][bad[..., v]][0])}")
+        labels = jnp.asarray(labels, jnp.int32)
+    return m, lengths, labels
+
+
+def _time_major(metrics, lengths, labels):
+    valid = jnp.arange(metrics.shape[1])[:, None] < lengths[None, :]
+    return (jnp.swapaxes(metrics, 0, 1), valid, None if labels is None else jnp.swapaxes(labels, 0, 1))
+
+
+def _variables_bt(engine: Engine, kept) -> dict:
+    """Per variable [T, B, n_v] -> {name: [B, T, n_v]}."""
+    return {name: jnp.swapaxes(y, 0, 1) for name, y in zip(engine.variable_names, kept, strict=True)}
+
+
+# ---- the jitted implementations (engine and output form static) -----------------------------------------
+@functools.partial(jax.jit, static_argnames=("engine",))
+def _log_likelihood(engine: Engine, params, metrics, lengths, labels):
+    tables = engine.tables(params)
+    x, valid, lab = _time_major(metrics, lengths, labels)
+    _, logc, under, _ = messages.forward_linear(engine, tables, x, valid, lab, "none")
+    fast = jnp.sum(logc, axis=0)
+    exact = jax.lax.cond(under, lambda: jnp.sum(messages.forward_log(engine, tables, x, valid, lab, "none")[1],
+                                                 axis=0), lambda: fast)
+    return exact, under
+
+
+@functools.partial(jax.jit, static_argnames=("engine", "joint"))
+def _filter(engine: Engine, params, metrics, lengths, labels, joint: bool):
+    tables = engine.tables(params)
+    x, valid, lab = _time_major(metrics, lengths, labels)
+    keep = "joint" if joint else "variables"
+
+    def finish_linear(kept):
+        return engine.carry_to_joint(kept) if joint else _variables_bt(engine, kept)
+
+    def log_pass():
+        kept, logc, _ = messages.forward_log(engine, tables, x, valid, lab, keep)
+        marg = jnp.exp(kept).reshape(kept.shape[:2] + (-1,)).swapaxes(0, 1) if joint else _variables_bt(engine, kept)
+        return marg, jnp.sum(logc, axis=0)
+
+    kept, logc, under, _ = messages.forward_linear(engine, tables, x, valid, lab, keep)
+    fast = (finish_linear(kept), jnp.sum(logc, axis=0))
+    marg, ll = jax.lax.cond(under, log_pass, lambda: fast)
+    return FilterResult(marg, ll, under)
+
+
+@functools.partial(jax.jit, static_argnames=("engine", "joint"))
+def _smooth(engine: Engine, params, metrics, lengths, labels, joint: bool):
+    tables = engine.tables(params)
+    x, valid, lab = _time_major(metrics, lengths, labels)
+    keep = "joint" if joint else "variables"
+
+    def log_pass():
+        log_alphas, logc, le = messages.forward_log(engine, tables, x, valid, lab, "joint")
+        kept = messages.smooth_log(engine, tables, log_alphas, le, valid, keep)
+        marg = kept.reshape(kept.shape[:2] + (-1,)).swapaxes(0, 1) if joint else _variables_bt(engine, kept)
+        return marg, jnp.sum(logc, axis=0)
+
+    alphas, logc, under_f, le = messages.forward_linear(engine, tables, x, valid, lab, "joint")
+    kept, under_b = messages.smooth_linear(engine, tables, alphas, le, valid, keep)
+    fast = (engine.carry_to_joint(kept) if joint else _variables_bt(engine, kept), jnp.sum(logc, axis=0))
+    under = under_f | under_b
+    marg, ll = jax.lax.cond(under, log_pass, lambda: fast)
+    return SmoothResult(marg, ll, under)
+
+
+@functools.partial(jax.jit, static_argnames=("engine",))
+def _viterbi(engine: Engine, params, metrics, lengths, labels):
+    tables = engine.tables(params)
+    x, valid, lab = _time_major(metrics, lengths, labels)
+    path, logp = messages.viterbi_log(engine, tables, x, valid, lab)
+    states = jnp.swapaxes(path, 0, 1)
+    per_var = jnp.unravel_index(states, engine.sizes)
+    labels_out = {name: idx.astype(jnp.int32) for name, idx in zip(engine.variable_names, per_var, strict=True)}
+    return ViterbiResult(labels_out, states, logp)
+
+
+# ---- public ----------------------------------------------------------------------------------------------
+def log_likelihood(engine: Engine, params, metrics, lengths=None, labels=None) -> jnp.ndarray:
+    """log p(m_1:T_b) per sequence [B] (with labels: log p(m, clamped labels)). Finite and differentiable
+    where the data underflow float32 (the log-space pass is used there); -inf only for impossible data."""
+    m, n, lab = check_inputs(engine, metrics, lengths, labels)
+    return _log_likelihood(engine, params, m, n, lab)[0]
+
+
+def filter(engine: Engine, params, metrics, lengths=None, labels=None, joint: bool = False) -> FilterResult:  # noqa: A001
+    """Filtered marginals p(v_t | m_1:t) per variable ({name: [B, T, n_v]}, reduced inside the scan), or
+    the joint [B, T, K] with joint=True, and log p(m_1:T) [B]."""
+    m, n, lab = check_inputs(engine, metrics, lengths, labels)
+    return _filter(engine, params, m, n, lab, joint)
+
+
+def smooth(engine: Engine, params, metrics, lengths=None, labels=None, joint: bool = False) -> SmoothResult:
+    """Smoothed marginals p(v_t | m_1:T) per variable ({name: [B, T, n_v]}) or joint [B, T, K]."""
+    m, n, lab = check_inputs(engine, metrics, lengths, labels)
+    return _smooth(engine, params, m, n, lab, joint)
+
+
+def viterbi(engine: Engine, params, metrics, lengths=None, labels=None) -> ViterbiResult:
+    """The joint MAP path: per-variable label indices {name: [B, T]}, joint indices [B, T] and its
+    log-probability [B]. In log space throughout (max-product needs no fallback)."""
+    m, n, lab = check_inputs(engine, metrics, lengths, labels)
+    return _viterbi(engine, params, m, n, lab)

@@ -1,0 +1,274 @@
+"""The scans over time: forward (filter), backward (smoother) and max-product (Viterbi) messages.
+
+Two exact forms of each pass share one chunked driver:
+- linear space, in the carry layout: messages normalised every step (log-normaliser accumulated); fast;
+- log space, in the canonical layout [B, *sizes]: log-sum-exp contractions with a shift per output entry
+  (`log_sum_product`), so a state whose probability is far below float32's range keeps its exact log.
+The linear pass reports whether any step lost precision (a per-step normaliser, or the smoother's alpha.beta,
+below UNDERFLOW); the caller then uses the log-space pass (`functional.py`, inside `lax.cond`).
+
+Emissions are computed per chunk of time inside the outer scan, so memory of the filter and the likelihood
+does not grow with T x K (only what a pass keeps, e.g. the smoother's alphas, does).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from .engine import Engine, Tables
+from .factored import log_sum_product, max_product, safe_log, safe_logsumexp
+
+UNDERFLOW = 1e-30          # a normaliser below this may have dropped float32-denormal mass: redo in log space
+CHUNK_BYTES = 128 * 2**20  # emissions of one chunk of time, [C, B, K] float32, kept below this
+
+
+def chunk_length(t_len: int, batch: int, num_states: int) -> int:
+    """Steps per chunk: as many as CHUNK_BYTES allows, then evened out so that padding is < one per chunk."""
+    most = max(1, min(t_len, CHUNK_BYTES // (4 * batch * num_states)))
+    chunks = -(-t_len // most)
+    return -(-t_len // chunks)
+
+
+def _chunked(x, c: int, fill):
+    """[T, ...] -> [T_pad / c, c, ...], padded at the end with `fill`."""
+    t_len = x.shape[0]
+    pad = (-t_len) % c
+    if pad:
+        x = jnp.concatenate([x, jnp.full((pad,) + x.shape[1:], fill, x.dtype)], axis=0)
+    return x.reshape((-1, c) + x.shape[1:])
+
+
+def _unchunk(tree, t_len: int):
+    return jax.tree.map(lambda y: y.reshape((-1,) + y.shape[2:])[:t_len], tree)
+
+
+def scan_chunks(engine: Engine, tables: Tables, step, carry, metrics_tb, valid_tb, labels_tb, log_space: bool,
+                keep_evidence: bool = False):
+    """Run `step(carry, (evidence_t, valid_t)) -> (carry, out_t)` over all T steps.
+
+    metrics [T, B, M], valid [T, B], labels [T, B, V] or None. Evidence is [*carry] per step, or canonical
+    [B, *sizes] with log_space. It is computed per chunk of time inside an outer scan, unless keep_evidence
+    (the smoother's forward pass, which stores [T, ...] messages anyway): then once for all T, outside the
+    scan, and returned as well. Returns (carry, outs [T, ...]) or (carry, (outs, evidence [T, ...])).
+    """
+    if keep_evidence:
+        le = engine.evidence(tables, metrics_tb, labels_tb)
+        # the barrier keeps XLA from fusing the emission product into the scan's consumers (10-20% slower)
+        le = jax.lax.optimization_barrier(engine.from_carry(le, lead=1) if log_space else le)
+        carry, outs = jax.lax.scan(step, carry, (le, valid_tb))
+        return carry, (outs, le)
+    t_len, b = metrics_tb.shape[:2]
+    c = chunk_length(t_len, b, engine.num_states)
+    xs = (_chunked(metrics_tb, c, jnp.nan), _chunked(valid_tb, c, False),
+          None if labels_tb is None else _chunked(labels_tb, c, -1))
+
+    def chunk(carry, xs_c):
+        m, v, lab = xs_c
+        le = engine.evidence(tables, m, lab)
+        if log_space:
+            le = engine.from_carry(le, lead=1)
+        return jax.lax.scan(step, carry, (le, v))
+
+    carry, outs = jax.lax.scan(chunk, carry, xs)
+    return carry, _unchunk(outs, t_len)
+
+
+# ---- kept outputs ----------------------------------------------------------------------------------------
+def variables_in_carry(engine: Engine, x) -> tuple:
+    """A carry-laid joint [*carry] -> per variable [B, n_v] (reduced before any transpose)."""
+    out = []
+    for v in range(len(engine.sizes)):
+        y = jnp.sum(x, axis=tuple(i for i in engine.state_axes if engine.carry_tokens[i] != v))
+        out.append(y.T if engine.carry_tokens.index(v) < engine.batch_axis else y)
+    return tuple(out)
+
+
+def variables_from_log(engine: Engine, la) -> tuple:
+    """Canonical log joint [B, *sizes] -> per variable [B, n_v] probabilities."""
+    nd = len(engine.sizes)
+    out = []
+    for v in range(nd):
+        axes = tuple(1 + u for u in range(nd) if u != v)
+        y = la
+        for a in sorted(axes, reverse=True):
+            y = safe_logsumexp(y, axis=a)
+        out.append(jnp.exp(y))
+    return tuple(out)
+
+
+def _max_states(engine: Engine, le):
+    shift = jnp.max(le, axis=engine.state_axes)
+    return jnp.where(jnp.isfinite(shift), shift, 0.0)
+
+
+def _positive(s):
+    return jnp.where(s > 0, s, 1.0)
+
+
+# ---- forward -------------------------------------------------------------------------------------------
+def forward_linear(engine: Engine, tables: Tables, metrics_tb, valid_tb, labels_tb, keep: str):
+    """Filter in linear space. keep: "none", "variables" or "joint" (the alphas [T, *carry]).
+
+    Returns (kept, log c [T, B], lost [], evidence [T, *carry] if keep == "joint" else None). `lost`: some
+    step may have dropped mass that matters, i.e. its normaliser fell below UNDERFLOW, or a state the chain
+    can reach got a predicted probability below UNDERFLOW (flushed to 0 in float32, it would stay lost
+    even if later data favoured it: renormalising every step hides such a loss from the normalisers).
+    Reachable = allowed by the state zeros when no CPT entry is an exact zero; otherwise the exact support
+    is propagated with the indicator factors (a second, cheap predict, only then).
+    """
+    per_seq = engine.per_sequence
+    b = metrics_tb.shape[1]
+    init = jnp.broadcast_to(tables.initial, tables.initial.shape[:engine.batch_axis] + (b,)
+                            + tables.initial.shape[engine.batch_axis + 1:])
+    allowed = jnp.ones_like(init) if engine.state_mask is None else \
+        jnp.broadcast_to(engine.states_in_carry(engine.state_mask), init.shape)
+
+    def step(carry, xs):
+        prior, alpha_prev, support = carry
+        le, valid = xs
+        shift = _max_states(engine, le)
+        u = prior * jnp.exp(le - per_seq(shift))
+        s = engine.sum_states(u)
+        alpha = jnp.where(per_seq(valid), u / per_seq(_positive(s)), alpha_prev)
+        logc = jnp.where(valid, jnp.log(_positive(s)) + shift, 0.0)
+        pred = engine.predict(tables, alpha)
+        support = jax.lax.cond(tables.has_zeros,
+                               lambda: engine.reachable(tables, support * (le > -jnp.inf).astype(u.dtype)),
+                               lambda: allowed)
+        lost = (s < UNDERFLOW) | (jnp.max(jnp.where(pred < UNDERFLOW, support, 0.0), axis=engine.state_axes) > 0)
+        kept = {"none": None, "variables": variables_in_carry(engine, alpha), "joint": alpha}[keep]
+        return (pred, alpha, support), (kept, logc, jnp.any(lost & valid))
+
+    support0 = jnp.where(init > 0, allowed, 0.0)
+    _, outs = scan_chunks(engine, tables, step, (init, init, support0), metrics_tb, valid_tb, labels_tb, False,
+                          keep_evidence=keep == "joint")
+    (kept, logc, lost), le = outs if keep == "joint" else (outs, None)
+    return kept, logc, jnp.any(lost), le
+
+
+def forward_log(engine: Engine, tables: Tables, metrics_tb, valid_tb, labels_tb, keep: str):
+    """Filter in log space. keep: "none", "variables" or "joint" (log alphas [T, B, *sizes]).
+
+    Returns (kept, log c [T, B], evidence [T, B, *sizes] if keep == "joint" else None). A step no state
+    can explain has log c = -inf (the log-likelihood is -inf) and keeps the previous belief.
+    """
+    b = metrics_tb.shape[1]
+    log_mask, log_inv_norm = engine.log_mask(), engine.log_inv_norm(tables)
+    init = jnp.broadcast_to(engine.from_carry(safe_log(tables.initial)), (b,) + engine.sizes)
+    flat_axes = tuple(range(1, 1 + len(engine.sizes)))
+
+    def step(carry, xs):
+        lprior, la_prev = carry
+        le, valid = xs
+        lu = lprior + le
+        logc = safe_logsumexp(lu.reshape(b, -1), axis=-1)
+        ok = jnp.isfinite(logc) & valid
+        la = jnp.where(ok.reshape((b,) + (1,) * len(flat_axes)),
+                       lu - jnp.where(ok, logc, 0.0).reshape((b,) + (1,) * len(flat_axes)), la_prev)
+        logc = jnp.where(valid, logc, 0.0)
+        kept = {"none": None, "variables": variables_from_log(engine, la), "joint": la}[keep]
+        lprior = log_sum_product(engine.forward_plan, tables.log_factors, la + log_inv_norm) + log_mask
+        return (lprior, la), (kept, logc)
+
+    _, outs = scan_chunks(engine, tables, step, (init, init), metrics_tb, valid_tb, labels_tb, True,
+                          keep_evidence=keep == "joint")
+    (kept, logc), le = outs if keep == "joint" else (outs, None)
+    return kept, logc, le
+
+
+# ---- backward (smoother) -------------------------------------------------------------------------------
+def smooth_linear(engine: Engine, tables: Tables, alphas, le, valid_tb, keep: str):
+    """Smoothed marginals from the linear filter's alphas [T, *carry] and evidence [T, *carry].
+
+    beta_t is normalised to sum 1 over states; the test for lost precision is on the sums that matter:
+    sum_z' beta_t+1 e_t+1 and sum_z alpha_t beta_t (gamma's normaliser). Returns (kept [T, ...], underflowed).
+    """
+    per_seq = engine.per_sequence
+    mask = 1.0 if engine.state_mask is None else engine.states_in_carry(engine.state_mask)
+    uniform = jnp.full(le.shape[1:], 1.0 / engine.num_states, le.dtype)
+
+    def step(beta_next, xs):
+        alpha_t, le_n, valid_n, valid_t = xs
+        v = beta_next * jnp.exp(le_n - per_seq(_max_states(engine, le_n))) * mask
+        s_v = engine.sum_states(v)
+        beta = engine.back_predict(tables, v / per_seq(_positive(s_v)))
+        beta = beta / per_seq(_positive(engine.sum_states(beta)))
+        beta = jnp.where(per_seq(valid_n), beta, uniform)
+        g = alpha_t * beta
+        z = engine.sum_states(g)
+        under = jnp.any(((s_v < UNDERFLOW) & valid_n) | ((z < UNDERFLOW) & valid_t))
+        gamma = g / per_seq(_positive(z))
+        kept = variables_in_carry(engine, gamma) if keep == "variables" else gamma
+        return beta, (kept, under)
+
+    xs = (alphas[:-1], le[1:], valid_tb[1:], valid_tb[:-1])
+    _, (kept, under) = jax.lax.scan(step, uniform, xs, reverse=True)
+    last = variables_in_carry(engine, alphas[-1]) if keep == "variables" else alphas[-1]
+    kept = jax.tree.map(lambda rest, x: jnp.concatenate([rest, x[None]], axis=0), kept, last)
+    return kept, jnp.any(under)
+
+
+def smooth_log(engine: Engine, tables: Tables, log_alphas, le, valid_tb, keep: str):
+    """Smoothed marginals in log space from log alphas [T, B, *sizes] and evidence [T, B, *sizes].
+
+    Returns kept: per variable [T, B, n_v] or the joint probabilities [T, B, *sizes].
+    """
+    b = le.shape[1]
+    log_mask, log_inv_norm = engine.log_mask(), engine.log_inv_norm(tables)
+    log_uniform = jnp.full(le.shape[1:], -jnp.log(float(engine.num_states)), le.dtype)
+    ones = (b,) + (1,) * len(engine.sizes)
+
+    def normalised(x):
+        z = safe_logsumexp(x.reshape(b, -1), axis=-1)
+        return x - jnp.where(jnp.isfinite(z), z, 0.0).reshape(ones)
+
+    def output(lg):
+        lg = normalised(lg)
+        return variables_from_log(engine, lg) if keep == "variables" else jnp.exp(lg)
+
+    def step(lb_next, xs):
+        la_t, le_n, valid_n = xs
+        lb = log_sum_product(engine.backward_plan, tables.log_back_factors, lb_next + le_n + log_mask)
+        lb = jnp.where(valid_n.reshape(ones), normalised(lb + log_inv_norm), log_uniform)
+        return lb, output(la_t + lb)
+
+    _, kept = jax.lax.scan(step, log_uniform, (log_alphas[:-1], le[1:], valid_tb[1:]), reverse=True)
+    last = output(log_alphas[-1])
+    return jax.tree.map(lambda rest, x: jnp.concatenate([rest, x[None]], axis=0), kept, last)
+
+
+# ---- Viterbi -------------------------------------------------------------------------------------------
+def viterbi_log(engine: Engine, tables: Tables, metrics_tb, valid_tb, labels_tb):
+    """The joint MAP path: (joint state indices [T, B], max_z log p(z_1:T, m_1:T) [B])."""
+    t_len, b = metrics_tb.shape[:2]
+    k = engine.num_states
+    log_mask = jnp.reshape(engine.log_mask(), (1, -1)) if engine.state_mask is not None else 0.0
+    log_inv_norm = engine.log_inv_norm(tables)
+    init = jnp.broadcast_to(safe_log(engine.from_carry(tables.initial)).reshape(1, k), (b, k))
+
+    def step(carry, xs):
+        lprior, delta_prev, logp = carry
+        le, valid = xs
+        new = lprior + le.reshape(b, k)
+        mx = jnp.max(new, axis=-1)
+        mx = jnp.where(jnp.isfinite(mx), mx, 0.0)  # keeps float32 precision over long sequences
+        delta = jnp.where(valid[:, None], new - mx[:, None], delta_prev)
+        logp = logp + jnp.where(valid, mx, 0.0)
+        best, pointer = max_product(engine.forward_plan, tables.log_factors,
+                                    (delta.reshape((b,) + engine.sizes) + log_inv_norm))
+        return (best.reshape(b, k) + log_mask, delta, logp), pointer.reshape(b, k)
+
+    carry0 = (init, init, jnp.zeros(b, init.dtype))
+    (_, delta, logp), pointers = scan_chunks(engine, tables, step, carry0, metrics_tb, valid_tb, labels_tb, True)
+    last = jnp.argmax(delta, axis=-1).astype(jnp.int32)
+    identity = jnp.broadcast_to(jnp.arange(k, dtype=jnp.int32), (b, k))
+    # pointer t maps a state at t+1 to its best predecessor at t; padding steps hold the last state
+    pointers = jnp.where(valid_tb[1:, :, None], pointers[:-1], identity)
+
+    def back(z, pointer):
+        prev = jnp.take_along_axis(pointer, z[:, None], axis=1)[:, 0]
+        return prev, prev
+
+    _, path = jax.lax.scan(back, last, pointers, reverse=True)
+    return jnp.concatenate([path, last[None]], axis=0), logp + jnp.max(delta, axis=-1)

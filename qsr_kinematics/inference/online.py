@@ -1,0 +1,205 @@
+"""Online filtering for HAR code: one step for all object pairs at a time, as pure functions plus a class.
+
+Pure (jit / vmap friendly; the state is a pytree you own):
+
+    engine = engine_for(model.spec); tables = engine.tables(model.params)
+    state = online_init(engine, tables, num_pairs=20)
+    state, out = online_step(engine, tables, state, metrics, active=None)   # metrics [pairs, M], NaN = missing
+    out.marginals["R"]            # [pairs, n_R] = p(R_t | m_1:t)
+    state = online_reset(engine, tables, state, pairs)                       # pairs: [pairs] bool
+
+Convenience: `OnlineFilter(model, num_pairs).step(metrics)` keeps the state and maps label indices to names.
+
+The state holds log p(z_t+1 | m_1:t) per pair, exactly, in log space. A step runs in linear space when that
+is exact to float32 precision and in log space (log-sum-exp contractions) when it may not be (a normaliser
+or a reachable state's prediction below float32's safe range, the test of `messages.forward_linear`), so a
+state whose probability falls far below float32's range is never lost: the online filter equals the batch
+filter at every extreme, not only on typical data. Pairs that are not `active` at a step
+(not in view, not tracked yet) keep their state unchanged and report NaN marginals and a 0 log-likelihood.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..errors import QSRKError
+from ..params import Params
+from .engine import Engine, Tables, engine_for
+from .factored import log_sum_product, safe_log, safe_logsumexp
+from .messages import UNDERFLOW, variables_from_log
+
+
+class OnlineState(NamedTuple):
+    """log_prior [pairs, K]: log p(z_t | m_1:t-1) of the next step (log p(z_1) after a reset);
+    steps [pairs] int32: steps taken since the pair's last reset."""
+
+    log_prior: jnp.ndarray
+    steps: jnp.ndarray
+
+
+class OnlineStep(NamedTuple):
+    """One step's output: marginals {name: [pairs, n_v]} = p(v_t | m_1:t), labels {name: [pairs]} int32
+    (argmax of the marginal, -1 for inactive pairs), log_likelihood [pairs] = log p(m_t | m_1:t-1),
+    log_space [] bool: the step ran in log space."""
+
+    marginals: dict
+    labels: dict
+    log_likelihood: jnp.ndarray
+    log_space: jnp.ndarray
+
+
+def _tables(engine: Engine, tables_or_params) -> Tables:
+    return engine.tables(tables_or_params) if isinstance(tables_or_params, Params) else tables_or_params
+
+
+def _initial_log(engine: Engine, tables: Tables):
+    return safe_log(engine.from_carry(tables.initial)).reshape(-1)  # [K]
+
+
+def online_init(engine: Engine, tables: Tables | Params, num_pairs: int) -> OnlineState:
+    """The state of `num_pairs` pairs before their first step."""
+    if not isinstance(num_pairs, int | np.integer) or num_pairs < 1:
+        raise QSRKError(f"num_pairs: expected a positive integer, got {num_pairs!r}")
+    log_init = _initial_log(engine, _tables(engine, tables))
+    return OnlineState(jnp.broadcast_to(log_init, (int(num_pairs), engine.num_states)),
+                       jnp.zeros(int(num_pairs), jnp.int32))
+
+
+def online_reset(engine: Engine, tables: Tables | Params, state: OnlineState, pairs) -> OnlineState:
+    """Restart the pairs where `pairs` [pairs] is True from the initial distribution (e.g. a new track)."""
+    pairs = jnp.asarray(pairs, bool)
+    if pairs.shape != state.steps.shape:
+        raise QSRKError(f"pairs: expected a bool mask of shape {list(state.steps.shape)}, got {list(pairs.shape)}")
+    log_init = _initial_log(engine, _tables(engine, tables))
+    return OnlineState(jnp.where(pairs[:, None], log_init[None], state.log_prior),
+                       jnp.where(pairs, 0, state.steps))
+
+
+def online_step(engine: Engine, tables: Tables | Params, state: OnlineState, metrics, active=None):
+    """Advance every active pair by one step: metrics [pairs, M] (spec column order, NaN = missing),
+    active [pairs] bool (default all). Returns (new state, OnlineStep)."""
+    pairs = state.steps.shape[0]
+    m = len(engine.metric_columns)
+    if tuple(np.shape(metrics)) != (pairs, m):
+        raise QSRKError(f"metrics: expected shape [{pairs}, {m}] (pairs, columns {list(engine.metric_columns)}), "
+                        f"got {list(np.shape(metrics))}")
+    if active is None:
+        active = jnp.ones(pairs, bool)
+    elif tuple(np.shape(active)) != (pairs,):
+        raise QSRKError(f"active: expected a bool mask of shape [{pairs}], got {list(np.shape(active))}")
+    return _step(engine, _tables(engine, tables), state, jnp.asarray(metrics, jnp.float32), jnp.asarray(active, bool))
+
+
+@functools.partial(jax.jit, static_argnames=("engine",))
+def _step(engine: Engine, tables: Tables, state: OnlineState, x, active):
+    """The fast linear-space step, or, if it may have lost mass that matters (see messages.forward_linear),
+    the same step in log space; both from the exact log prior in the state."""
+    le = engine.emissions(tables, x[None])[0]  # [*carry]
+    fast, lost = _linear_step(engine, tables, state.log_prior, le)
+    use_log = jnp.any(lost & active)
+    la, logc, log_prior = jax.lax.cond(use_log,
+                                       lambda: _log_step(engine, tables, state.log_prior, le), lambda: fast)
+    pairs = x.shape[0]
+    log_prior = jnp.where(active[:, None], log_prior, state.log_prior)
+    marg = variables_from_log(engine, la.reshape((pairs,) + engine.sizes))
+    marg = {name: jnp.where(active[:, None], p, jnp.nan) for name, p in zip(engine.variable_names, marg, strict=True)}
+    labels = {name: jnp.where(active, jnp.argmax(p, axis=-1), -1).astype(jnp.int32) for name, p in marg.items()}
+    new = OnlineState(log_prior, state.steps + active.astype(jnp.int32))
+    return new, OnlineStep(marg, labels, jnp.where(active, logc, 0.0), use_log)
+
+
+def _linear_step(engine: Engine, tables: Tables, log_prior, le):
+    """-> ((log alpha [pairs, K], log c [pairs], next log prior [pairs, K]), lost [pairs])."""
+    pairs = log_prior.shape[0]
+    shape = (pairs,) + engine.sizes
+    top = jnp.max(log_prior, axis=-1)
+    top = jnp.where(jnp.isfinite(top), top, 0.0)
+    rel = log_prior - top[:, None]
+    flushed = jnp.any(jnp.isfinite(rel) & (rel < jnp.log(UNDERFLOW)), axis=-1)  # tiny states a log step left
+    prior = engine.to_carry(jnp.exp(rel).reshape(shape))
+    shift = jnp.max(le, axis=engine.state_axes)
+    u = prior * jnp.exp(le - engine.per_sequence(shift))
+    s = engine.sum_states(u)
+    alpha = u / engine.per_sequence(jnp.where(s > 0, s, 1.0))
+    pred = engine.predict(tables, alpha)
+    exact_support = engine.to_carry(jnp.isfinite(log_prior).reshape(shape).astype(u.dtype))
+    allowed = jnp.ones_like(u) if engine.state_mask is None else \
+        jnp.broadcast_to(engine.states_in_carry(engine.state_mask), u.shape)
+    support = jax.lax.cond(tables.has_zeros, lambda: engine.reachable(tables, exact_support), lambda: allowed)
+    lost = flushed | (s < UNDERFLOW) | (jnp.max(jnp.where(pred < UNDERFLOW, support, 0.0), axis=engine.state_axes) > 0)
+    la = safe_log(engine.from_carry(alpha)).reshape(pairs, -1)
+    logc = jnp.log(jnp.where(s > 0, s, 1.0)) + shift + top
+    return (la, logc, safe_log(engine.from_carry(pred)).reshape(pairs, -1)), lost
+
+
+def _log_step(engine: Engine, tables: Tables, log_prior, le):
+    """-> (log alpha [pairs, K], log c [pairs], next log prior [pairs, K]), in log space throughout."""
+    pairs = log_prior.shape[0]
+    lu = log_prior + engine.from_carry(le).reshape(pairs, -1)
+    logc = safe_logsumexp(lu, axis=-1)
+    ok = jnp.isfinite(logc)
+    la = jnp.where(ok[:, None], lu - jnp.where(ok, logc, 0.0)[:, None], log_prior)
+    shaped = la.reshape((pairs,) + engine.sizes) + engine.log_inv_norm(tables)
+    nxt = log_sum_product(engine.forward_plan, tables.log_factors, shaped) + engine.log_mask()
+    return la, logc, nxt.reshape(pairs, -1)
+
+
+class OnlineResult(NamedTuple):
+    """One step of `OnlineFilter`: per-variable marginals, MAP label names per label column, log p(m_t | .)."""
+
+    marginals: dict             # variable name -> [pairs, n_v] float (NaN for inactive pairs)
+    labels: dict                # label column (or variable name) -> [pairs] str ("" for inactive pairs)
+    log_likelihood: np.ndarray  # [pairs] log p(m_t | m_1:t-1) of this step (0 for inactive pairs)
+    log_space: bool             # this step ran in log space (exactness fallback)
+
+
+class OnlineFilter:
+    """Exact filtering p(z_t | m_1:t) for `num_pairs` independent object pairs sharing one fitted model.
+
+    A thin stateful wrapper over `online_init` / `online_step` / `online_reset`: the parameter tables are
+    computed once, and the step is compiled once for these shapes (occlusions never recompile).
+    """
+
+    def __init__(self, model, num_pairs: int):
+        self.model = model
+        self.engine = engine_for(model.spec)
+        self.tables = self.engine.tables(jax.tree.map(jnp.asarray, model.params))
+        self.state = online_init(self.engine, self.tables, num_pairs)
+        self.num_pairs = int(num_pairs)
+        spec = model.spec
+        self._columns = [v.label_column or v.name for v in spec.variables]
+        self._labels = [np.asarray(tuple(v.labels) + ("",), dtype=object) for v in spec.variables]
+
+    def reset(self, pairs=None) -> None:
+        """Forget the past of the given pairs ([pairs] bool or a list of indices; default all)."""
+        if pairs is None:
+            mask = np.ones(self.num_pairs, bool)
+        else:
+            mask = np.asarray(pairs)
+            if mask.dtype != bool:
+                idx = mask.astype(int).reshape(-1)
+                if idx.size and (idx.min() < 0 or idx.max() >= self.num_pairs):
+                    raise QSRKError(f"pairs: indices must be in 0..{self.num_pairs - 1}, got {idx.tolist()}")
+                mask = np.zeros(self.num_pairs, bool)
+                mask[idx] = True
+        self.state = online_reset(self.engine, self.tables, self.state, mask)
+
+    def step(self, metrics, active=None) -> OnlineResult:
+        """Advance the active pairs by one step. metrics [pairs, M] in the spec's metric column order."""
+        x = np.asarray(metrics, dtype=np.float32)
+        if np.isinf(x).any():
+            raise QSRKError("metrics: contains inf; use NaN for a missing metric")
+        self.state, out = online_step(self.engine, self.tables, self.state, x, active)
+        marg, idx, logc, used = jax.device_get((out.marginals, out.labels, out.log_likelihood, out.log_space))
+        names = self.engine.variable_names
+        return OnlineResult(
+            dict(marg),
+            {c: lab[idx[n]] for c, lab, n in zip(self._columns, self._labels, names, strict=True)},
+            np.asarray(logc),
+            bool(used),
+        )
