@@ -103,7 +103,14 @@ def _max_states(engine: Engine, le):
 
 
 def _positive(s):
-    return jnp.where(s > 0, s, 1.0)
+    """s where it is safe to divide by (>= UNDERFLOW; smaller sums mark their step as lost anyway), else 1."""
+    return jnp.where(s >= UNDERFLOW, s, 1.0)
+
+
+def _divide(x, s):
+    """x / s written as x * exp(-log s): its gradient is -(x / s) / s, never x / s**2 (s**2 underflows
+    float32 for s < 1e-19, and 0 * inf would poison gradients even on the unused fast pass)."""
+    return x * jnp.exp(-jnp.log(s))
 
 
 # ---- forward -------------------------------------------------------------------------------------------
@@ -130,7 +137,7 @@ def forward_linear(engine: Engine, tables: Tables, metrics_tb, valid_tb, labels_
         shift = _max_states(engine, le)
         u = prior * jnp.exp(le - per_seq(shift))
         s = engine.sum_states(u)
-        alpha = jnp.where(per_seq(valid), u / per_seq(_positive(s)), alpha_prev)
+        alpha = jnp.where(per_seq(valid), _divide(u, per_seq(_positive(s))), alpha_prev)
         logc = jnp.where(valid, jnp.log(_positive(s)) + shift, 0.0)
         pred = engine.predict(tables, alpha)
         support = jax.lax.cond(tables.has_zeros,
@@ -192,13 +199,13 @@ def smooth_linear(engine: Engine, tables: Tables, alphas, le, valid_tb, keep: st
         alpha_t, le_n, valid_n, valid_t = xs
         v = beta_next * jnp.exp(le_n - per_seq(_max_states(engine, le_n))) * mask
         s_v = engine.sum_states(v)
-        beta = engine.back_predict(tables, v / per_seq(_positive(s_v)))
-        beta = beta / per_seq(_positive(engine.sum_states(beta)))
+        beta = engine.back_predict(tables, _divide(v, per_seq(_positive(s_v))))
+        beta = _divide(beta, per_seq(_positive(engine.sum_states(beta))))
         beta = jnp.where(per_seq(valid_n), beta, uniform)
         g = alpha_t * beta
         z = engine.sum_states(g)
         under = jnp.any(((s_v < UNDERFLOW) & valid_n) | ((z < UNDERFLOW) & valid_t))
-        gamma = g / per_seq(_positive(z))
+        gamma = _divide(g, per_seq(_positive(z)))
         kept = variables_in_carry(engine, gamma) if keep == "variables" else gamma
         return beta, (kept, under)
 

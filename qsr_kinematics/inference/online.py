@@ -31,7 +31,7 @@ from ..errors import QSRKError
 from ..params import Params
 from .engine import Engine, Tables, engine_for
 from .factored import log_sum_product, safe_log, safe_logsumexp
-from .messages import UNDERFLOW, variables_from_log
+from .messages import UNDERFLOW, _divide, _positive, variables_from_log
 
 
 class OnlineState(NamedTuple):
@@ -125,7 +125,7 @@ def _linear_step(engine: Engine, tables: Tables, log_prior, le):
     shift = jnp.max(le, axis=engine.state_axes)
     u = prior * jnp.exp(le - engine.per_sequence(shift))
     s = engine.sum_states(u)
-    alpha = u / engine.per_sequence(jnp.where(s > 0, s, 1.0))
+    alpha = _divide(u, engine.per_sequence(_positive(s)))
     pred = engine.predict(tables, alpha)
     exact_support = engine.to_carry(jnp.isfinite(log_prior).reshape(shape).astype(u.dtype))
     allowed = jnp.ones_like(u) if engine.state_mask is None else \
@@ -133,7 +133,7 @@ def _linear_step(engine: Engine, tables: Tables, log_prior, le):
     support = jax.lax.cond(tables.has_zeros, lambda: engine.reachable(tables, exact_support), lambda: allowed)
     lost = flushed | (s < UNDERFLOW) | (jnp.max(jnp.where(pred < UNDERFLOW, support, 0.0), axis=engine.state_axes) > 0)
     la = safe_log(engine.from_carry(alpha)).reshape(pairs, -1)
-    logc = jnp.log(jnp.where(s > 0, s, 1.0)) + shift + top
+    logc = jnp.log(_positive(s)) + shift + top
     return (la, logc, safe_log(engine.from_carry(pred)).reshape(pairs, -1)), lost
 
 
