@@ -43,6 +43,11 @@ from .priors import (
 )
 from .spec import ModelSpec
 
+# What to do when a fit's numbers break down (non-finite objective, covariances not positive definite).
+RESCALE_ADVICE = ("rescale the metrics to comparable units (e.g. metres and metres per second, not pixels next "
+                  "to fractions), drop a metric that is a combination of others, or declare the group's "
+                  "covariance 'diag' in the spec")
+
 
 class Chunk(NamedTuple):
     """A batch of sequences: metrics [B, T, M] (NaN missing), lengths [B], labels [B, T, V] or None."""
@@ -293,6 +298,9 @@ def fit_em(spec: ModelSpec, source: Callable[[], Iterable[Chunk]], init: Params,
         for it in range(opt.max_iters + 1):
             stats = estep(spec, params, source, prepared.centres, opt.shard, engine)
             lpost, ll, lp = log_posterior_parts(spec, params, stats, prepared, opt.prior)
+            if not np.isfinite(lpost):  # -inf - x <= tol would read as convergence
+                raise QSRKError(f"EM: the log-posterior is {lpost} at iteration {it} (log-likelihood {ll:.6g}, "
+                                f"log-prior {lp:.6g}); {RESCALE_ADVICE}")
             hist["log_posterior"].append(lpost)
             hist["log_likelihood"].append(ll)
             hist["log_prior"].append(lp)

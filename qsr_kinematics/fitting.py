@@ -21,11 +21,11 @@ import numpy as np
 import pandas as pd
 
 from .calculi import Thresholds, dead_zone_from_rates, rcc_from_centre_distance, threshold_labels
-from .em import Chunk, EMOptions, array_source, fit_em, prepare_source
+from .em import RESCALE_ADVICE, Chunk, EMOptions, array_source, fit_em, prepare_source
 from .errors import QSRKError
 from .learning import SupervisedOptions, fit_supervised
-from .model_io import Model
-from .params import Params
+from .model_io import Model, validate_model
+from .params import Params, cov_shape, full_covariance, group_config_shape
 from .priors import PriorOptions
 from .sampling import random_params
 from .spec import ModelSpec
@@ -167,8 +167,8 @@ def fit_model(spec: ModelSpec, data, method: str = "supervised", init="threshold
                             f"{[v.label_column for v in spec.variables]}")
         params, info = fit_supervised(spec, chunk.labels, chunk.metrics, chunk.lengths, supervised)
         hist = {"method": "supervised", "sequences": int(len(chunk.lengths)), "steps": int(chunk.lengths.sum())}
-        return Model(spec, params, _info(spec, "supervised", hist, info["transition_counts"],
-                                         info["group_counts"])), hist
+        model = Model(spec, params, _info(spec, "supervised", hist, info["transition_counts"], info["group_counts"]))
+        return check_fitted(model, source_name), hist
     prepared = prepare_source(spec, source, source_name)
     first = _first_chunk(source)
     runs = []
@@ -197,12 +197,53 @@ def fit_model(spec: ModelSpec, data, method: str = "supervised", init="threshold
                                                                       em_iters=max_iters, tol=tol), prepared)
             score = hist["log_posterior"][-1]
         runs.append((score, params, hist))
-    best = int(np.argmax([s for s, _, _ in runs]))
+    scores = np.array([s for s, _, _ in runs], dtype=float)
+    if not np.isfinite(scores).any():
+        raise QSRKError(f"{source_name}: {method} fit failed: the objective is {scores.max()} for every start; "
+                        f"{RESCALE_ADVICE}")
+    best = int(np.nanargmax(np.where(np.isfinite(scores), scores, -np.inf)))
     _, params, hist = runs[best]
     history = dict(hist)
     history.update({"method": method, "best_restart": best, "restarts": [h for _, _, h in runs]})
-    counts = _expected_counts(spec, params, source, prepared, shard)
-    return Model(spec, params, _info(spec, method, history, counts[0], counts[1])), history
+    if method == "bayes":
+        history.update({"num_samples": bayes_samples, "num_warmup": bayes_warmup})
+    stats = _expected_counts(spec, params, source, prepared, shard)
+    history.setdefault("sequences", stats.sequences)  # gradient and bayes histories may not count them
+    history.setdefault("steps", stats.steps)
+    model = Model(spec, params, _info(spec, method, history, stats.transitions, _group_counts(stats)))
+    return check_fitted(model, source_name), history
+
+
+def check_fitted(model: Model, source: str = "tracks") -> Model:
+    """`model` when load_model would accept it as a file (model_io.validate_model); otherwise QSRKError saying
+    why the fit gives an unusable model and what to change in the data or the spec."""
+    try:
+        validate_model(model, source="model")
+    except QSRKError as exc:
+        raise QSRKError(f"{source}: the fit gives a model that cannot be used ({exc}){_dependence(model)}; "
+                        f"{RESCALE_ADVICE}") from None
+    return model
+
+
+def _dependence(model: Model) -> str:
+    """', metrics ... of group g are (nearly) linearly dependent (c1 m1 + c2 m2 ... = 0)' for the first group
+    whose covariance is not positive definite, or '' (the cause is elsewhere, e.g. an overflow)."""
+    spec = model.spec
+    for g, group in enumerate(spec.observations):
+        cov = np.asarray(model.params.observations[g].cov, np.float64)
+        if cov.shape != cov_shape(spec, g) or not np.all(np.isfinite(cov)):
+            continue
+        d = len(group.metrics)
+        full = np.asarray(full_covariance(group.covariance, cov, group_config_shape(spec, g), d)).reshape(-1, d, d)
+        w, v = np.linalg.eigh(full)
+        worst = int(np.argmin(w[:, 0]))
+        if w[worst, 0] > 0:
+            continue
+        vec = v[worst, :, 0] / np.abs(v[worst, :, 0]).max()
+        terms = " ".join(f"{c:+.2f} {m}" for c, m in zip(vec, group.metrics, strict=True) if abs(c) > 0.05)
+        return (f"; in group {group.name!r} the metrics are (nearly) linearly dependent ({terms} ~ 0) or some "
+                "have next to no spread")
+    return ""
 
 
 def _concat_chunks(source) -> Chunk:
@@ -223,12 +264,15 @@ def _concat_chunks(source) -> Chunk:
 
 
 def _expected_counts(spec, params, source, prepared, shard):
-    """Expected transition counts per variable and per-group responsibilities under the fitted model."""
+    """The E-step statistics under the fitted model: expected transition counts per variable, per-group
+    responsibilities (_group_counts), and how many sequences and steps the data has."""
     from .em import estep
 
-    st = estep(spec, params, source, prepared.centres, shard)
-    groups = [sum(n for n, _, _ in per.values()) if per else np.zeros(1) for per in st.groups]
-    return st.transitions, groups
+    return estep(spec, params, source, prepared.centres, shard)
+
+
+def _group_counts(stats) -> list:
+    return [sum(n for n, _, _ in per.values()) if per else np.zeros(1) for per in stats.groups]
 
 
 def _info(spec, method, hist, trans_counts, group_counts) -> dict:
@@ -236,7 +280,7 @@ def _info(spec, method, hist, trans_counts, group_counts) -> dict:
             "transition_counts": {spec.variables[v].name: float(np.sum(c)) for v, c in enumerate(trans_counts)},
             "group_counts": {g.name: float(np.sum(c)) for g, c in zip(spec.observations, group_counts,
                                                                        strict=True)}}
-    for key in ("iterations", "converged", "best_restart"):
+    for key in ("iterations", "converged", "best_restart", "num_samples", "num_warmup"):
         if key in hist:
             info[key] = hist[key]
     for key in ("log_posterior", "objective"):

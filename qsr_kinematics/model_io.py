@@ -4,13 +4,13 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from .errors import QSRKError
+from .outputs import atomic_write
 from .params import Gaussian, Params, validate_params
 from .spec import ModelSpec
 
@@ -27,8 +27,12 @@ class Model:
 
 
 def save_model(model: Model, path: str | os.PathLike) -> None:
-    """Write `model` to `path` (.npz); a temporary file is renamed into place, so nothing is half-written."""
+    """Write `model` to `path` (.npz) atomically (outputs.atomic_write: nothing half-written).
+
+    The model is first checked as load_model checks a file (validate_model), so no file is written that
+    load_model, and hence no command, would refuse."""
     path = Path(path)
+    validate_model(model, source=str(path))
     arrays = {"format": np.array(MODEL_FORMAT), "spec": np.array(model.spec.to_json(indent=None)),
               "info": np.array(json.dumps(_jsonable(model.info)))}
     for i, a in enumerate(model.params.initial):
@@ -38,32 +42,53 @@ def save_model(model: Model, path: str | os.PathLike) -> None:
     for g, gp in enumerate(model.params.observations):
         arrays[f"observations.{g}.mean"] = np.asarray(gp.mean)
         arrays[f"observations.{g}.cov"] = np.asarray(gp.cov)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".npz")
-    os.close(fd)
-    try:
-        np.savez(tmp, **arrays)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    atomic_write(path, lambda tmp: np.savez(tmp, **arrays))
+
+
+def validate_model(model: Model, source: str = "model") -> None:
+    """The checks load_model runs on a file's parameters, on a model in memory (shapes, finite values, tables
+    that sum to 1, positive definite covariances); raises QSRKError naming the array."""
+    validate_params(model.spec, model.params, source=source)
+
+
+ZIP_MAGIC = (b"PK\x03\x04", b"PK\x05\x06")  # a local file header, or an empty archive
 
 
 def load_model(path: str | os.PathLike) -> Model:
-    """Read a model written by `save_model`; parameters come back bit-identical."""
+    """Read a model written by `save_model`; parameters come back bit-identical. Raises QSRKError for anything
+    that is not a valid model file (never unpickles: model files hold plain arrays only)."""
     path = Path(path)
-    if not path.exists():
+    if not path.is_file():
         raise QSRKError(f"{path}: no such model file")
+    not_a_model = f"{path}: not a qsr-kinematics model file (expected the .npz archive written by qsrk fit"
+    try:
+        with open(path, "rb") as f:
+            head = f.read(4)
+    except OSError as exc:
+        raise QSRKError(f"{path}: cannot read the model file ({exc.strerror})") from None
+    if head not in ZIP_MAGIC:
+        raise QSRKError(f"{not_a_model}; got a file starting with {head!r})")
     try:
         with np.load(path, allow_pickle=False) as z:
             data = {k: z[k] for k in z.files}
     except Exception as exc:
-        raise QSRKError(f"{path}: not a qsr-kinematics model file ({exc})") from exc
+        # numpy's own messages here may suggest allow_pickle=True: never for a file of unknown origin
+        reason = "it holds Python objects" if "pickle" in str(exc) else " ".join(str(exc).split())
+        raise QSRKError(f"{not_a_model}; {reason})") from None
     if "format" not in data or "spec" not in data:
-        raise QSRKError(f"{path}: not a qsr-kinematics model file (no format/spec entries)")
-    if int(data["format"]) != MODEL_FORMAT:
-        raise QSRKError(f"{path}: model format {int(data['format'])} is not supported (expected {MODEL_FORMAT})")
-    spec = ModelSpec.from_json(str(data["spec"]))
+        raise QSRKError(f"{not_a_model}; it has no format/spec entries)")
+    try:
+        fmt = int(data["format"])
+    except (TypeError, ValueError):
+        raise QSRKError(f"{path}: format: expected an integer, got {data['format']!r}") from None
+    if fmt != MODEL_FORMAT:
+        raise QSRKError(f"{path}: model format {fmt} is not supported (expected {MODEL_FORMAT})")
+    try:
+        spec = ModelSpec.from_json(str(data["spec"]))
+    except QSRKError as exc:
+        raise QSRKError(f"{path}: spec: {exc}") from None
+    except Exception as exc:  # a damaged spec entry: whatever from_json trips over
+        raise QSRKError(f"{path}: spec: not a valid model spec ({type(exc).__name__}: {exc})") from None
     n_init = 1 if spec.initial == "joint" else len(spec.variables)
     try:
         params = Params(
@@ -74,8 +99,17 @@ def load_model(path: str | os.PathLike) -> Model:
         )
     except KeyError as exc:
         raise QSRKError(f"{path}: model file lacks the array {exc}") from exc
+    for name in data:
+        if name not in ("format", "spec", "info") and data[name].dtype.kind not in "fiu":
+            raise QSRKError(f"{path}: {name}: expected real numbers, got dtype {data[name].dtype}")
     validate_params(spec, params, source=str(path))
-    return Model(spec, params, json.loads(str(data["info"])))
+    try:
+        info = json.loads(str(data.get("info", "{}")))
+    except ValueError as exc:
+        raise QSRKError(f"{path}: info: expected JSON, got {exc}") from None
+    if not isinstance(info, dict):
+        raise QSRKError(f"{path}: info: expected a JSON object, got {type(info).__name__}")
+    return Model(spec, params, info)
 
 
 def _jsonable(x):

@@ -57,7 +57,9 @@ def fit(spec: ModelSpec, tracks, options: SupervisedOptions | None = None, sourc
                                   for v, c in enumerate(info["transition_counts"])},
             "group_counts": {g.name: float(np.sum(c)) for g, c in zip(spec.observations, info["group_counts"],
                                                                        strict=True)}}
-    return Model(spec, params, info)
+    from .fitting import check_fitted
+
+    return check_fitted(Model(spec, params, info), source)
 
 
 def predict(model: Model, tracks: pd.DataFrame, mode: str = "filter", source: str = "tracks") -> pd.DataFrame:

@@ -14,6 +14,7 @@ definite whatever the data (an empty state gets the prior mode).
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -206,7 +207,9 @@ def _log_inverse_wishart(cov, psi, nu):
     prec = jnp.linalg.inv(cov)
     prec = 0.5 * (prec + jnp.swapaxes(prec, -1, -2))
     logdet = jnp.linalg.slogdet(cov)[1]
-    return dist.Wishart(nu, rate_matrix=jnp.asarray(psi)).log_prob(prec) - (d + 1) * logdet
+    with warnings.catch_warnings():  # a collapsed cov gives -inf, which the fits report as the error
+        warnings.filterwarnings("ignore", message="Out-of-support values", category=UserWarning)
+        return dist.Wishart(nu, rate_matrix=jnp.asarray(psi)).log_prob(prec) - (d + 1) * logdet
 
 
 def log_prior(spec: ModelSpec, params: Params, hyper: tuple[GroupHyper, ...], prior: PriorOptions):

@@ -9,7 +9,6 @@ One row per (sequence, time step, ordered object pair):
 from __future__ import annotations
 
 import os
-import tempfile
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import NamedTuple
@@ -19,8 +18,10 @@ import pandas as pd
 
 from .calculi import METRICS
 from .errors import QSRKError
+from .outputs import TABLE_SUFFIXES, atomic_write
 
 KEY_COLUMNS = ("sequence", "subject", "object")
+MAX_MAGNITUDE = 1e15  # largest |metric| or |t| accepted: float32 squares of it stay finite (see _check_magnitudes)
 
 
 class TrackBatch(NamedTuple):
@@ -56,29 +57,58 @@ def read_tracks(path: str | os.PathLike) -> pd.DataFrame:
     except QSRKError:
         raise
     except Exception as exc:  # the reader's own message is the useful part
-        raise QSRKError(f"{path}: cannot read track table: {exc}") from exc
+        raise QSRKError(f"{path}: cannot read track table: {_one_line(exc)}") from exc
     validate_tracks(df, source=str(path))
     return df
 
 
 def write_tracks(df: pd.DataFrame, path: str | os.PathLike) -> None:
-    """Write a table to .csv or .parquet atomically (temporary file + rename: nothing half-written)."""
+    """Write a table to .csv or .parquet atomically (outputs.atomic_write: nothing half-written)."""
     path = Path(path)
     suffix = path.suffix.lower()
-    if suffix not in (".csv", ".parquet", ".pq"):
+    if suffix not in TABLE_SUFFIXES:
         raise QSRKError(f"{path}: expected a .csv or .parquet file name, got suffix {suffix!r}")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
+
+    def write(tmp: Path) -> None:
         if suffix == ".csv":
             df.to_csv(tmp, index=False)
         else:
             df.to_parquet(tmp, index=False)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+
+    atomic_write(path, write)
+
+
+def read_tracks_loose(path: str | os.PathLike) -> pd.DataFrame:
+    """A prediction or truth table: the row key (sequence, t, subject, object) and labels; metrics not needed.
+
+    Checks that the file exists and is a readable .csv / .parquet table with the key columns and numeric t.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise QSRKError(f"{path}: no such file")
+    suffix = path.suffix.lower()
+    if suffix not in TABLE_SUFFIXES:
+        raise QSRKError(f"{path}: expected a .csv or .parquet file, got suffix {suffix!r}")
+    try:
+        df = pd.read_parquet(path) if suffix != ".csv" else \
+            pd.read_csv(path, dtype={c: str for c in KEY_COLUMNS}, keep_default_na=True)
+    except Exception as exc:  # the reader's own message is the useful part
+        raise QSRKError(f"{path}: cannot read table: {_one_line(exc)}") from exc
+    missing = [c for c in ("sequence", "t", "subject", "object") if c not in df.columns]
+    if missing:
+        raise QSRKError(f"{path}: missing column(s) {missing} (have {list(df.columns)})")
+    t = pd.to_numeric(df["t"], errors="coerce")
+    bad = ~np.isfinite(t.to_numpy(dtype=float))
+    if bad.any():
+        pos = int(np.flatnonzero(bad)[0])
+        raise QSRKError(f"{path}: column 't', {_row_label(pos)}: expected a finite time in seconds, got "
+                        f"{df['t'].iloc[pos]!r}")
+    return df
+
+
+def _one_line(exc: BaseException) -> str:
+    """An exception's message on one line (readers' messages may span several)."""
+    return " ".join(str(exc).split()) or type(exc).__name__
 
 
 def _row_label(pos: int) -> str:
@@ -94,21 +124,29 @@ def validate_tracks(
 ) -> None:
     """Check a track table; raise QSRKError naming the column, the row and the problem.
 
-    Checks: required columns, numeric metrics, t strictly increasing per (sequence, subject, object), no
+    Checks: required columns, at least one row, numeric metrics and t (finite, |x| <= MAX_MAGNITUDE; NaN = a
+    missing metric), t strictly increasing per (sequence, subject, object), no
     duplicate rows, and (when label_sets is given) that every non-empty label is one of its column's labels.
     """
     required = ["sequence", "t", "subject", "object", *metric_columns]
     for col in required:
         if col not in df.columns:
             raise QSRKError(f"{source}: missing column {col!r} (have {list(df.columns)})")
+    if len(df) == 0:
+        raise QSRKError(f"{source}: expected at least one row, got none (a header without data)")
     for col in ["t", *metric_columns]:
-        values = pd.to_numeric(df[col], errors="coerce")
+        try:
+            values = pd.to_numeric(df[col], errors="coerce")
+        except (TypeError, ValueError) as exc:  # e.g. nested values in a Parquet column
+            raise QSRKError(f"{source}: column {col!r}: expected numbers, got {df[col].dtype} ({_one_line(exc)})") \
+                from None
         bad = values.isna() & df[col].notna()
         if bad.any():
             pos = int(np.flatnonzero(bad.to_numpy())[0])
             raise QSRKError(
                 f"{source}: column {col!r}, {_row_label(pos)}: expected a number, got {df[col].iloc[pos]!r}"
             )
+        _check_magnitudes(values.to_numpy(dtype=float), col, source)
     t = pd.to_numeric(df["t"], errors="coerce").to_numpy(dtype=float)
     if np.isnan(t).any():
         pos = int(np.flatnonzero(np.isnan(t))[0])
@@ -144,6 +182,25 @@ def validate_tracks(
                 f"{source}: column {col!r}, {_row_label(pos)}: unknown label {values[pos]!r}; "
                 f"expected one of {list(labels)}"
             )
+
+
+def _check_magnitudes(values: np.ndarray, col: str, source: str) -> None:
+    """Refuse inf and |x| > MAX_MAGNITUDE in a numeric column (values [N] float, NaN = missing, allowed).
+
+    The models compute in float32 (largest value ~3.4e38) with squared metrics in their covariances, so a value
+    beyond ~1e15 overflows or swamps every other value of its column; a fit on it saves a model nothing loads.
+    """
+    with np.errstate(invalid="ignore"):
+        bad = np.isinf(values) | (np.abs(values) > MAX_MAGNITUDE)
+    if not bad.any():
+        return
+    pos = int(np.flatnonzero(bad)[0])
+    x = values[pos]
+    if np.isinf(x):
+        raise QSRKError(f"{source}: column {col!r}, {_row_label(pos)}: expected a finite number, got {x} "
+                        "(leave the cell empty or NaN for a missing value)")
+    raise QSRKError(f"{source}: column {col!r}, {_row_label(pos)}: expected |value| <= {MAX_MAGNITUDE:g}, got "
+                    f"{x:g}; rescale the column (e.g. metres, not nanometres) or mark the value missing (NaN)")
 
 
 def _label_strings(column: pd.Series) -> np.ndarray:

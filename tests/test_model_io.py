@@ -34,6 +34,13 @@ def test_bad_model_files(tmp_path):
     spec = qsrnet()
     params = random_params(spec, 1)
     bad = params._replace(transitions=(np.asarray(params.transitions[0]) * 2,) + tuple(params.transitions[1:]))
-    save_model(Model(spec, bad), tmp_path / "bad.npz")
+    with pytest.raises(QSRKError, match="rows summing to 1"):  # save_model never writes what load_model refuses
+        save_model(Model(spec, bad), tmp_path / "bad.npz")
+    assert not (tmp_path / "bad.npz").exists()
+    save_model(Model(spec, params), tmp_path / "good.npz")
+    with np.load(tmp_path / "good.npz") as z:
+        arrays = {k: z[k] for k in z.files}
+    arrays["transitions.0"] = arrays["transitions.0"] * 2
+    np.savez(tmp_path / "bad.npz", **arrays)
     with pytest.raises(QSRKError, match="rows summing to 1"):
         load_model(tmp_path / "bad.npz")
