@@ -82,17 +82,35 @@ def camera_from_dict(data: dict, source: str = "camera.json") -> CameraModel:
         T, key = data["world_to_camera"], "world_to_camera"
     else:
         T, key = np.eye(4), None
-    try:
-        T = np.asarray(T, dtype=np.float64)
-    except (ValueError, TypeError):
-        raise QSRKError(f"{source}: {key}: expected a 4 x 4 matrix") from None
-    if T.shape != (4, 4) or not np.all(np.isfinite(T)) or abs(np.linalg.det(T[:3, :3]) - 1) > 1e-3:
-        raise QSRKError(f"{source}: {key}: expected a 4 x 4 rigid transform (rotation with det 1), got shape "
-                        f"{T.shape}")
+    T = _rigid_transform(T, f"{source}: {key}")
     if key == "world_to_camera":
         T = np.linalg.inv(T)
     size = {k: int(data[k]) for k in ("width", "height") if k in data}
     return CameraModel(**vals, **size, depth_scale=float(scale), camera_to_world=T)
+
+
+RIGID_TOLERANCE = 1e-3  # |R^T R - I| and |det R - 1| allowed: JSON round-off, not a scale or a shear
+
+
+def _rigid_transform(value, where: str) -> np.ndarray:
+    """value as a 4 x 4 rigid transform [R t; 0 0 0 1] (float64), or QSRKError saying which property fails."""
+    try:
+        T = np.asarray(value, dtype=np.float64)
+    except (ValueError, TypeError):
+        raise QSRKError(f"{where}: expected a 4 x 4 matrix of numbers, got {value!r:.80}") from None
+    if T.shape != (4, 4):
+        raise QSRKError(f"{where}: expected a 4 x 4 matrix, got shape {list(T.shape)}")
+    if not np.all(np.isfinite(T)):
+        raise QSRKError(f"{where}: expected finite numbers, got {T[~np.isfinite(T)][0]}")
+    if np.max(np.abs(T[3] - [0, 0, 0, 1])) > RIGID_TOLERANCE:
+        raise QSRKError(f"{where}: expected the last row [0, 0, 0, 1], got {T[3].tolist()}")
+    R = T[:3, :3]
+    det = float(np.linalg.det(R))
+    off = float(np.max(np.abs(R.T @ R - np.eye(3))))
+    if abs(det - 1) > RIGID_TOLERANCE or off > RIGID_TOLERANCE:
+        raise QSRKError(f"{where}: expected a rigid transform (a rotation: R^T R = I, det R = 1), got det R = "
+                        f"{det:.6g} and |R^T R - I| up to {off:.3g} (a scale, shear or reflection)")
+    return T
 
 
 def stitch(clouds: list[np.ndarray]) -> np.ndarray:

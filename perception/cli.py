@@ -96,7 +96,11 @@ def _pairs(args, segmenter, videos):
 
 
 def run_perceive(args) -> int:
+    from qsr_kinematics.outputs import Output, check_outputs
     from qsr_kinematics.tracks import write_tracks
+
+    check_outputs([Output("--out", args.out, "table")], {"--model": args.model, "--pairs": args.pairs},
+                  videos=args.videos)
 
     from .clouds import CloudOptions
     from .metrics import RateOptions
@@ -131,8 +135,7 @@ def _parse_show(items: list[str]) -> list[tuple[str, str]]:
 
 
 def _relations(args, video: Path):
-    from qsr_kinematics.cli import read_tracks_loose
-    from qsr_kinematics.tracks import read_tracks
+    from qsr_kinematics.tracks import read_tracks, read_tracks_loose
 
     if args.tracks is None:
         if args.qsr_model:
@@ -158,8 +161,14 @@ def _relations(args, video: Path):
 
 
 def run_overlay(args) -> int:
+    from qsr_kinematics.outputs import Output, check_outputs
+
     from .overlay import overlay_frames, write_animation
     from .perceive import camera_views
+
+    check_outputs([Output("--out", args.out, "animation")], {"--tracks": args.tracks, "--qsr-model": args.qsr_model,
+                                                             "--model": args.model, "--pairs": args.pairs},
+                  videos=[args.video])
 
     if args.every < 1:
         raise QSRKError(f"--every: expected an integer >= 1, got {args.every}")

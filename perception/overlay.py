@@ -17,6 +17,7 @@ import numpy as np
 import pandas as pd
 
 from qsr_kinematics.errors import QSRKError
+from qsr_kinematics.outputs import atomic_write
 
 from .pairs import PairSet
 from .perceive import camera_views, tracked_frames
@@ -99,16 +100,18 @@ def overlay_frames(video_dir, pairs: PairSet, show: list[tuple[str, str]], relat
 def write_animation(frames: Iterable[np.ndarray], path, fps: float) -> int:
     """Write RGB frames to a .gif (Pillow) or .mp4 / .avi (OpenCV); returns the number of frames written.
 
-    The file is written next to its final name and renamed at the end, so an interruption leaves nothing."""
+    The file is written next to its final name and renamed at the end (qsr_kinematics.outputs.atomic_write), so
+    an interruption leaves nothing."""
     path = Path(path)
     suffix = path.suffix.lower()
     if suffix != ".gif" and suffix not in VIDEO_CODECS:
         raise QSRKError(f"{path}: expected a .gif, .mp4 or .avi file name, got {suffix or 'no suffix'!r}")
     if not fps > 0:
         raise QSRKError(f"fps: expected a number > 0, got {fps!r}")
-    tmp = path.with_name(f".{path.stem}.partial{suffix}")
     n = 0
-    try:
+
+    def write(tmp: Path) -> None:
+        nonlocal n
         if suffix == ".gif":
             from PIL import Image
 
@@ -131,7 +134,6 @@ def write_animation(frames: Iterable[np.ndarray], path, fps: float) -> int:
                 writer.release()
         if n == 0:
             raise QSRKError(f"{path}: no frames to write")
-        tmp.replace(path)
-    finally:
-        tmp.unlink(missing_ok=True)
+
+    atomic_write(path, write)
     return n

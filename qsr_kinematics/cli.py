@@ -13,28 +13,52 @@ from .errors import QSRKError
 COMMAND_MODULES: tuple[str, ...] = ("qsr_kinematics.qsrlib.cli", "experiments.simkitchen.cli", "perception.cli")
 
 
+BAYES_ONLY = ("samples", "warmup")
+ITERATIVE_ONLY = ("init", "restarts", "max_iters", "tol")
+
+
+def _flag(name: str) -> str:
+    return "--" + name.replace("_", "-")
+
+
 def _cmd_fit(args) -> int:
+    from .outputs import Output, check_outputs
+
+    check_outputs([Output("--out", args.out, "model")], {"--tracks": args.tracks, "--spec": args.spec})
+    for name in BAYES_ONLY if args.method != "bayes" else ():
+        if getattr(args, name) is not None:
+            raise QSRKError(f"fit: {_flag(name)} applies to --method bayes, got --method {args.method}")
     from .model_io import save_model
     from .pipeline import fit
     from .spec import load_spec
 
     spec = load_spec(args.spec)
     if args.method == "supervised":
-        for flag in ("init", "restarts", "max_iters", "tol"):
-            if getattr(args, flag) is not None:
-                raise QSRKError(f"fit: --{flag.replace('_', '-')} applies to --method em|gradient|bayes")
+        for name in ITERATIVE_ONLY:
+            if getattr(args, name) is not None:
+                raise QSRKError(f"fit: {_flag(name)} applies to --method em|gradient|bayes")
         model = fit(spec, args.tracks, source=args.tracks)
     else:
+        for name in ("max_iters", "restarts", "samples", "warmup"):
+            value = getattr(args, name)
+            if value is not None and value < (1 if name == "restarts" else 0):
+                raise QSRKError(f"fit: {_flag(name)}: expected an integer >= {1 if name == 'restarts' else 0}, "
+                                f"got {value}")
         kwargs = {"init": args.init or "thresholds", "restarts": args.restarts or 1,
                   "max_iters": 100 if args.max_iters is None else args.max_iters,
                   "tol": 1e-5 if args.tol is None else args.tol, "seed": args.seed,
                   "progress": not args.no_progress, "batch_size": args.batch_size}
         if args.method == "gradient":
             kwargs["objective"] = args.objective
+        if args.method == "bayes":
+            kwargs["bayes_samples"] = 200 if args.samples is None else args.samples
+            kwargs["bayes_warmup"] = 200 if args.warmup is None else args.warmup
         model = fit(spec, args.tracks, source=args.tracks, method=args.method, **kwargs)
     save_model(model, args.out)  # atomic: an interrupted fit leaves no model file
     info = model.info
     extra = f", log-posterior {info['final_log_posterior']:.6g}" if "final_log_posterior" in info else ""
+    if "num_samples" in info:
+        extra += f", {info['num_samples']} NUTS samples after {info['num_warmup']} warm-up steps"
     print(f"fitted {spec.name} ({spec.num_states} joint states, {args.method}) on {info['sequences']} tracks, "
           f"{info['steps']} steps{extra} -> {args.out}")
     return 0
@@ -49,6 +73,9 @@ def _cmd_show(args) -> int:
 
 
 def _cmd_predict(args) -> int:
+    from .outputs import Output, check_outputs
+
+    check_outputs([Output("--out", args.out, "table")], {"--model": args.model, "--tracks": args.tracks})
     from .model_io import load_model
     from .pipeline import predict
     from .tracks import read_tracks, write_tracks
@@ -61,35 +88,30 @@ def _cmd_predict(args) -> int:
 
 
 def _cmd_evaluate(args) -> int:
-    from .pipeline import evaluate
-    from .tracks import read_tracks
+    from .pipeline import evaluation
+    from .tracks import read_tracks_loose
 
-    acc = evaluate(read_tracks_loose(args.pred), read_tracks(args.truth))
+    columns = [c.strip() for c in args.columns.split(",") if c.strip()] if args.columns else None
+    result = evaluation(read_tracks_loose(args.pred), read_tracks_loose(args.truth), columns, per=args.per,
+                        missing=args.missing)
+    coverage = 100.0 * result.total_coverage
     if args.json:
-        print(json.dumps({k: round(v, 4) for k, v in acc.items()}))
+        print(json.dumps({**{k: round(v, 4) for k, v in result.accuracy.items()},
+                          "coverage": round(coverage, 4), "per": result.per}))
     else:
-        for k, v in acc.items():
+        for k, v in result.accuracy.items():
             print(f"{k}: {v:.2f}%")
+        groups = max(result.groups.values())
+        print(f"coverage: {coverage:.2f}% of {max(result.labelled.values())} labelled truth rows predicted; "
+              f"averaged per {result.per.replace('-', ' ')} ({groups} groups)")
     return 0
 
 
-def read_tracks_loose(path):
-    """A prediction table: key columns and labels, metrics not required."""
-    from pathlib import Path
-
-    import pandas as pd
-
-    p = Path(path)
-    if not p.exists():
-        raise QSRKError(f"{p}: no such file")
-    try:
-        return pd.read_parquet(p) if p.suffix.lower() in (".parquet", ".pq") else \
-            pd.read_csv(p, dtype={"sequence": str, "subject": str, "object": str})
-    except Exception as exc:
-        raise QSRKError(f"{p}: cannot read table: {exc}") from exc
-
-
 def _cmd_sample(args) -> int:
+    from .outputs import Output, check_outputs
+
+    check_outputs([Output("--out", args.out, "table"), Output("--save-model", args.save_model, "model")],
+                  {"--model": args.model, "--spec": args.spec})
     from .model_io import Model, load_model, save_model
     from .pipeline import sample_tracks
     from .sampling import random_params
@@ -108,16 +130,39 @@ def _cmd_sample(args) -> int:
     if args.sequences < 1 or args.steps < 1:
         raise QSRKError(f"sample: --sequences and --steps must be >= 1, got {args.sequences}, {args.steps}")
     df = sample_tracks(model, args.sequences, args.steps, seed=args.seed)
-    write_tracks(df, args.out)
     if args.save_model:
         save_model(model, args.save_model)
+    write_tracks(df, args.out)
     print(f"sampled {args.sequences} sequences x {args.steps} steps -> {args.out}")
     return 0
+
+
+def package_version() -> str:
+    """The installed package's version (importlib.metadata: no import of the package's heavy modules)."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("qsr-kinematics")
+    except PackageNotFoundError:
+        return "unknown (not installed)"
+
+
+class _VersionAction(argparse.Action):
+    """--version: print `qsrk <version>` on stdout and exit 0 (the version is looked up only when asked)."""
+
+    def __init__(self, option_strings, dest=argparse.SUPPRESS, default=argparse.SUPPRESS,
+                 help="print the version and exit"):
+        super().__init__(option_strings, dest=dest, default=default, nargs=0, help=help)
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        print(f"qsrk {package_version()}")
+        parser.exit()
 
 
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="qsrk", description="Probabilistic qualitative spatial relations "
                                  "(RCC, QTC, QDC) from metric tracks with a kinematic DBN.")
+    ap.add_argument("--version", action=_VersionAction)
     sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
     p = sub.add_parser("fit", help="fit a model spec to a track table (supervised counting, EM, gradient, "
                        "Bayesian)")
@@ -131,6 +176,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--restarts", type=int, help="fits from different starts; the best is kept (default 1)")
     p.add_argument("--max-iters", type=int, help="iterations at most (default 100)")
     p.add_argument("--tol", type=float, help="stop when the objective gains less than this per step (1e-5)")
+    p.add_argument("--samples", type=int, help="bayes: NUTS samples kept (default 200); --max-iters bounds the "
+                   "MAP-EM run that starts the chain")
+    p.add_argument("--warmup", type=int, help="bayes: NUTS warm-up steps (default 200)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--batch-size", type=int, default=256, help="sequences per E-step call / streamed chunk")
     p.add_argument("--objective", choices=["generative", "discriminative"], default="generative",
@@ -152,7 +200,15 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("evaluate", help="per-calculus accuracy: per pair, then averaged over pairs (percent)")
     p.add_argument("--pred", required=True, help="prediction table (from filter/smooth/viterbi)")
     p.add_argument("--truth", required=True, help="labelled track table")
-    p.add_argument("--json", action="store_true", help='print {"rcc": .., "qtc": .., "qdc": ..}')
+    p.add_argument("--per", choices=["pair", "sequence-pair"], default="pair",
+                   help="groups averaged: pair = a subject-object pair pooled over all sequences (the paper's, "
+                   "default); sequence-pair = each pair of each sequence (object names reused across recordings)")
+    p.add_argument("--missing", choices=["error", "wrong", "skip"], default="error",
+                   help="truth-labelled rows without a prediction: error (default), count as wrong, or skip "
+                   "(the coverage line says how much was scored)")
+    p.add_argument("--columns", help="label columns to score, comma-separated (default: truth's rcc, qtc, qdc)")
+    p.add_argument("--json", action="store_true",
+                   help='print {"rcc": .., "qtc": .., "qdc": .., "coverage": .., "per": ..} (percent)')
     p.set_defaults(func=_cmd_evaluate)
     p = sub.add_parser("sample", help="sample labelled sequences from a model or a random model of a spec")
     p.add_argument("--model", help="model file to sample from")

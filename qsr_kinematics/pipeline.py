@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import pandas as pd
 
-from .calculi import Thresholds, threshold_labels
+from .calculi import QDC_LABELS, QTC27, RCC5, Thresholds, threshold_labels
 from .errors import QSRKError
 from .inference import engine_for
 from .learning import SupervisedOptions, fit_supervised
@@ -107,41 +109,161 @@ def thresholds_predict(tracks: pd.DataFrame, thresholds: Thresholds | None = Non
     return out
 
 
-def evaluate(pred: pd.DataFrame, truth: pd.DataFrame, columns: list[str] | None = None) -> dict[str, float]:
+ROW_KEY = ["sequence", "t", "subject", "object"]
+# --per: the groups whose accuracies are averaged. "pair" is the paper's (a subject-object pair pooled over all
+# sequences); "sequence-pair" for data sets that reuse object names for different objects across recordings.
+GROUPINGS = {"pair": ["subject", "object"], "sequence-pair": ["sequence", "subject", "object"]}
+MISSING = ("wrong", "error", "skip")
+STANDARD_LABELS = {"rcc": RCC5, "qtc": QTC27, "qdc": QDC_LABELS}
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    """The result of `evaluation`.
+
+    accuracy: percent per label column (per group over its scored steps, then averaged over groups);
+    coverage: per column, the share (0..1) of truth's labelled rows that have a predicted label;
+    labelled: per column, truth's labelled rows; groups: per column, groups averaged; per: the grouping.
+    """
+
+    accuracy: dict[str, float]
+    coverage: dict[str, float]
+    labelled: dict[str, int]
+    groups: dict[str, int]
+    per: str
+
+    @property
+    def total_coverage(self) -> float:
+        """Predicted share of all labelled cells, over every scored column (0..1)."""
+        n = sum(self.labelled.values())
+        return sum(self.coverage[c] * self.labelled[c] for c in self.labelled) / n if n else 0.0
+
+
+def evaluate(pred: pd.DataFrame, truth: pd.DataFrame, columns: list[str] | None = None, per: str = "pair",
+             missing: str = "wrong") -> dict[str, float]:
     """Accuracy in percent per label column, as in the paper: per (subject, object) pair over all its
     labelled steps, then averaged over pairs. Rows are matched on (sequence, t, subject, object); truth rows
-    with an empty label are not scored; a missing prediction counts as wrong."""
-    keys = ["sequence", "t", "subject", "object"]
+    with an empty label are not scored; by default a missing prediction counts as wrong. See `evaluation`
+    for the checks, `per` and `missing`, and for the coverage."""
+    return evaluation(pred, truth, columns, per, missing).accuracy
+
+
+def evaluation(pred: pd.DataFrame, truth: pd.DataFrame, columns: list[str] | None = None, per: str = "pair",
+               missing: str = "error") -> Evaluation:
+    """Score a prediction table against a truth table (neither needs metric columns); QSRKError when the
+    score would mean something else than it says.
+
+    columns: the label columns (default: truth's rcc / qtc / qdc, and any other text column both tables have).
+    per: "pair" (the paper's) or "sequence-pair" (see GROUPINGS). missing: what a truth-labelled row without a
+    predicted label counts as: "error" (refuse, naming an example), "wrong" (the paper's), or "skip" (not
+    scored; the coverage says how much was scored).
+    Errors: a key column missing, duplicate rows, a label column missing from pred, a column truth never
+    labels, no labelled truth rows, no shared rows, a predicted label that is neither truth's nor the
+    calculus' (nor named by pred's p(column=label) columns).
+    """
+    if per not in GROUPINGS:
+        raise QSRKError(f"per: expected one of {list(GROUPINGS)}, got {per!r}")
+    if missing not in MISSING:
+        raise QSRKError(f"missing: expected one of {list(MISSING)}, got {missing!r}")
     for name, df in (("pred", pred), ("truth", truth)):
-        for k in keys:
-            if k not in df.columns:
-                raise QSRKError(f"{name}: missing column {k!r}")
-    if columns is None:
-        candidates = [c for c in truth.columns if c in pred.columns and c not in keys and not c.startswith("p(")
-                      and not pd.api.types.is_numeric_dtype(truth[c])]
-        columns = sorted(candidates, key=lambda c: (c not in ("rcc", "qtc", "qdc"), ("rcc", "qtc", "qdc", c).index(c)))
-    if not columns:
-        raise QSRKError("evaluate: no label column is present in both tables (expected e.g. rcc, qtc, qdc)")
-    p = pred[keys + columns].copy()
-    t = truth[keys + columns].copy()
-    for df in (p, t):
-        for k in KEY_COLUMNS:
-            df[k] = df[k].astype(str)
-        df["t"] = df["t"].astype(float)
-    merged = t.merge(p, on=keys, how="left", suffixes=("_true", "_pred"))
-    result = {}
+        _check_row_key(df, name)
+    columns = _label_columns_to_score(pred, truth, columns)
+    p, t = _keyed(pred, columns), _keyed(truth, columns)
+    merged = t.merge(p, on=ROW_KEY, how="left", suffixes=("_true", "_pred"), indicator=True)
+    if not (merged["_merge"] == "both").any():
+        raise QSRKError(f"pred and truth share no rows (matched on {ROW_KEY}); e.g. truth has "
+                        f"{_key_text(t.iloc[0])}, pred {_key_text(p.iloc[0]) if len(p) else 'no rows'}")
+    accuracy, coverage, labelled, groups = {}, {}, {}, {}
     for c in columns:
-        true = merged[f"{c}_true"].astype(object).where(merged[f"{c}_true"].notna(), "").astype(str)
-        guess = merged[f"{c}_pred"].astype(object).where(merged[f"{c}_pred"].notna(), "").astype(str)
+        _check_vocabulary(c, _labels(pred[c]), _labels(truth[c]), pred)
+        true, guess = _labels(merged[f"{c}_true"]), _labels(merged[f"{c}_pred"])
         scored = true != ""
-        if not scored.any():
-            continue
-        correct = (true == guess) & scored
-        per_pair = pd.DataFrame({"subject": merged["subject"], "object": merged["object"], "ok": correct,
-                                 "n": scored}).groupby(["subject", "object"])[["ok", "n"]].sum()
-        per_pair = per_pair[per_pair["n"] > 0]
-        result[c] = float(100.0 * (per_pair["ok"] / per_pair["n"]).mean())
-    return result
+        predicted = scored & (guess != "")
+        labelled[c], n_predicted = int(scored.sum()), int(predicted.sum())
+        coverage[c] = n_predicted / labelled[c]
+        if n_predicted < labelled[c] and missing == "error":
+            pos = int(np.flatnonzero(scored & ~predicted)[0])
+            raise QSRKError(f"pred: column {c!r}: expected a label for each of truth's {labelled[c]} labelled "
+                            f"rows, got {n_predicted} ({100 * coverage[c]:.1f}%), none for e.g. "
+                            f"{_key_text(merged.iloc[pos])}; predict every truth row, or choose how missing "
+                            "predictions count (missing: wrong / skip)")
+        if missing == "skip":
+            if not n_predicted:
+                raise QSRKError(f"pred: column {c!r}: expected labels on some of truth's labelled rows, got none")
+            scored = predicted
+        ok = pd.DataFrame({"ok": (true == guess) & scored, "n": scored})
+        per_group = pd.concat([merged[GROUPINGS[per]], ok], axis=1).groupby(GROUPINGS[per])[["ok", "n"]].sum()
+        per_group = per_group[per_group["n"] > 0]
+        groups[c] = len(per_group)
+        accuracy[c] = float(100.0 * (per_group["ok"] / per_group["n"]).mean()) if len(per_group) else 0.0
+    return Evaluation(accuracy, coverage, labelled, groups, per)
+
+
+def _check_row_key(df: pd.DataFrame, name: str) -> None:
+    missing = [k for k in ROW_KEY if k not in df.columns]
+    if missing:
+        raise QSRKError(f"{name}: missing column(s) {missing} (have {list(df.columns)})")
+    dup = _key_frame(df).duplicated().to_numpy()
+    if dup.any():
+        pos = int(np.flatnonzero(dup)[0])
+        raise QSRKError(f"{name}: row {pos + 1}: duplicate row for {_key_text(_key_frame(df).iloc[pos])}")
+
+
+def _key_frame(df: pd.DataFrame) -> pd.DataFrame:
+    out = df[ROW_KEY].copy()
+    for k in KEY_COLUMNS:
+        out[k] = out[k].astype(str)
+    out["t"] = pd.to_numeric(out["t"], errors="coerce").astype(float)
+    return out
+
+
+def _keyed(df: pd.DataFrame, columns: list[str]) -> pd.DataFrame:
+    return pd.concat([_key_frame(df), df[columns]], axis=1)
+
+
+def _key_text(row) -> str:
+    return "(" + ", ".join(f"{k}={row[k]!r}" if k != "t" else f"t={float(row[k]):g}" for k in ROW_KEY) + ")"
+
+
+def _labels(column: pd.Series) -> pd.Series:
+    """Labels as str, NaN / None as "" (unlabelled or not predicted)."""
+    return column.astype(object).where(column.notna(), "").astype(str)
+
+
+def _label_columns_to_score(pred: pd.DataFrame, truth: pd.DataFrame, columns: list[str] | None) -> list[str]:
+    """The given columns, or truth's standard label columns (rcc, qtc, qdc) plus the other text columns both
+    tables share; each must be in both tables, and truth must label some row of it."""
+    if columns is None:
+        standard = [c for c in STANDARD_LABELS if c in truth.columns]
+        other = sorted(c for c in truth.columns if c in pred.columns and c not in ROW_KEY and c not in standard
+                       and not c.startswith("p(") and not pd.api.types.is_numeric_dtype(truth[c]))
+        columns = standard + other
+        if not columns:
+            raise QSRKError(f"truth: expected label columns (e.g. rcc, qtc, qdc), got {list(truth.columns)}")
+    for c in columns:
+        for name, df in (("truth", truth), ("pred", pred)):
+            if c not in df.columns:
+                raise QSRKError(f"{name}: missing label column {c!r} (scoring {columns}; have "
+                                f"{list(df.columns)}); choose the columns to score (--columns)")
+    if len(truth) == 0:
+        raise QSRKError("truth: expected labelled rows, got an empty table")
+    for c in columns:
+        if not (_labels(truth[c]) != "").any():
+            raise QSRKError(f"truth: column {c!r}: expected some labelled rows, got none (all empty)")
+    return list(columns)
+
+
+def _check_vocabulary(column: str, guess: pd.Series, true: pd.Series, pred: pd.DataFrame) -> None:
+    """Refuse predicted labels outside truth's labels, the calculus' labels and those pred's p(column=label)
+    columns name: a typo or another calculus would otherwise count as wrong and lower the score silently."""
+    prefix = f"p({column}="
+    known = set(true) | set(STANDARD_LABELS.get(column, ())) | {
+        c[len(prefix):-1] for c in pred.columns if c.startswith(prefix) and c.endswith(")")} | {""}
+    unknown = sorted(set(guess) - known)
+    if unknown:
+        n = int(guess.isin(unknown).sum())
+        raise QSRKError(f"pred: column {column!r}: unknown labels {unknown[:5]} ({n} rows); expected labels of "
+                        f"the truth or the calculus, e.g. {sorted(known - {''})[:8]}")
 
 
 def sample_tracks(model: Model, sequences: int, steps: int, seed: int = 0, dt: float = 0.25,

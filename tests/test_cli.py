@@ -32,7 +32,9 @@ def test_sample_fit_filter_smooth_viterbi_evaluate(tmp_path, capsys):
             assert p.shape[1] == 5 and abs(p.sum(1) - 1).max() < 1e-4
         code, out, _ = run(capsys, "evaluate", "--pred", pred, "--truth", te, "--json")
         acc = json.loads(out)
-        assert code == 0 and set(acc) == {"rcc", "qtc", "qdc"} and all(0 <= v <= 100 for v in acc.values())
+        assert code == 0 and set(acc) == {"rcc", "qtc", "qdc", "coverage", "per"}
+        assert acc["coverage"] == 100 and acc["per"] == "pair"
+        assert all(0 <= acc[k] <= 100 for k in ("rcc", "qtc", "qdc"))
         assert acc["qdc"] > 80
 
 
