@@ -278,9 +278,11 @@ def save_checkpoint(path: Path, params, opt_state, epoch: int, meta: dict) -> No
     arrays = {f"p_{k}": v for k, v in params_to_arrays(params).items()}
     for i, leaf in enumerate(jax.tree_util.tree_leaves(opt_state)):
         arrays[f"opt_{i}"] = np.asarray(leaf)
-    tmp = path.with_name(path.name + ".tmp.npz")
-    np.savez(tmp, epoch=np.asarray(epoch), meta=np.asarray(json.dumps(meta)), **arrays)
-    tmp.replace(path)  # atomic: an interruption never leaves half a checkpoint
+    from qsr_kinematics.outputs import atomic_write
+
+    # atomic: an interruption never leaves half a checkpoint
+    atomic_write(path, lambda tmp: np.savez(tmp, epoch=np.asarray(epoch), meta=np.asarray(json.dumps(meta)),
+                                            **arrays))
 
 
 def load_checkpoint(path: Path, opt_state_like):

@@ -68,8 +68,8 @@ def check_outputs(outputs: Iterable[Output], inputs: Mapping[str, str | os.PathL
         for folder in folders:
             reason = _video_truth(path, folder)
             if reason:
-                raise QSRKError(f"{out.flag}: expected a file outside the input video folder {str(folder)!r}, got "
-                                f"{str(path)!r} ({reason})")
+                raise QSRKError(f"{out.flag}: expected a new file, got {str(path)!r}, which is {reason}; writing it "
+                                "would destroy the input")
 
 
 def _check_name(flag: str, path: Path, kind: str) -> None:
@@ -102,13 +102,13 @@ def _video_truth(path: Path, folder: Path) -> str | None:
     real, root = Path(os.path.realpath(path)), Path(os.path.realpath(folder))
     dataset = root.parent
     if (dataset / "dataset.json").is_file() and real == dataset / "tracks.parquet":
-        return f"it is the ground truth of the data set {str(dataset)!r}"
+        return f"the ground truth of the data set {str(dataset)!r} of the input video folder {str(folder)!r}"
     if not real.is_relative_to(root):
         return None
     if real.name in VIDEO_TRUTH_NAMES or real.name.lower().startswith("labels"):
-        return "it is the video's ground truth or recording"
+        return f"the ground truth or recording of the input video folder {str(folder)!r}"
     if real.exists():
-        return "it is one of the video's files"
+        return f"a file of the input video folder {str(folder)!r}"
     return None
 
 
