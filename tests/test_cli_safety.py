@@ -250,10 +250,12 @@ def test_a_garbage_model_file_never_suggests_unpickling(data, tmp_path, capsys):
 
 
 # ---- evaluate is strict, reports coverage, and groups explicitly ------------------------------------------
-def labelled(sequences=("s0", "s1"), steps=4) -> pd.DataFrame:
-    """A truth table without metric columns: pairs (h, a) and (h, b) in each sequence."""
+def labelled(sequences=("s0", "s1"), steps=4, metrics=True) -> pd.DataFrame:
+    """A truth table of pairs (h, a) and (h, b) in each sequence; with metrics=False no metric columns."""
     rows = [(s, k * 0.5, "h", o) for s in sequences for o in ("a", "b") for k in range(steps)]
     df = pd.DataFrame(rows, columns=["sequence", "t", "subject", "object"])
+    for m in METRICS if metrics else ():
+        df[m] = 0.5
     df["rcc"] = np.where(np.arange(len(df)) % 3 == 0, "PO", "DC")
     df["qtc"] = "0,0,0"
     df["qdc"] = "close"
@@ -261,7 +263,7 @@ def labelled(sequences=("s0", "s1"), steps=4) -> pd.DataFrame:
 
 
 def test_evaluate_needs_no_metrics_and_reports_coverage(tmp_path, capsys):
-    truth = labelled()
+    truth = labelled(metrics=False)
     truth.to_csv(tmp_path / "truth.csv", index=False)
     truth.to_csv(tmp_path / "pred.csv", index=False)
     code, out, err = run(capsys, "evaluate", "--pred", tmp_path / "pred.csv", "--truth", tmp_path / "truth.csv")
