@@ -85,7 +85,13 @@ def camera_from_dict(data: dict, source: str = "camera.json") -> CameraModel:
     T = _rigid_transform(T, f"{source}: {key}")
     if key == "world_to_camera":
         T = np.linalg.inv(T)
-    size = {k: int(data[k]) for k in ("width", "height") if k in data}
+    size = {}
+    for k in ("width", "height"):
+        if k in data:
+            v = data[k]
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not float(v).is_integer() or v < 1:
+                raise QSRKError(f"{source}: {k}: expected a whole number of pixels >= 1, got {v!r}")
+            size[k] = int(v)
     return CameraModel(**vals, **size, depth_scale=float(scale), camera_to_world=T)
 
 

@@ -97,8 +97,21 @@ class VideoFolder:
     @cached_property
     def instance_names(self) -> dict[int, str]:
         """Instance id -> name from objects.json (empty when absent)."""
+        where = self.path / "objects.json"
         obj = self._json("objects.json") or {}
-        return {int(e["id"]): str(e["name"]) for e in obj.get("instances", [])}
+        instances = obj.get("instances", []) if isinstance(obj, dict) else None
+        if not isinstance(instances, list):
+            raise QSRKError(f"{where}: expected {{\"instances\": [{{\"id\": ID, \"name\": NAME}}, ...]}}, got "
+                            f"{json.dumps(obj)[:80]}")
+        names = {}
+        for i, e in enumerate(instances):
+            ident = e.get("id") if isinstance(e, dict) else None
+            name = e.get("name") if isinstance(e, dict) else None
+            if isinstance(ident, bool) or not isinstance(ident, int) or not isinstance(name, str) or not name:
+                raise QSRKError(f"{where}: instances[{i}]: expected {{\"id\": an integer, \"name\": a non-empty "
+                                f"string}}, got {json.dumps(e)[:80]}")
+            names[ident] = name
+        return names
 
     def rgb(self, k: int) -> np.ndarray:
         """Frame k's colour, uint8 [H, W, 3] RGB."""

@@ -15,6 +15,7 @@ from .params import Gaussian, Params, validate_params
 from .spec import ModelSpec
 
 MODEL_FORMAT = 1
+PARAM_DTYPES = (np.dtype(np.float32), np.dtype(np.float64))  # what save_model writes, what linalg takes
 
 
 @dataclass
@@ -100,8 +101,9 @@ def load_model(path: str | os.PathLike) -> Model:
     except KeyError as exc:
         raise QSRKError(f"{path}: model file lacks the array {exc}") from exc
     for name in data:
-        if name not in ("format", "spec", "info") and data[name].dtype.kind not in "fiu":
-            raise QSRKError(f"{path}: {name}: expected real numbers, got dtype {data[name].dtype}")
+        dtype = data[name].dtype
+        if name not in ("format", "spec", "info") and dtype not in PARAM_DTYPES and dtype.kind not in "iu":
+            raise QSRKError(f"{path}: {name}: expected float32 or float64 numbers, got dtype {dtype}")
     validate_params(spec, params, source=str(path))
     try:
         info = json.loads(str(data.get("info", "{}")))

@@ -222,6 +222,8 @@ def validate_spec(spec: ModelSpec) -> None:
     gnames = [g.name for g in spec.observations]
     for i, g in enumerate(spec.observations):
         where = f"spec.observations[{i}] ({g.name!r})"
+        if not isinstance(g.name, str) or not g.name:
+            raise QSRKError(f"spec.observations[{i}].name: expected a non-empty string, got {g.name!r}")
         if gnames.count(g.name) > 1:
             raise QSRKError(f"spec.observations: group name {g.name!r} used {gnames.count(g.name)} times")
         if not g.metrics:
@@ -320,9 +322,11 @@ def load_spec(name_or_path: str) -> ModelSpec:
         raise QSRKError(f"--spec: {name_or_path!r} is neither a preset {list(PRESETS)} nor an existing file")
     try:
         text = p.read_text()
-    except OSError as exc:
+    except (OSError, UnicodeDecodeError) as exc:
         raise QSRKError(f"{p}: cannot read spec: {exc}") from exc
     try:
         return ModelSpec.from_json(text)
     except QSRKError as exc:
         raise QSRKError(f"{p}: {exc}") from exc
+    except (TypeError, ValueError, KeyError, AttributeError) as exc:  # a field of the wrong JSON type
+        raise QSRKError(f"{p}: not a valid model spec ({type(exc).__name__}: {exc})") from None

@@ -134,6 +134,11 @@ def validate_tracks(
             raise QSRKError(f"{source}: missing column {col!r} (have {list(df.columns)})")
     if len(df) == 0:
         raise QSRKError(f"{source}: expected at least one row, got none (a header without data)")
+    for col in KEY_COLUMNS:
+        empty = df[col].isna().to_numpy() | (df[col].astype(object).astype(str).str.strip() == "").to_numpy()
+        if empty.any():
+            pos = int(np.flatnonzero(empty)[0])
+            raise QSRKError(f"{source}: column {col!r}, {_row_label(pos)}: expected a name, got an empty cell")
     for col in ["t", *metric_columns]:
         try:
             values = pd.to_numeric(df[col], errors="coerce")
