@@ -96,13 +96,13 @@ def check_run(capsys, argv: list, inputs: list[Path], outputs: dict[Path, str]) 
 # ---- corruptions ------------------------------------------------------------------------------------------
 @st.composite
 def corrupted_table(draw, text: str) -> bytes:
-    """A valid CSV track table's text with one to three random corruptions, as the bytes of a file."""
+    """A valid CSV table's text with one to three random corruptions, as the bytes of a file."""
     df = pd.read_csv(io.StringIO(text), dtype=str, keep_default_na=False)
     raw = None
     for _ in range(draw(st.integers(1, 3))):
         kind = draw(st.sampled_from(["cell", "cell", "cell", "drop_column", "rename_column", "duplicate_row",
                                      "swap_rows", "header_only", "truncate", "bytes", "flip"]))
-        col = draw(st.sampled_from(COLUMNS))
+        col = draw(st.sampled_from(list(df.columns) or COLUMNS))
         i = j = 0
         if len(df):
             i, j = draw(st.integers(0, len(df) - 1)), draw(st.integers(0, len(df) - 1))
@@ -336,3 +336,20 @@ def test_overlay_with_damaged_relation_tables(base, capsys, data):
         check_run(capsys, ["overlay", base / "video", "--masks", "--tracks", table, "--out", out,
                            "--max-frames", 2], [table], {out: "file"})
 
+
+
+@FUZZ
+@given(data=st.data(), calculus=st.sampled_from(["rcc5", "qtcbs"]), layout=st.sampled_from(["csv", "json"]))
+def test_qsrlib_on_damaged_traces(capsys, data, calculus, layout):
+    from qsr_kinematics.qsrlib.trace import load_trace, to_records
+
+    source = Path(__file__).parent / "data" / "qsrlib" / "data1.csv"
+    lines = source.read_text().splitlines(keepends=True)[:20]  # a short trace: the corruptions are the point
+    with tempfile.TemporaryDirectory() as tmp:
+        if layout == "csv":
+            trace = write(Path(tmp) / "trace.csv", data.draw(corrupted_table("".join(lines))))
+        else:
+            valid = write(Path(tmp) / "valid.csv", "".join(lines).encode())
+            text = json.dumps(to_records(load_trace(valid)))
+            trace = write(Path(tmp) / "trace.json", data.draw(corrupted_json(text)))
+        check_run(capsys, ["qsrlib", trace, "--calculus", calculus], [trace], {})

@@ -241,15 +241,21 @@ def load_trace(path: str | os.PathLike) -> Trace:
     if not p.exists():
         raise QSRKError(f"{p}: no such file")
     suffix = p.suffix.lower()
-    if suffix == ".json":
-        return from_json(p)
-    if suffix == ".csv":
+    if suffix not in (".json", ".csv"):
+        raise QSRKError(f"{p}: expected a .json or .csv trace, got suffix {suffix!r}")
+    try:
+        if suffix == ".json":
+            return from_json(p)
         header = p.read_text().splitlines()[:1]
         cols = [c.strip() for c in header[0].split(",")] if header else []
         if "object" in cols and ("t" in cols or "frame" in cols):
             return from_dataframe(pd.read_csv(p, dtype={"object": str}))
         return from_qsrlib_csv(p)
-    raise QSRKError(f"{p}: expected a .json or .csv trace, got suffix {suffix!r}")
+    except QSRKError:
+        raise
+    except (ValueError, TypeError, AttributeError, KeyError, IndexError) as exc:  # not text, or the wrong layout
+        raise QSRKError(f"{p}: cannot read the trace ({type(exc).__name__}: {' '.join(str(exc).split())[:200]})") \
+            from None
 
 
 def pair_indices(names: Sequence[str], pairs: Sequence[tuple[str, str]] | None = None) -> np.ndarray:
