@@ -75,7 +75,8 @@ def check_outputs(outputs: Iterable[Output], inputs: Mapping[str, str | os.PathL
 def _check_name(flag: str, path: Path, kind: str) -> None:
     suffixes = SUFFIXES[kind]
     if path.suffix.lower() not in suffixes:
-        raise QSRKError(f"{flag}: expected {WHAT[kind]} named {' / '.join(suffixes)}, got {str(path)!r} "
+        names = suffixes[0] if len(suffixes) == 1 else f"{', '.join(suffixes[:-1])} or {suffixes[-1]}"
+        raise QSRKError(f"{flag}: expected a {names} file ({WHAT[kind]}), got {str(path)!r} "
                         f"(suffix {path.suffix or 'none'!r})")
     if path.is_dir():
         raise QSRKError(f"{flag}: expected a file name, got the folder {str(path)!r}")

@@ -95,11 +95,11 @@ def test_fit_refuses_to_write_over_its_tracks_or_a_model_under_a_table_name(data
     train = tmp_path / "train.csv"
     shutil.copy(data / "train.csv", train)
     assert_refused(capsys, ["fit", "--spec", "qsrnet", "--tracks", train, "--out", train],
-                   "--out: expected a model file named .npz, got", keep=[train])
+                   "--out: expected a .npz file (a model file), got", keep=[train])
     assert_refused(capsys, ["fit", "--spec", "qsrnet", "--tracks", train, "--out", tmp_path / "m.csv"],
                    "(suffix '.csv')", keep=[train], absent=[tmp_path / "m.csv"])
     assert_refused(capsys, ["sample", "--model", data / "model.npz", "--sequences", 2, "--steps", 3,
-                            "--out", data / "model.npz"], "expected a track table named .csv", keep=[data / "model.npz"])
+                            "--out", data / "model.npz"], "expected a .csv, .parquet or .pq file (a track table)", keep=[data / "model.npz"])
 
 
 def test_missing_output_folder_is_named_before_any_work(data, tmp_path, capsys):
@@ -141,9 +141,9 @@ def test_perceive_checks_its_output_before_any_frame(video, tmp_path, capsys, mo
     monkeypatch.setattr(importlib.import_module("perception.perceive"), "perceive", no_work)
     monkeypatch.setattr(importlib.import_module("perception.overlay"), "overlay_frames", no_work)
     assert_refused(capsys, ["perceive", video, "--masks", "--no-progress", "--out", tmp_path / "t.npz"],
-                   "--out: expected a track table named .csv / .parquet / .pq", absent=[tmp_path / "t.npz"])
+                   "--out: expected a .csv, .parquet or .pq file (a track table)", absent=[tmp_path / "t.npz"])
     assert_refused(capsys, ["overlay", video, "--masks", "--out", tmp_path / "o.png"],
-                   "--out: expected an animation named .gif / .mp4 / .avi", absent=[tmp_path / "o.png"])
+                   "--out: expected a .gif, .mp4 or .avi file (an animation)", absent=[tmp_path / "o.png"])
 
 
 def test_non_rigid_camera_says_what_is_wrong(video, tmp_path, capsys):
