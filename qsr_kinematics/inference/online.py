@@ -53,8 +53,14 @@ class OnlineStep(NamedTuple):
     log_space: jnp.ndarray
 
 
+@functools.partial(jax.jit, static_argnames=("engine",))
+def _tables_jit(engine: Engine, params: Params) -> Tables:
+    """One compiled call (eager, the tables are a few hundred small ops, each compiled on first use)."""
+    return engine.tables(params)
+
+
 def _tables(engine: Engine, tables_or_params) -> Tables:
-    return engine.tables(tables_or_params) if isinstance(tables_or_params, Params) else tables_or_params
+    return _tables_jit(engine, tables_or_params) if isinstance(tables_or_params, Params) else tables_or_params
 
 
 def _initial_log(engine: Engine, tables: Tables):
@@ -168,7 +174,7 @@ class OnlineFilter:
     def __init__(self, model, num_pairs: int):
         self.model = model
         self.engine = engine_for(model.spec)
-        self.tables = self.engine.tables(jax.tree.map(jnp.asarray, model.params))
+        self.tables = _tables_jit(self.engine, jax.tree.map(jnp.asarray, model.params))
         self.state = online_init(self.engine, self.tables, num_pairs)
         self.num_pairs = int(num_pairs)
         spec = model.spec
