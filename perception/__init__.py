@@ -1,19 +1,25 @@
 """RGB-D frames -> instance masks (ONNX segmenter, or masks from elsewhere) -> 3-D point clouds -> metric tracks.
 
-See docs/perception.md. The segmenter (and onnxruntime) is imported on first use of its names.
+See docs/perception.md. The public names are imported from their modules on first use
+(qsr_kinematics/lazy.py): `import perception` (and registering `qsrk perceive` / `qsrk overlay`) does not pay
+for OpenCV, onnxruntime, SciPy or pandas.
 """
 
-from .camera import CameraModel, camera_from_dict, stitch
-from .clouds import CloudOptions, frame_clouds, object_cloud
-from .metrics import CloudIndex, RateOptions, pair_rates, savgol_velocity
-from .model_card import ModelCard, card_from_dict, load_card, preprocess
-from .pairs import PAPER_PAIRS, PairSet, load_pairs, pair_set
-from .perceive import PerceptionOptions, detections_from_ids, perceive, perceive_video, tracked_frames
-from .tracking import Tracker, TrackerOptions
-from .video import VideoFolder
+from qsr_kinematics.lazy import lazy_exports
 
-_LAZY = {"Segmenter": "segmenter", "load_default": "segmenter", "default_model_path": "segmenter",
-         "Detection": "decoders"}
+# module -> the public names it defines
+_EXPORTS = {
+    ".camera": ("CameraModel", "camera_from_dict", "stitch"),
+    ".clouds": ("CloudOptions", "frame_clouds", "object_cloud"),
+    ".decoders": ("Detection",),
+    ".metrics": ("CloudIndex", "RateOptions", "pair_rates", "savgol_velocity"),
+    ".model_card": ("ModelCard", "card_from_dict", "load_card", "preprocess"),
+    ".pairs": ("PAPER_PAIRS", "PairSet", "load_pairs", "pair_set"),
+    ".perceive": ("PerceptionOptions", "detections_from_ids", "perceive", "perceive_video", "tracked_frames"),
+    ".segmenter": ("Segmenter", "default_model_path", "load_default"),
+    ".tracking": ("Tracker", "TrackerOptions"),
+    ".video": ("VideoFolder",),
+}
 
 __all__ = [
     "PAPER_PAIRS", "CameraModel", "CloudIndex", "CloudOptions", "Detection", "ModelCard", "PairSet",
@@ -23,10 +29,4 @@ __all__ = [
     "savgol_velocity", "stitch", "tracked_frames",
 ]
 
-
-def __getattr__(name):
-    if name in _LAZY:
-        import importlib
-
-        return getattr(importlib.import_module(f".{_LAZY[name]}", __name__), name)
-    raise AttributeError(f"module 'perception' has no attribute {name!r}")
+__getattr__, __dir__ = lazy_exports(globals(), {name: module for module, names in _EXPORTS.items() for name in names})

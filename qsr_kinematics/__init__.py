@@ -1,15 +1,26 @@
-"""qsr-kinematics: probabilistic qualitative spatial relations with a kinematic DBN in JAX."""
+"""qsr-kinematics: probabilistic qualitative spatial relations with a kinematic DBN in JAX.
 
-from .calculi import QDC_LABELS, QTC27, RCC5, Thresholds, threshold_labels
-from .errors import QSRKError
-from .inference import Engine, FilterResult, engine_for
-from .model_io import Model, load_model, save_model
-from .online import OnlineFilter, OnlineResult
-from .params import Gaussian, Params
-from .pipeline import evaluate, fit, predict, sample_tracks, thresholds_predict
-from .sampling import random_params, sample
-from .spec import ModelSpec, ObservationGroup, StateZero, TransitionZero, Variable, independent_hmms, qsrnet
-from .tracks import TrackBatch, read_tracks, tracks_to_batch, validate_tracks, write_tracks
+The public names below are imported from their modules on first use (qsr_kinematics/lazy.py), so
+`import qsr_kinematics` (and the `qsrk` commands that need no JAX) do not pay for JAX, numpyro, optax or
+pandas; `from qsr_kinematics import fit` works as usual.
+"""
+
+from .lazy import lazy_exports
+
+# module -> the public names it defines
+_EXPORTS = {
+    ".calculi": ("QDC_LABELS", "QTC27", "RCC5", "Thresholds", "threshold_labels"),
+    ".errors": ("QSRKError",),
+    ".inference": ("Engine", "FilterResult", "engine_for"),
+    ".model_io": ("Model", "load_model", "save_model"),
+    ".online": ("OnlineFilter", "OnlineResult"),
+    ".params": ("Gaussian", "Params"),
+    ".pipeline": ("evaluate", "fit", "predict", "sample_tracks", "thresholds_predict"),
+    ".sampling": ("random_params", "sample"),
+    ".spec": ("ModelSpec", "ObservationGroup", "StateZero", "TransitionZero", "Variable", "independent_hmms",
+              "qsrnet"),
+    ".tracks": ("TrackBatch", "read_tracks", "tracks_to_batch", "validate_tracks", "write_tracks"),
+}
 
 __all__ = [
     "QDC_LABELS", "QTC27", "RCC5", "Thresholds", "threshold_labels", "QSRKError", "Engine", "FilterResult",
@@ -18,3 +29,5 @@ __all__ = [
     "ObservationGroup", "StateZero", "TransitionZero", "Variable", "independent_hmms", "qsrnet", "TrackBatch",
     "read_tracks", "tracks_to_batch", "validate_tracks", "write_tracks",
 ]
+
+__getattr__, __dir__ = lazy_exports(globals(), {name: module for module, names in _EXPORTS.items() for name in names})

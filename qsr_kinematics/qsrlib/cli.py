@@ -1,6 +1,7 @@
 """`qsrk qsrlib TRACE --calculus ...`: QSRlib's JSON list of strings for a JSON or CSV trace.
 
-The main CLI (qsr_kinematics/cli.py) calls `register(subparsers)`; `run(args)` does the work.
+The main CLI (qsr_kinematics/cli.py) calls `register(subparsers)`; `run(args)` does the work. Registering
+imports nothing heavy (every `qsrk` command builds this parser); `run` loads numpy and the calculi only.
 """
 
 from __future__ import annotations
@@ -9,10 +10,7 @@ import argparse
 import sys
 
 from ..errors import QSRKError
-from .argd import parse_argd
-from .output import to_frame, to_qsrlib_json
-from .relations import CALCULI, compute
-from .trace import load_trace
+from .names import CALCULI
 
 
 def parse_pairs(spec: str) -> list[tuple[str, str]]:
@@ -49,6 +47,10 @@ def register(subparsers) -> argparse.ArgumentParser:
 
 def run(args: argparse.Namespace) -> int:
     """Run the subcommand; prints the result on stdout, or one error line on stderr and returns 2."""
+    from .argd import parse_argd
+    from .relations import compute
+    from .trace import load_trace
+
     try:
         calculus = args.calculus
         if calculus not in CALCULI:
@@ -63,8 +65,12 @@ def run(args: argparse.Namespace) -> int:
         print(f"qsrk qsrlib: error: {exc}", file=sys.stderr)
         return 2
     if getattr(args, "format", "qsrlib") == "csv":
+        from .output import to_frame
+
         sys.stdout.write(to_frame(result).to_csv(index=False))
     else:
+        from .output import to_qsrlib_json
+
         print(to_qsrlib_json(result))
     return 0
 

@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 import json
+from typing import TYPE_CHECKING
 
 import numpy as np
-import pandas as pd
 
 from .relations import QSRResult
+
+if TYPE_CHECKING:
+    import pandas as pd
 
 
 def to_qsrlib_strings(result: QSRResult) -> list[str]:
@@ -31,6 +34,8 @@ def to_frame(result: QSRResult, sequence: str = "qsrlib") -> pd.DataFrame:
     t is the timestamp of the (later) frame; NaN for QTC states inserted by validation. index is the frame
     (1-based) or, for QTC, the position in the pair's chain.
     """
+    import pandas as pd  # only here: the QSRlib text output must not pay for pandas
+
     return pd.DataFrame({
         "sequence": np.full(len(result), sequence, dtype=object),
         "t": result.t.astype(float),

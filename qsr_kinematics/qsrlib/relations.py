@@ -10,11 +10,10 @@ import numpy as np
 
 from ..errors import QSRKError
 from .argd import argd_codes, sorted_thresholds
+from .names import CALCULI
 from .qtc import N_COLUMNS, chain_codes, distance_rate_symbols, qtc_pairs, state_codes, state_table
 from .rcc import RCC_FROM_RCC8, rcc_pairs
 from .trace import Trace, pair_indices
-
-CALCULI = ("rcc2", "rcc4", "rcc5", "rcc8", "qtcbs", "qtccs", "argd")
 
 # Rows of (frame, pair) cells handled per block: small enough for the temporaries to stay in cache, which
 # makes the elementwise rules 2-3x faster than on whole [frames, pairs] arrays (benchmarks/qsrlib_speed.py).
