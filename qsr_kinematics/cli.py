@@ -169,8 +169,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+    from .compile_cache import enable_for_process
+
     parser = build_parser()
     args = parser.parse_args(argv)
+    enable_for_process()  # JAX commands reuse compiled programs across runs (docs/cli.md); imports no JAX
     try:
         return int(args.func(args) or 0)
     except QSRKError as exc:

@@ -1,18 +1,24 @@
-"""Table-level workflows: fit a spec to a track table, predict relations per row, evaluate, sample tables."""
+"""Table-level workflows: fit a spec to a track table, predict relations per row, evaluate, sample tables.
+
+The JAX side (inference, learning, sampling, model parameters) is imported by the functions that use it, so
+`evaluate` and `thresholds_predict` (e.g. `qsrk evaluate`) run without loading JAX or numpyro.
+"""
 
 from __future__ import annotations
+
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pandas as pd
 
 from .calculi import Thresholds, threshold_labels
 from .errors import QSRKError
-from .inference import engine_for
-from .learning import SupervisedOptions, fit_supervised
-from .model_io import Model
-from .sampling import sample
 from .spec import ModelSpec
 from .tracks import KEY_COLUMNS, TrackBatch, tracks_to_batch, validate_tracks
+
+if TYPE_CHECKING:
+    from .learning import SupervisedOptions
+    from .model_io import Model
 
 MODES = ("filter", "smooth", "viterbi")
 
@@ -42,6 +48,9 @@ def fit(spec: ModelSpec, tracks, options: SupervisedOptions | None = None, sourc
         return model
     if kwargs:
         raise QSRKError(f"fit: options {sorted(kwargs)} apply to em/gradient/bayes, not supervised fitting")
+    from .learning import fit_supervised
+    from .model_io import Model
+
     if not isinstance(tracks, pd.DataFrame):
         from .tracks import read_tracks
 
@@ -68,6 +77,8 @@ def predict(model: Model, tracks: pd.DataFrame, mode: str = "filter", source: st
     """
     if mode not in MODES:
         raise QSRKError(f"mode: expected one of {list(MODES)}, got {mode!r}")
+    from .inference import engine_for
+
     spec = model.spec
     validate_tracks(tracks, spec.metric_columns, None, source)
     batch = tracks_to_batch(tracks, spec.metric_columns, {}, source)
@@ -145,6 +156,8 @@ def evaluate(pred: pd.DataFrame, truth: pd.DataFrame, columns: list[str] | None 
 def sample_tracks(model: Model, sequences: int, steps: int, seed: int = 0, dt: float = 0.25,
                   subject: str = "subject", object_: str = "object") -> pd.DataFrame:
     """A labelled track table drawn from a model: sequences seq000.., t = k dt, with label columns."""
+    from .sampling import sample
+
     spec = model.spec
     labels, metrics, columns = sample(spec, model.params, sequences, steps, seed)
     b, t_len = labels.shape[:2]
