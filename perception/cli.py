@@ -63,6 +63,7 @@ def register(subparsers) -> None:
                                                             "video's, divided by --every)")
     o.add_argument("--every", type=int, default=1, help="keep every N-th frame (default 1)")
     o.add_argument("--max-frames", type=int, default=None, help="stop after this many output frames")
+    o.add_argument("--no-progress", action="store_true", help="no progress bar")
     o.set_defaults(func=run_overlay)
 
 
@@ -174,7 +175,8 @@ def run_overlay(args) -> int:
     relations = _relations(args, video)
     times = camera_views(video)[0].times
     fps = args.fps or (1.0 / float(times[1] - times[0]) / args.every if len(times) > 1 else 1.0)
-    frames = overlay_frames(video, pairs, show, relations, segmenter, args.every, args.max_frames)
+    frames = overlay_frames(video, pairs, show, relations, segmenter, args.every, args.max_frames,
+                            progress=not args.no_progress)
     n = write_animation(frames, args.out, fps)
     print(json.dumps({"out": str(args.out), "frames": n, "fps": round(fps, 3)}))
     return 0

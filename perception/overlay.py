@@ -9,13 +9,16 @@ OpenCV's VideoWriter).
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pandas as pd
+from tqdm import tqdm
 
+from qsr_kinematics.atomic import atomic_output
 from qsr_kinematics.errors import QSRKError
 
 from .pairs import PairSet
@@ -71,8 +74,11 @@ def draw_frame(rgb: np.ndarray, masks: dict[str, np.ndarray], colours: dict[str,
 
 
 def overlay_frames(video_dir, pairs: PairSet, show: list[tuple[str, str]], relations: pd.DataFrame | None,
-                   segmenter=None, every: int = 1, max_frames: int | None = None) -> Iterator[np.ndarray]:
-    """Annotated frames (uint8 RGB) of one video folder's first camera; see the module docstring."""
+                   segmenter=None, every: int = 1, max_frames: int | None = None,
+                   progress: bool = False) -> Iterator[np.ndarray]:
+    """Annotated frames (uint8 RGB) of one video folder's first camera; see the module docstring.
+
+    progress: a tqdm bar (stderr) over the output frames."""
     unknown = [p for p in show if p not in pairs.pairs]
     if unknown:
         raise QSRKError(f"pairs to show: {[list(p) for p in unknown]} are not among the pairs "
@@ -82,56 +88,71 @@ def overlay_frames(video_dir, pairs: PairSet, show: list[tuple[str, str]], relat
     lookup = relation_lookup(relations, name)
     colours = object_colours(pairs.names)
     times = views[0].times
+    total = len(range(0, len(times), every))
+    total = total if max_frames is None else min(total, max_frames)
     written = 0
-    for k, (frame,) in enumerate(tracked_frames(views, pairs.objects, segmenter, keep_rgb=True)):
-        if k % every:
-            continue
-        lines = [f"{name}  frame {k}  t = {times[k]:.2f} s"]
-        for s, o in show:
-            rcc, qtc, qdc = (v or "?" for v in lookup.get((k, s, o), ("", "", "")))
-            lines.append(f"{s} - {o}:  RCC {rcc}   QTC ({qtc})   QDC {qdc}")
-        yield draw_frame(frame.rgb, frame.masks, colours, lines)
-        written += 1
-        if max_frames is not None and written >= max_frames:
-            return
+    with tqdm(total=total, unit="frame", desc=f"overlay {name}", disable=not progress) as bar:
+        for k, (frame,) in enumerate(tracked_frames(views, pairs.objects, segmenter, keep_rgb=True)):
+            if k % every:
+                continue
+            lines = [f"{name}  frame {k}  t = {times[k]:.2f} s"]
+            for s, o in show:
+                rcc, qtc, qdc = (v or "?" for v in lookup.get((k, s, o), ("", "", "")))
+                lines.append(f"{s} - {o}:  RCC {rcc}   QTC ({qtc})   QDC {qdc}")
+            yield draw_frame(frame.rgb, frame.masks, colours, lines)
+            bar.update(1)
+            written += 1
+            if max_frames is not None and written >= max_frames:
+                return
 
 
 def write_animation(frames: Iterable[np.ndarray], path, fps: float) -> int:
     """Write RGB frames to a .gif (Pillow) or .mp4 / .avi (OpenCV); returns the number of frames written.
 
-    The file is written next to its final name and renamed at the end, so an interruption leaves nothing."""
+    Frames are encoded as they arrive. The file is written to a temporary file next to its final name and
+    renamed at the end; an error or an interruption removes it (qsr_kinematics/atomic.py)."""
     path = Path(path)
     suffix = path.suffix.lower()
     if suffix != ".gif" and suffix not in VIDEO_CODECS:
         raise QSRKError(f"{path}: expected a .gif, .mp4 or .avi file name, got {suffix or 'no suffix'!r}")
     if not fps > 0:
         raise QSRKError(f"fps: expected a number > 0, got {fps!r}")
-    tmp = path.with_name(f".{path.stem}.partial{suffix}")
-    n = 0
-    try:
+    frames = iter(frames)
+    first = next(frames, None)
+    if first is None:
+        raise QSRKError(f"{path}: no frames to write")
+    with atomic_output(path) as tmp:
         if suffix == ".gif":
-            from PIL import Image
+            return _write_gif(first, frames, tmp, fps)
+        return _write_video(first, frames, tmp, fps, VIDEO_CODECS[suffix], path)
 
-            images = [Image.fromarray(f) for f in frames]
-            n = len(images)
-            if n:
-                images[0].save(tmp, save_all=True, append_images=images[1:], duration=int(round(1000 / fps)),
-                               loop=0, optimize=False)
-        else:
-            writer = None
-            for f in frames:
-                if writer is None:
-                    h, w = f.shape[:2]
-                    writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*VIDEO_CODECS[suffix]), fps, (w, h))
-                    if not writer.isOpened():
-                        raise QSRKError(f"{path}: OpenCV cannot write {suffix} video here; use a .gif")
-                writer.write(cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
-                n += 1
-            if writer is not None:
-                writer.release()
-        if n == 0:
-            raise QSRKError(f"{path}: no frames to write")
-        tmp.replace(path)
+
+def _write_gif(first: np.ndarray, rest: Iterator[np.ndarray], tmp: Path, fps: float) -> int:
+    from PIL import Image
+
+    count = 1
+
+    def images():  # Pillow takes the frames as an iterator: each is converted as it is drawn
+        nonlocal count
+        for f in rest:
+            count += 1
+            yield Image.fromarray(f)
+
+    Image.fromarray(first).save(tmp, format="GIF", save_all=True, append_images=images(),
+                                duration=int(round(1000 / fps)), loop=0, optimize=False)
+    return count
+
+
+def _write_video(first: np.ndarray, rest: Iterator[np.ndarray], tmp: Path, fps: float, codec: str, path) -> int:
+    h, w = first.shape[:2]
+    writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*codec), fps, (w, h))
+    if not writer.isOpened():
+        raise QSRKError(f"{path}: OpenCV cannot write {path.suffix.lower()} video here; use a .gif")
+    count = 0
+    try:
+        for f in itertools.chain([first], rest):
+            writer.write(cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
+            count += 1
     finally:
-        tmp.unlink(missing_ok=True)
-    return n
+        writer.release()  # also on an interruption: the writer lets go of the temporary before it is removed
+    return count

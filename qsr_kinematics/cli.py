@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import json
+import signal
 import sys
+import threading
 
 from .errors import QSRKError
 
@@ -168,20 +171,46 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+@contextlib.contextmanager
+def _terminate_as_interrupt():
+    """SIGTERM and SIGHUP (kill, `timeout`, a closed terminal) stop the command the way Ctrl-C does, with
+    KeyboardInterrupt, so the atomic writers remove their temporary files; the old handlers come back after."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def interrupt(signum, frame):
+        raise KeyboardInterrupt(int(signum))
+
+    names = [s for s in ("SIGTERM", "SIGHUP") if hasattr(signal, s)]
+    previous = {s: signal.signal(getattr(signal, s), interrupt) for s in names}
+    try:
+        yield
+    finally:
+        for s, handler in previous.items():
+            signal.signal(getattr(signal, s), handler)
+
+
 def main(argv=None) -> int:
     from .compile_cache import enable_for_process
 
     parser = build_parser()
     args = parser.parse_args(argv)
     enable_for_process()  # JAX commands reuse compiled programs across runs (docs/cli.md); imports no JAX
+    with _terminate_as_interrupt():
+        return _run(args)
+
+
+def _run(args) -> int:
     try:
         return int(args.func(args) or 0)
     except QSRKError as exc:
         print(f"qsrk {args.command}: error: {exc}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as exc:  # Ctrl-C, or SIGTERM / SIGHUP (the signal number is the argument)
+        signum = exc.args[0] if exc.args and isinstance(exc.args[0], int) else int(signal.SIGINT)
         print(f"qsrk {args.command}: interrupted", file=sys.stderr)
-        return 130
+        return 128 + signum
     except BrokenPipeError:  # e.g. `qsrk qsrlib ... | head`: the reader left; not an error of ours
         import os
 

@@ -10,6 +10,9 @@ perceived set-A and set-B videos against the exact labels.
 
     python -m qsr_kinematics.demo [--train 200] [--test 100] [--steps 120] [--seed 0] [--out out/demo]
                                   [--kitchen-videos 12] [--no-kitchen] [--perceive-videos 4] [--no-perception]
+                                  [--no-progress]
+
+Rendering and perceiving show tqdm progress bars on stderr (the results go to stdout).
 """
 
 from __future__ import annotations
@@ -39,6 +42,7 @@ def main(argv=None) -> int:
                     help="part 3: rendered videos per object set (default 4: 3 to fit, 1 held out in set A)")
     ap.add_argument("--perceive-duration", type=float, default=30.0, help="part 3: seconds per video (default 30)")
     ap.add_argument("--no-perception", action="store_true", help="skip part 3 (perception)")
+    ap.add_argument("--no-progress", action="store_true", help="no progress bars (on stderr)")
     args = ap.parse_args(argv)
     out = Path(args.out)
     t0 = time.perf_counter()
@@ -86,7 +90,8 @@ def _kitchen(args, out, say):
     tables = {}
     for object_set in ("A", "B"):
         summary = generate_dataset(out / f"simkitchen_{object_set}", videos=args.kitchen_videos, seed=args.seed,
-                                   object_set=object_set, width=160, height=120, progress=False)
+                                   object_set=object_set, width=160, height=120,
+                                   progress=not args.no_progress)
         tables[object_set] = pd.read_parquet(summary["tracks"])
     say(f"generated {args.kitchen_videos} SimKitchen videos per object set (30 s at 4 Hz, 20 pairs) -> {out}")
     names = sorted(tables["A"]["sequence"].unique())
@@ -118,10 +123,11 @@ def _perceived(args, out, say):
     tables = {}
     for object_set in ("A", "B"):
         summary = generate_dataset(out / f"rgbd_{object_set}", videos=args.perceive_videos, seed=args.seed + 7,
-                                   object_set=object_set, duration=args.perceive_duration, progress=False)
+                                   object_set=object_set, duration=args.perceive_duration,
+                                   progress=not args.no_progress)
         say(f"rendered {args.perceive_videos} set-{object_set} RGB-D videos at 640 x 480 -> {out}/rgbd_{object_set}")
         folders = [Path(summary["out_dir"]) / n for n in summary["names"]]
-        tables[object_set] = perceive(folders, pair_set(), segmenter, progress=False)
+        tables[object_set] = perceive(folders, pair_set(), segmenter, progress=not args.no_progress)
         write_tracks(tables[object_set], out / f"perceived_{object_set}.parquet")
         frames = int(tables[object_set].groupby("sequence")["frame"].nunique().sum())
         say(f"perceived them ({frames} frames: segmenter -> tracks -> point clouds -> m1..m5) "

@@ -163,10 +163,41 @@ def generate_video(out_dir, index: int, seed: int = 0, object_set: str = "A", fp
     return {"name": name, "frames": T, "tracks": tracks}
 
 
+# In a worker process: the queue each rendered frame is reported to (the parent's progress bar), or None.
+_FRAMES_DONE = None
+
+
+def _init_worker(frames_done) -> None:
+    global _FRAMES_DONE
+    _FRAMES_DONE = frames_done
+
+
 def _worker(job: dict) -> dict:
-    out = generate_video(**job)
+    out = generate_video(**job, progress=_FRAMES_DONE.put if _FRAMES_DONE is not None else None)
     out["tracks"] = out["tracks"].to_dict("list")  # cheap to pickle back
     return out
+
+
+def _run_pool(jobs: list[dict], workers: int, bar) -> list[dict]:
+    """generate_video for every job in `workers` processes, in order; the bar advances frame by frame (the
+    workers report each frame through a queue) rather than a whole video at a time."""
+    import queue
+
+    ctx = mp.get_context("spawn")
+    frames_done = ctx.Queue() if bar is not None else None
+    with ctx.Pool(workers, initializer=_init_worker, initargs=(frames_done,)) as pool:
+        pending = pool.map_async(_worker, jobs, chunksize=1)
+        while frames_done is not None and not pending.ready():
+            try:
+                bar.update(frames_done.get(timeout=0.2))
+            except queue.Empty:
+                pass
+        results = pending.get()
+    if bar is not None:  # the frames whose reports were still in the queue when the last video finished
+        bar.update(sum(r["frames"] for r in results) - bar.n)
+    for res in results:
+        res["tracks"] = pd.DataFrame(res["tracks"])
+    return results
 
 
 def generate_dataset(out_dir, videos: int = 20, seed: int = 0, object_set: str = "A", fps: float = 4.0,
@@ -196,12 +227,7 @@ def generate_dataset(out_dir, videos: int = 20, seed: int = 0, object_set: str =
         for job in jobs:
             results.append(generate_video(**job, progress=bar.update if bar else None))
     else:
-        with mp.get_context("spawn").Pool(workers) as pool:
-            for res in pool.imap(_worker, jobs):
-                res["tracks"] = pd.DataFrame(res["tracks"])
-                results.append(res)
-                if bar:
-                    bar.update(res["frames"])
+        results = _run_pool(jobs, workers, bar)
     if bar:
         bar.close()
     tracks = pd.concat([r["tracks"] for r in results], ignore_index=True)
