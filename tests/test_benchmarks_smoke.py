@@ -15,6 +15,8 @@ BENCH = pathlib.Path(__file__).parent.parent / "benchmarks"
     ("inference.py", ["--batch", "4", "--steps", "20", "--repeats", "1"], "filter_speedup_vs_dynamax"),
     ("em.py", ["--batch", "4", "--steps", "20"], "em_speedup_vs_dynamax"),
     ("qsrlib_speed.py", ["--frames", "200", "--repeat", "1"], None),
+    ("qsrlib_cli.py", ["--frames", "200", "--repeat", "1"], "slowest_s"),
+    ("startup.py", ["--repeat", "1"], None),
     ("perception.py", ["--frames", "4", "--width", "320", "--height", "240"], "metrics_fps"),
 ])
 def test_benchmark_smoke(script, args, key):
