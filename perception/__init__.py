@@ -29,4 +29,4 @@ __all__ = [
     "savgol_velocity", "stitch", "tracked_frames",
 ]
 
-__getattr__, __dir__ = lazy_exports(globals(), {name: module for module, names in _EXPORTS.items() for name in names})
+__getattr__, __dir__ = lazy_exports(globals(), _EXPORTS)

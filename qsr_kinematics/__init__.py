@@ -30,4 +30,4 @@ __all__ = [
     "read_tracks", "tracks_to_batch", "validate_tracks", "write_tracks",
 ]
 
-__getattr__, __dir__ = lazy_exports(globals(), {name: module for module, names in _EXPORTS.items() for name in names})
+__getattr__, __dir__ = lazy_exports(globals(), _EXPORTS)

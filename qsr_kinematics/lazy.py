@@ -8,17 +8,19 @@ defines `fit` is imported on first use of the name, and only then. Standard libr
 from __future__ import annotations
 
 import importlib
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 
 
-def lazy_exports(namespace: dict, exports: Mapping[str, str]) -> tuple[Callable[[str], object], Callable[[], list]]:
-    """(__getattr__, __dir__) for the package whose `globals()` is `namespace`; exports: {name: ".module"}.
+def lazy_exports(namespace: dict, modules: Mapping[str, Iterable[str]]) -> tuple[Callable[[str], object],
+                                                                                 Callable[[], list]]:
+    """(__getattr__, __dir__) for the package whose `globals()` is `namespace`; modules: {".module": names}.
 
     Each name is imported from its module on first access and then cached in the package's namespace, so
     later lookups are plain attribute reads. Usage, in a package's __init__.py:
-        __getattr__, __dir__ = lazy_exports(globals(), {"fit": ".pipeline", ...})
+        __getattr__, __dir__ = lazy_exports(globals(), {".pipeline": ("fit", "predict"), ...})
     """
     package = namespace["__name__"]
+    exports = {name: module for module, names in modules.items() for name in names}
 
     def __getattr__(name: str):
         module = exports.get(name)

@@ -10,6 +10,5 @@ from qsr_kinematics.lazy import lazy_exports
 
 __all__ = ["PAIRS", "TRACKED", "generate_dataset", "generate_video", "simulate_video"]
 
-__getattr__, __dir__ = lazy_exports(globals(), {"PAIRS": ".groundtruth", "TRACKED": ".groundtruth",
-                                                "generate_dataset": ".dataset", "generate_video": ".dataset",
-                                                "simulate_video": ".dataset"})
+__getattr__, __dir__ = lazy_exports(globals(), {".dataset": ("generate_dataset", "generate_video", "simulate_video"),
+                                                ".groundtruth": ("PAIRS", "TRACKED")})

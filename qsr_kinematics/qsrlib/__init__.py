@@ -29,4 +29,4 @@ __all__ = [
     "to_project_labels", "to_qsrlib_json", "to_qsrlib_strings", "to_records",
 ]
 
-__getattr__, __dir__ = lazy_exports(globals(), {name: module for module, names in _EXPORTS.items() for name in names})
+__getattr__, __dir__ = lazy_exports(globals(), _EXPORTS)
