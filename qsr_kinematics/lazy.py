@@ -8,6 +8,8 @@ defines `fit` is imported on first use of the name, and only then. Standard libr
 from __future__ import annotations
 
 import importlib
+import sys
+import types
 from collections.abc import Callable, Iterable, Mapping
 
 
@@ -21,6 +23,9 @@ def lazy_exports(namespace: dict, modules: Mapping[str, Iterable[str]]) -> tuple
     """
     package = namespace["__name__"]
     exports = {name: module for module, names in modules.items() for name in names}
+    shadowed = {name for name, module in exports.items() if module == f".{name}"}
+    if shadowed:  # e.g. perception.perceive, the function, defined in the submodule perception/perceive.py
+        sys.modules[package].__class__ = _keep_exports_over_submodules(package, shadowed)
 
     def __getattr__(name: str):
         module = exports.get(name)
@@ -34,3 +39,19 @@ def lazy_exports(namespace: dict, modules: Mapping[str, Iterable[str]]) -> tuple
         return sorted(set(namespace) | set(exports))
 
     return __getattr__, __dir__
+
+
+def _keep_exports_over_submodules(package: str, names: set[str]) -> type:
+    """A module class for a package whose public `name` lives in its submodule of the same name.
+
+    Importing that submodule makes Python set `package.name = <the submodule>`, hiding the public name (an eager
+    `from .name import name` used to overwrite it again). This class keeps the public name instead.
+    """
+
+    class LazyPackage(types.ModuleType):
+        def __setattr__(self, attr, value):
+            if attr in names and isinstance(value, types.ModuleType) and value.__name__ == f"{package}.{attr}":
+                value = getattr(value, attr)
+            super().__setattr__(attr, value)
+
+    return LazyPackage

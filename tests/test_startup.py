@@ -117,3 +117,12 @@ def test_compilation_cache_second_filter_hits(tmp_path):
     assert second.returncode == 0, second.stderr
     assert "Persistent compilation cache hit" in second.stderr
     assert sorted(p.name for p in cache.iterdir()) == entries
+
+
+def test_public_name_wins_over_its_submodule_of_the_same_name():
+    """perception.perceive is the function even when perception/perceive.py is imported first (lazily)."""
+    code = ("from perception.perceive import camera_views\nimport perception\n"
+            "assert callable(perception.perceive) and perception.perceive.__name__ == 'perceive'\n"
+            "from perception import perceive\nassert perceive is perception.perceive")
+    proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
