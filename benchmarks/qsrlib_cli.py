@@ -2,11 +2,13 @@
 per run, on a 10,000-frame trace written as QSRlib's JSON trace and as a QSRlib data1-style CSV.
 
     OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/qsrlib_cli.py [--frames 10000] [--objects 3] [--repeat 7]
+                                                                     [--tree DIR]
 
 QSRlib's own end-to-end times on 10,000 frames, 0.54-0.66 s for rcc5, rcc8 and argd, are the figures quoted
 in issue #15 (QSRlib is not installed here); each median is compared with the fastest, 0.54 s. The output
 of every run goes to a file (as `qsrk qsrlib ... > out.json` would), and the JSON and CSV runs are checked to
-print the same relations (their stamps differ: a CSV row's stamp is its frame number). The last line is one JSON object.
+print the same relations (their stamps differ: a CSV row's stamp is its frame number). --tree DIR times another
+checkout of the project (see benchmarks/startup.py). The last line is one JSON object.
 """
 
 from __future__ import annotations
@@ -45,6 +47,14 @@ def qsrk_command() -> list[str]:
     return [str(script)] if script.exists() else [sys.executable, "-m", "qsr_kinematics.cli"]
 
 
+def tree_env(tree: str | None) -> dict:
+    """The environment for the timed runs: this checkout, or `tree` first on PYTHONPATH."""
+    env = dict(os.environ, OPENBLAS_NUM_THREADS="1")
+    if tree:
+        env["PYTHONPATH"] = os.pathsep.join([str(Path(tree).resolve()), env.get("PYTHONPATH", "")])
+    return env
+
+
 def time_runs(argv: list[str], out: Path, repeat: int, env: dict | None = None) -> list[float]:
     """Wall times of `repeat` fresh runs of argv, stdout to the file `out`, in out's folder (so that `python -c`
     does not find the package in the current folder ahead of PYTHONPATH)."""
@@ -62,7 +72,9 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=10_000)
     ap.add_argument("--objects", type=int, default=3)
     ap.add_argument("--repeat", type=int, default=7, help="runs per (calculus, format); the median is reported")
+    ap.add_argument("--tree", default=None, help="checkout to run instead of the installed package")
     args = ap.parse_args()
+    env = tree_env(args.tree)
     trace = make_trace(args.frames, args.objects, dim=2)  # 2-D: QSRlib's RCC is 2-D only
     qsrk = qsrk_command()
     argd = ",".join(f"{k}={v}" for k, v in ARGD.items())
@@ -80,7 +92,7 @@ def main() -> None:
             row, printed = {}, {}
             for fmt, path in traces.items():
                 out = tmp / f"{calc}.{fmt}.out"
-                times = time_runs([*qsrk, "qsrlib", str(path), "--calculus", calc, *extra], out, args.repeat)
+                times = time_runs([*qsrk, "qsrlib", str(path), "--calculus", calc, *extra], out, args.repeat, env)
                 row[f"{fmt}_s"] = round(statistics.median(times), 3)
                 printed[fmt] = json.loads(out.read_text())
             # the CSV's stamps are frame numbers (1.0, 2.0, ...), the JSON's the trace's times: compare the rest
@@ -92,7 +104,7 @@ def main() -> None:
             print(f"{calc:6s} json {row['json_s']:6.3f} s  csv {row['csv_s']:6.3f} s  ({row['rows']} rows)  "
                   f"{row['vs_qsrlib']:4.2f}x faster than QSRlib's {QSRLIB_ISSUE_S[0]} s")
     slowest = max(max(r["json_s"], r["csv_s"]) for r in results.values())
-    print(json.dumps({"benchmark": "qsrlib_cli", "frames": args.frames, "objects": args.objects,
+    print(json.dumps({"benchmark": "qsrlib_cli", "tree": args.tree, "frames": args.frames, "objects": args.objects,
                       "load_average": round(os.getloadavg()[0], 2), "calculi": results, "slowest_s": slowest,
                       "qsrlib_issue_s": list(QSRLIB_ISSUE_S), "faster_than_qsrlib": slowest < QSRLIB_ISSUE_S[0]}))
 

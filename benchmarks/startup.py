@@ -20,7 +20,7 @@ import tempfile
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from qsrlib_cli import qsrk_command, time_runs, write_qsrlib_csv  # noqa: E402
+from qsrlib_cli import qsrk_command, time_runs, tree_env, write_qsrlib_csv  # noqa: E402
 from qsrlib_speed import make_trace  # noqa: E402
 
 from qsr_kinematics.qsrlib import to_records  # noqa: E402
@@ -31,13 +31,12 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=7, help="runs per command; the median is reported")
     ap.add_argument("--tree", default=None, help="checkout to run instead of the installed package")
     args = ap.parse_args()
-    env = dict(os.environ, OPENBLAS_NUM_THREADS="1")
-    if args.tree:
-        env["PYTHONPATH"] = os.pathsep.join([str(Path(args.tree).resolve()), env.get("PYTHONPATH", "")])
+    env = tree_env(args.tree)
     qsrk = qsrk_command()
     results = {}
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
+        env["QSRK_COMPILATION_CACHE"] = str(tmp / "cache")  # the user's cache folder is left alone
         small, model, pred = tmp / "small.csv", tmp / "m.npz", tmp / "pred.csv"
         for argv in (["sample", "--spec", "qsrnet", "--sequences", "5", "--steps", "20", "--out", str(small)],
                      ["fit", "--spec", "qsrnet", "--tracks", str(small), "--out", str(model)],
