@@ -1,10 +1,13 @@
-"""The trace readers' fast column-wise paths give exactly what the checked cell-by-cell path gives."""
+"""The fast paths of `qsrk qsrlib` give exactly what the general paths give: the trace readers' column-wise
+reading against the checked cell-by-cell one, the JSON output's join against json.dumps."""
+
+import json
 
 import numpy as np
 import pytest
 
 from qsr_kinematics.errors import QSRKError
-from qsr_kinematics.qsrlib import from_qsrlib_csv, from_records
+from qsr_kinematics.qsrlib import compute, from_qsrlib_csv, from_records, to_qsrlib_json, to_qsrlib_strings
 from qsr_kinematics.qsrlib.trace import _stack_checked, _stack_regular
 
 DATA1 = "tests/data/qsrlib/data1.csv"
@@ -85,3 +88,13 @@ def test_csv_that_is_not_dense_goes_through_records(tmp_path):
     dup.write_text("o1,x1,y1,x1\na,0,0,0\n")
     with pytest.raises(QSRKError, match=r"column 'x1'.*already"):
         from_qsrlib_csv(dup)
+
+
+@pytest.mark.parametrize("names", [("a", "b"), ('say "hi"', "b"), ("caf\u00e9", "b"), ("tab\there", "b"),
+                                   ("back\\slash", "\x7f")])
+@pytest.mark.parametrize("calculus", ["rcc8", "qtccs", "argd"])
+def test_json_output_is_json_dumps(names, calculus):
+    records = {float(t): {names[0]: {"x": 0.1 * t, "y": 0.0}, names[1]: {"x": 1.0, "y": 0.05 * t * t}}
+               for t in range(6)}
+    result = compute(from_records(records), calculus, argd={"near": 0.5, "far": 2.0})
+    assert to_qsrlib_json(result) == json.dumps(to_qsrlib_strings(result))
