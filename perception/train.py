@@ -278,11 +278,10 @@ def save_checkpoint(path: Path, params, opt_state, epoch: int, meta: dict) -> No
     arrays = {f"p_{k}": v for k, v in params_to_arrays(params).items()}
     for i, leaf in enumerate(jax.tree_util.tree_leaves(opt_state)):
         arrays[f"opt_{i}"] = np.asarray(leaf)
-    from qsr_kinematics.outputs import atomic_write
+    from qsr_kinematics.outputs import atomic_output
 
-    # atomic: an interruption never leaves half a checkpoint
-    atomic_write(path, lambda tmp: np.savez(tmp, epoch=np.asarray(epoch), meta=np.asarray(json.dumps(meta)),
-                                            **arrays))
+    with atomic_output(path) as tmp:  # an interruption never leaves half a checkpoint
+        np.savez(tmp, epoch=np.asarray(epoch), meta=np.asarray(json.dumps(meta)), **arrays)
 
 
 def load_checkpoint(path: Path, opt_state_like):

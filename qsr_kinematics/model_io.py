@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import QSRKError
-from .outputs import atomic_write
+from .outputs import atomic_output
 from .params import Gaussian, Params, validate_params
 from .spec import ModelSpec
 
@@ -28,7 +28,7 @@ class Model:
 
 
 def save_model(model: Model, path: str | os.PathLike) -> None:
-    """Write `model` to `path` (.npz) atomically (outputs.atomic_write: nothing half-written).
+    """Write `model` to `path` (.npz) atomically (outputs.atomic_output: nothing half-written).
 
     The model is first checked as load_model checks a file (validate_model), so no file is written that
     load_model, and hence no command, would refuse."""
@@ -43,7 +43,8 @@ def save_model(model: Model, path: str | os.PathLike) -> None:
     for g, gp in enumerate(model.params.observations):
         arrays[f"observations.{g}.mean"] = np.asarray(gp.mean)
         arrays[f"observations.{g}.cov"] = np.asarray(gp.cov)
-    atomic_write(path, lambda tmp: np.savez(tmp, **arrays))
+    with atomic_output(path) as tmp:
+        np.savez(tmp, **arrays)
 
 
 def validate_model(model: Model, source: str = "model") -> None:

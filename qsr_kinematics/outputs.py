@@ -8,7 +8,7 @@
   - lies inside an input video folder as one of its files or its ground truth (tracks.parquet, labels*), or
     is the ground truth of the data set the video folder belongs to (<dataset>/tracks.parquet next to
     dataset.json; experiments/simkitchen/dataset.py).
-`atomic_write` writes under a temporary name next to the final one and renames it into place, so an
+`atomic_output` writes under a temporary name next to the final one and renames it into place, so an
 interruption leaves no half-written file; the file gets the permissions a plain open() gives a new file
 (0666 & ~umask), or keeps those of the file it replaces.
 """
@@ -18,7 +18,8 @@ from __future__ import annotations
 import os
 import stat
 import tempfile
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Iterable, Iterator, Mapping
+from contextlib import contextmanager
 from pathlib import Path
 from typing import NamedTuple
 
@@ -127,21 +128,24 @@ def current_umask() -> int:
     return mask
 
 
-def atomic_write(path: str | os.PathLike, write: Callable[[Path], None]) -> None:
-    """Call write(tmp) on a temporary file in path's folder, then rename it to `path` (creating the folder).
+@contextmanager
+def atomic_output(path: str | os.PathLike) -> Iterator[Path]:
+    """A fresh temporary file next to `path` for the block to write; renamed to `path` when the block ends
+    normally, removed when it raises anything (KeyboardInterrupt included; `qsrk` turns SIGTERM and SIGHUP
+    into KeyboardInterrupt too), so an interruption leaves neither a half-written output nor a stray file.
 
-    The temporary name ends in path's suffix, for writers that choose the format by it (np.savez, Pillow,
-    OpenCV). On any error, interruption included, the temporary file is removed and `path` is untouched.
+    The temporary name is unique (two writers of one output do not clash) and ends in path's suffix, for
+    writers that choose the format by it (np.savez, Pillow, OpenCV). The result gets the permissions a plain
+    open() would give: 0666 & ~umask for a new file, the replaced file's mode otherwise (mkstemp's are 0600).
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    # mkstemp creates the file 0600; a normal open() gives 0666 & ~umask (or keeps the replaced file's mode)
     mode = stat.S_IMODE(path.stat().st_mode) if path.is_file() else 0o666 & ~current_umask()
     fd, name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=f".partial{path.suffix}")
     os.close(fd)
     tmp = Path(name)
     try:
-        write(tmp)
+        yield tmp
         os.chmod(tmp, mode)
         os.replace(tmp, path)
     except BaseException:

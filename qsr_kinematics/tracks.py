@@ -18,7 +18,7 @@ import pandas as pd
 
 from .calculi import METRICS
 from .errors import QSRKError
-from .outputs import TABLE_SUFFIXES, atomic_write
+from .outputs import TABLE_SUFFIXES, atomic_output
 
 KEY_COLUMNS = ("sequence", "subject", "object")
 MAX_MAGNITUDE = 1e15  # largest |metric| or |t| accepted: float32 squares of it stay finite (see _check_magnitudes)
@@ -63,19 +63,17 @@ def read_tracks(path: str | os.PathLike) -> pd.DataFrame:
 
 
 def write_tracks(df: pd.DataFrame, path: str | os.PathLike) -> None:
-    """Write a table to .csv or .parquet atomically (outputs.atomic_write: nothing half-written)."""
+    """Write a table to .csv or .parquet atomically (outputs.atomic_output: nothing half-written)."""
     path = Path(path)
     suffix = path.suffix.lower()
     if suffix not in TABLE_SUFFIXES:
         raise QSRKError(f"{path}: expected a .csv or .parquet file name, got suffix {suffix!r}")
 
-    def write(tmp: Path) -> None:
+    with atomic_output(path) as tmp:
         if suffix == ".csv":
             df.to_csv(tmp, index=False)
         else:
             df.to_parquet(tmp, index=False)
-
-    atomic_write(path, write)
 
 
 def read_tracks_loose(path: str | os.PathLike) -> pd.DataFrame:

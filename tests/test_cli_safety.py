@@ -354,7 +354,7 @@ def test_replacing_a_file_keeps_its_permissions(data, tmp_path):
 
 
 def test_one_atomic_writer_serves_every_file():
-    """Models, tables and animations all go through qsr_kinematics.outputs.atomic_write."""
+    """Models, tables and animations all go through qsr_kinematics.outputs.atomic_output."""
     writers = []
     for root in ("qsr_kinematics", "perception", "experiments"):
         for path in (REPO / root).rglob("*.py"):
@@ -365,14 +365,11 @@ def test_one_atomic_writer_serves_every_file():
 
 
 def test_a_failed_write_leaves_nothing(tmp_path):
-    from qsr_kinematics.outputs import atomic_write
+    from qsr_kinematics.outputs import atomic_output
 
-    def fail(tmp: Path):
+    with pytest.raises(RuntimeError), atomic_output(tmp_path / "x.csv") as tmp:
         tmp.write_bytes(b"half")
         raise RuntimeError("disk full")
-
-    with pytest.raises(RuntimeError):
-        atomic_write(tmp_path / "x.csv", fail)
     assert not list(tmp_path.iterdir())
 
 

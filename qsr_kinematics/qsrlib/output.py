@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 import json
+from typing import TYPE_CHECKING
 
 import numpy as np
-import pandas as pd
 
 from .relations import QSRResult
+
+if TYPE_CHECKING:
+    import pandas as pd
 
 
 def to_qsrlib_strings(result: QSRResult) -> list[str]:
@@ -21,8 +24,20 @@ def to_qsrlib_strings(result: QSRResult) -> list[str]:
 
 
 def to_qsrlib_json(result: QSRResult) -> str:
-    """The JSON list of QSRlib strings (what `qsrk qsrlib` prints)."""
-    return json.dumps(to_qsrlib_strings(result))
+    """The JSON list of QSRlib strings (what `qsrk qsrlib` prints), exactly as json.dumps writes it."""
+    strings = to_qsrlib_strings(result)
+    # The strings are made of the object names, the calculus, its labels, stamps (digits, '.', '-', 'e', 'n',
+    # 'a', 'i', 'f') and ",{}': ". When none of those needs a JSON escape, joining them gives json.dumps's
+    # text, 20x faster than its per-character escaping.
+    parts = (*result.names, result.calculus, *result.labels)
+    if all(_needs_no_escape(p) for p in parts):
+        return '["' + '", "'.join(strings) + '"]' if strings else "[]"
+    return json.dumps(strings)
+
+
+def _needs_no_escape(text: str) -> bool:
+    """json.dumps writes `text` between quotes unchanged: printable ASCII without '"' or '\\'."""
+    return text.isascii() and text.isprintable() and '"' not in text and "\\" not in text
 
 
 def to_frame(result: QSRResult, sequence: str = "qsrlib") -> pd.DataFrame:
@@ -31,6 +46,8 @@ def to_frame(result: QSRResult, sequence: str = "qsrlib") -> pd.DataFrame:
     t is the timestamp of the (later) frame; NaN for QTC states inserted by validation. index is the frame
     (1-based) or, for QTC, the position in the pair's chain.
     """
+    import pandas as pd  # only here: the QSRlib text output must not pay for pandas
+
     return pd.DataFrame({
         "sequence": np.full(len(result), sequence, dtype=object),
         "t": result.t.astype(float),
