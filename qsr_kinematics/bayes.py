@@ -19,7 +19,7 @@ from numpyro.infer import MCMC, NUTS
 
 from .em import Chunk, EMOptions, Prepared, array_source, fit_em, prepare_source
 from .inference import engine_for
-from .params import Params, transition_zero_masks
+from .params import Params, initial_zero_masks, transition_zero_masks
 from .priors import PriorOptions, log_prior
 from .spec import ModelSpec
 
@@ -68,12 +68,13 @@ def fit_bayes(spec: ModelSpec, chunk: Chunk, init: Params, options: BayesOptions
     m, lengths, patterns = engine.prepare(chunk.metrics, chunk.lengths)
     labels = engine.prepare_labels(chunk.labels, m.shape[:2])
     masks = transition_zero_masks(spec)
+    init_masks = initial_zero_masks(spec)  # the initial states the state zeros forbid stay exactly 0
     a = opt.prior.pseudo_count
     observations = jax.tree.map(jnp.asarray, map_params.observations)
 
     def model():
-        initial = tuple(_sample_table(f"initial{i}", (int(np.prod(p.shape)),), np.ones(int(np.prod(p.shape))), a)
-                        .reshape(p.shape) for i, p in enumerate(map_params.initial))
+        initial = tuple(_sample_table(f"initial{i}", (p.size,), init_masks[i].reshape(-1), a).reshape(p.shape)
+                        for i, p in enumerate(map_params.initial))
         trans = tuple(_sample_table(f"T_{spec.variables[v].name}", t.shape, masks[v], a)
                       for v, t in enumerate(map_params.transitions))
         for v, t in enumerate(trans):
@@ -87,7 +88,10 @@ def fit_bayes(spec: ModelSpec, chunk: Chunk, init: Params, options: BayesOptions
     # start the chain at the MAP CPTs
     start = {}
     for i, p in enumerate(map_params.initial):
-        start[f"initial{i}.0"] = jnp.asarray(p).reshape(1, -1)
+        cols = np.flatnonzero(init_masks[i].reshape(-1))
+        if len(cols) > 1:
+            x = np.asarray(p).reshape(1, -1)[:, cols]
+            start[f"initial{i}.0"] = jnp.asarray(x / x.sum(-1, keepdims=True))
     for v, t in enumerate(map_params.transitions):
         t = np.asarray(t).reshape(-1, t.shape[-1])
         for i, (sel, cols) in enumerate(_row_groups(masks[v])):

@@ -25,7 +25,7 @@ from .em import Chunk, EMOptions, array_source, fit_em, prepare_source
 from .errors import QSRKError
 from .learning import SupervisedOptions, fit_supervised
 from .model_io import Model
-from .params import Params
+from .params import Params, validate_params
 from .priors import PriorOptions
 from .sampling import random_params
 from .spec import ModelSpec
@@ -123,6 +123,7 @@ def _one_container_per_episode(rcc: np.ndarray, m4: np.ndarray, m5: np.ndarray) 
 def initial_params(spec: ModelSpec, chunk: Chunk, init, seed: int = 0) -> Params:
     """The starting point of a fit from the first chunk of data (see the module docstring)."""
     if isinstance(init, Params):
+        validate_params(spec, init, "init")
         return init
     if init not in INITS:
         raise QSRKError(f"init: expected one of {list(INITS)} or Params, got {init!r}")

@@ -1,6 +1,7 @@
 """Gradient fitting with optax: parameters valid by construction, exact objectives from the engine.
 
-Unconstrained form: CPT and initial logits (softmax over allowed entries; structural zeros stay exactly 0),
+Unconstrained form: CPT and initial logits (softmax over allowed entries; transition zeros and the initial
+states the state zeros forbid stay exactly 0),
 means as they are, covariances by Cholesky factor with log-diagonal (full, tied) or log-variances (diag,
 spherical): Sigma = L L^T + 1e-6 I.
 Objectives (maximised, full batch over all chunks, divided by the number of steps for the optimiser):
@@ -24,7 +25,7 @@ from tqdm.auto import tqdm
 from .em import Chunk, Prepared, prepare_source
 from .errors import QSRKError
 from .inference import Engine, engine_for
-from .params import Gaussian, Params, full_covariance, group_config_shape, transition_zero_masks
+from .params import Gaussian, Params, initial_zero_masks, transition_zero_masks
 from .priors import PriorOptions, log_prior
 from .spec import ModelSpec
 
@@ -69,7 +70,8 @@ def to_unconstrained(spec: ModelSpec, params: Params) -> dict:
 
 def to_params(spec: ModelSpec, u: dict) -> Params:
     masks = transition_zero_masks(spec)
-    initial = tuple(jax.nn.softmax(x.reshape(-1)).reshape(x.shape) for x in u["initial"])
+    initial = tuple(jax.nn.softmax(jnp.where(m > 0, x, -jnp.inf).reshape(-1)).reshape(x.shape)
+                    for x, m in zip(u["initial"], initial_zero_masks(spec), strict=True))
     transitions = tuple(jax.nn.softmax(jnp.where(m > 0, x, -jnp.inf), axis=-1)
                         for x, m in zip(u["transitions"], masks, strict=True))
     obs = []
@@ -158,16 +160,3 @@ def fit_gradient(spec: ModelSpec, source: Callable[[], Iterable[Chunk]], init: P
     params = jax.tree.map(lambda a: np.asarray(a, np.float32), to_params(spec, best_u))
     return params, hist
 
-
-def valid_params_check(spec: ModelSpec, params: Params) -> bool:
-    """True when every table is a distribution honouring structural zeros and every covariance is PD."""
-    for t, m in zip(params.transitions, transition_zero_masks(spec), strict=True):
-        t = np.asarray(t)
-        if np.any(t < 0) or np.any(np.abs(t.sum(-1) - 1) > 1e-4) or np.any(t[m == 0] != 0):
-            return False
-    for g, group in enumerate(spec.observations):
-        cov = np.asarray(full_covariance(group.covariance, jnp.asarray(params.observations[g].cov),
-                                         group_config_shape(spec, g), len(group.metrics)))
-        if np.any(np.linalg.eigvalsh(cov.reshape(-1, *cov.shape[-2:])) <= 0):
-            return False
-    return True

@@ -25,6 +25,9 @@ class Model:
     params: Params
     info: dict = field(default_factory=dict)
 
+    def __post_init__(self):
+        validate_params(self.spec, self.params, "model.params")  # validated when built, like the spec
+
 
 def save_model(model: Model, path: str | os.PathLike) -> None:
     """Write `model` to `path` (.npz); a temporary file is renamed into place, so nothing is half-written."""

@@ -14,7 +14,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from .errors import QSRKError
-from .spec import ModelSpec
+from .spec import ModelSpec, initial_zero_masks, state_zero_mask, transition_zero_masks
+
+__all__ = ["Gaussian", "Params", "cov_shape", "full_covariance", "group_config_shape", "initial_shapes",
+           "initial_zero_masks", "state_zero_mask", "transition_shape", "transition_zero_masks", "validate_params"]
 
 
 class Gaussian(NamedTuple):
@@ -64,39 +67,19 @@ def full_covariance(kind: str, cov: jnp.ndarray, config_shape: tuple[int, ...], 
     return cov[..., None, None] * jnp.eye(d)
 
 
-def transition_zero_masks(spec: ModelSpec) -> tuple[np.ndarray, ...]:
-    """Per variable, a {0,1} mask shaped like its CPT: 0 where the spec declares a structural zero."""
-    masks = [np.ones(transition_shape(spec, v), dtype=np.float32) for v in range(len(spec.variables))]
-    for z in spec.transition_zeros:
-        v = spec.index(z.variable)
-        var = spec.variables[v]
-        index = []
-        for p in var.parents:
-            labels = spec.variable(p).labels
-            index.append(labels.index(z.when[p]) if p in z.when else slice(None))
-        index.append(var.labels.index(z.to))
-        masks[v][tuple(index)] = 0.0
-    for v, m in enumerate(masks):
-        if np.any(m.sum(-1) == 0):
-            raise QSRKError(f"spec.transition_zeros: every transition of {spec.variables[v].name} is declared "
-                            "impossible for some parent assignment")
-    return tuple(masks)
-
-
-def state_zero_mask(spec: ModelSpec) -> np.ndarray:
-    """[n_1, ..., n_V] {0,1} mask: 0 for joint states the spec declares impossible."""
-    mask = np.ones(spec.sizes, dtype=np.float32)
-    for z in spec.state_zeros:
-        index = tuple(spec.variables[v].labels.index(z.state[name]) if name in z.state else slice(None)
-                      for v, name in enumerate(spec.variable_names))
-        mask[index] = 0.0
-    if not mask.any():
-        raise QSRKError("spec.state_zeros: every joint state is declared impossible")
-    return mask
+def _labels(spec: ModelSpec, names, index) -> str:
+    return ", ".join(f"{n}={spec.variable(n).labels[int(i)]}" for n, i in zip(names, index, strict=True))
 
 
 def validate_params(spec: ModelSpec, params: Params, source: str = "params") -> None:
-    """Check shapes, finiteness and normalisation of user-provided parameters."""
+    """Check user-provided parameters against the spec; raise QSRKError naming the array, the expected and the
+    actual value: shapes, finiteness, probability tables (rows summing to 1 within 1e-3), exactly 0 on every
+    declared transition zero and on the initial states the state zeros forbid, positive definite covariances.
+
+    Declared zeros must be exactly 0 (not renormalised away): the engine uses the tables as given, so any mass
+    there makes a declared-impossible transition or start possible. Every table this package writes
+    (random_params, counting, EM, gradient, NUTS) has exact zeros there.
+    """
     def check(arr, shape, where):
         a = np.asarray(arr)
         if a.shape != tuple(shape):
@@ -105,19 +88,32 @@ def validate_params(spec: ModelSpec, params: Params, source: str = "params") -> 
             raise QSRKError(f"{source}.{where}: contains NaN or inf")
         return a
 
-    if len(params.initial) != len(initial_shapes(spec)):
-        raise QSRKError(f"{source}.initial: expected {len(initial_shapes(spec))} arrays, got {len(params.initial)}")
-    for i, (a, shape) in enumerate(zip(params.initial, initial_shapes(spec), strict=True)):
+    shapes = initial_shapes(spec)
+    if len(params.initial) != len(shapes):
+        raise QSRKError(f"{source}.initial: expected {len(shapes)} arrays, got {len(params.initial)}")
+    for i, (a, shape, mask) in enumerate(zip(params.initial, shapes, initial_zero_masks(spec), strict=True)):
         a = check(a, shape, f"initial[{i}]")
         if np.any(a < 0) or abs(a.sum() - 1) > 1e-3:
             raise QSRKError(f"{source}.initial[{i}]: expected a probability table summing to 1, got sum {a.sum()}")
+        bad = np.argwhere((a != 0) & (mask == 0))
+        if len(bad):
+            names = spec.variable_names if spec.initial == "joint" else (spec.variable_names[i],)
+            raise QSRKError(f"{source}.initial[{i}]: p({_labels(spec, names, bad[0])}) = {a[tuple(bad[0])]:.6g} at "
+                            "a state the spec's state_zeros forbid; expected exactly 0")
     if len(params.transitions) != len(spec.variables):
         raise QSRKError(f"{source}.transitions: expected {len(spec.variables)} arrays, got {len(params.transitions)}")
-    for v, a in enumerate(params.transitions):
-        name = spec.variables[v].name
-        a = check(a, transition_shape(spec, v), f"transitions[{name}]")
+    for v, (a, mask) in enumerate(zip(params.transitions, transition_zero_masks(spec), strict=True)):
+        var = spec.variables[v]
+        a = check(a, transition_shape(spec, v), f"transitions[{var.name}]")
         if np.any(a < 0) or np.max(np.abs(a.sum(-1) - 1)) > 1e-3:
-            raise QSRKError(f"{source}.transitions[{name}]: expected rows summing to 1 over the last axis")
+            raise QSRKError(f"{source}.transitions[{var.name}]: expected rows summing to 1 over the last axis, got "
+                            f"row sums in [{a.sum(-1).min():.6g}, {a.sum(-1).max():.6g}]")
+        bad = np.argwhere((a != 0) & (mask == 0))
+        if len(bad):
+            *row, value = (int(i) for i in bad[0])
+            given = f" | {_labels(spec, var.parents, row)}" if var.parents else ""
+            raise QSRKError(f"{source}.transitions[{var.name}]: P({var.name}' = {var.labels[value]}{given}) = "
+                            f"{a[tuple(bad[0])]:.6g} on a declared transition zero; expected exactly 0")
     if len(params.observations) != len(spec.observations):
         raise QSRKError(f"{source}.observations: expected {len(spec.observations)} groups, "
                         f"got {len(params.observations)}")

@@ -22,7 +22,14 @@ import numpy as np
 import numpyro.distributions as dist
 
 from .errors import QSRKError
-from .params import Gaussian, Params, full_covariance, group_config_shape, transition_zero_masks
+from .params import (
+    Gaussian,
+    Params,
+    full_covariance,
+    group_config_shape,
+    initial_zero_masks,
+    transition_zero_masks,
+)
 from .spec import ModelSpec
 
 
@@ -117,11 +124,12 @@ def map_table(counts: np.ndarray, mask: np.ndarray | None, prior: PriorOptions) 
 
 
 def map_initial(spec: ModelSpec, counts, prior: PriorOptions) -> tuple[np.ndarray, ...]:
-    """Initial tables from expected counts (joint: one table over all variables; else one per variable)."""
+    """Initial tables from expected counts (joint: one table over all variables; else one per variable); the
+    states the state zeros forbid get exactly 0."""
     out = []
-    for c in counts:
+    for c, mask in zip(counts, initial_zero_masks(spec), strict=True):
         c = np.asarray(c, dtype=np.float64)
-        out.append(map_table(c.reshape(-1), None, prior).reshape(c.shape))
+        out.append(map_table(c.reshape(-1), mask.reshape(-1), prior).reshape(c.shape))
     return tuple(out)
 
 
@@ -213,8 +221,8 @@ def log_prior(spec: ModelSpec, params: Params, hyper: tuple[GroupHyper, ...], pr
     """log p(theta) under the priors above (a JAX scalar; differentiable in params)."""
     a = prior.pseudo_count
     total = 0.0
-    for p in params.initial:
-        total = total + _log_dirichlet_rows(jnp.reshape(jnp.asarray(p), (1, -1)), None, a)
+    for p, m in zip(params.initial, initial_zero_masks(spec), strict=True):
+        total = total + _log_dirichlet_rows(jnp.reshape(jnp.asarray(p), (1, -1)), m.reshape(1, -1), a)
     for t, m in zip(params.transitions, transition_zero_masks(spec), strict=True):
         total = total + _log_dirichlet_rows(jnp.asarray(t), m, a)
     kappa = prior.mean_strength

@@ -41,9 +41,11 @@ from .params import (
     full_covariance,
     group_config_shape,
     initial_shapes,
+    initial_zero_masks,
     state_zero_mask,
     transition_shape,
     transition_zero_masks,
+    validate_params,
 )
 from .spec import ModelSpec
 
@@ -217,8 +219,10 @@ def random_params(spec: ModelSpec, seed: int = 0) -> Params:
     Deterministic per seed; the metric signatures, dynamics and their physical reasons: the module docstring.
     """
     rng = np.random.default_rng(seed)
-    initial = tuple(_floored(rng.dirichlet(_initial_prior(spec, s).reshape(-1))).reshape(s).astype(np.float32)
-                    for s in initial_shapes(spec))
+    initial = []
+    for s, allowed in zip(initial_shapes(spec), initial_zero_masks(spec), strict=True):
+        p = _floored(rng.dirichlet(_initial_prior(spec, s).reshape(-1))).reshape(s) * allowed  # state zeros: 0
+        initial.append((p / p.sum()).astype(np.float32))
     zero_masks = transition_zero_masks(spec)
     transitions = []
     for v in range(len(spec.variables)):
@@ -247,7 +251,7 @@ def random_params(spec: ModelSpec, seed: int = 0) -> Params:
             cov = {"full": full, "diag": np.diagonal(full, axis1=-2, axis2=-1),
                    "spherical": np.mean(np.diagonal(full, axis1=-2, axis2=-1), axis=-1)}[group.covariance]
         observations.append(Gaussian(mean.astype(np.float32), np.asarray(cov, dtype=np.float32)))
-    return Params(initial, tuple(transitions), tuple(observations))
+    return Params(tuple(initial), tuple(transitions), tuple(observations))
 
 
 def _categorical(rng, probs: np.ndarray) -> np.ndarray:
@@ -267,6 +271,7 @@ def sample(spec: ModelSpec, params: Params, num_sequences: int, num_steps: int, 
     """
     if num_sequences < 1 or num_steps < 1:
         raise QSRKError(f"sample: expected sequences >= 1 and steps >= 1, got {num_sequences}, {num_steps}")
+    validate_params(spec, params)
     seen: dict[str, str] = {}
     for g in spec.observations:
         for m in g.metrics:

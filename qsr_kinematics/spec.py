@@ -13,6 +13,8 @@ import math
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 
+import numpy as np
+
 from .calculi import METRICS, QDC_LABELS, QTC27, RCC5
 from .errors import QSRKError
 
@@ -265,6 +267,108 @@ def validate_spec(spec: ModelSpec) -> None:
             plabels = spec.variables[names.index(p)].labels
             if lab not in plabels:
                 raise QSRKError(f"{where}[{p!r}]: {lab!r} is not a label of {p}; labels: {list(plabels)}")
+    _check_zeros_leave_a_path(spec)
+
+
+# ---- structural zeros ---------------------------------------------------------------------------------------
+def transition_zero_masks(spec: ModelSpec) -> tuple[np.ndarray, ...]:
+    """Per variable, a {0,1} float32 mask shaped like its CPT [*parent sizes, n_v]: 0 where the spec declares a
+    transition zero."""
+    masks = []
+    for var in spec.variables:
+        masks.append(np.ones(tuple(len(spec.variable(p).labels) for p in var.parents) + (len(var.labels),),
+                             dtype=np.float32))
+    for z in spec.transition_zeros:
+        v = spec.index(z.variable)
+        var = spec.variables[v]
+        index = tuple(spec.variable(p).labels.index(z.when[p]) if p in z.when else slice(None) for p in var.parents)
+        masks[v][index + (var.labels.index(z.to),)] = 0.0
+    return tuple(masks)
+
+
+def state_zero_mask(spec: ModelSpec) -> np.ndarray:
+    """[n_1, ..., n_V] {0,1} float32 mask: 0 for the joint states the spec declares impossible."""
+    mask = np.ones(spec.sizes, dtype=np.float32)
+    for z in spec.state_zeros:
+        index = tuple(spec.variables[v].labels.index(z.state[name]) if name in z.state else slice(None)
+                      for v, name in enumerate(spec.variable_names))
+        mask[index] = 0.0
+    return mask
+
+
+def initial_zero_masks(spec: ModelSpec) -> tuple[np.ndarray, ...]:
+    """{0,1} float32 masks shaped like the initial tables: 0 where the state zeros forbid every state.
+
+    joint: the state-zero mask itself; independent: per variable, 0 for a value all of whose joint states are
+    declared impossible (e.g. a state zero naming that variable alone).
+    """
+    mask = state_zero_mask(spec)
+    if spec.initial == "joint":
+        return (mask,)
+    axes = range(len(spec.variables))
+    return tuple(mask.max(axis=tuple(u for u in axes if u != v)) for v in axes)
+
+
+def _assignment(spec: ModelSpec, names: Sequence[str], index: Sequence[int]) -> str:
+    return ", ".join(f"{n}={spec.variable(n).labels[i]}" for n, i in zip(names, index, strict=True))
+
+
+def _check_zeros_leave_a_path(spec: ModelSpec) -> None:
+    """Reject structural zeros that leave a sequence no possible continuation (the engine would divide 0 by 0).
+
+    1. A CPT row whose every child value is a transition zero.
+    2. State zeros that forbid every joint state (the initial distribution too has no support then).
+    3. An allowed joint state z from which every successor the transition zeros allow is a state zero (a dead
+       end: any sequence through z has probability 0 one step later). No allowed state being a dead end means
+       every allowed state has an allowed successor, itself no dead end, so paths of any length exist.
+    Check 3 counts allowed successors exactly without the K x K matrix (K up to max_joint_states): the count is
+    one backward step of the chain with the {0,1} transition masks as CPTs and the state-zero mask as the
+    message, succ(z) = sum_z' mask(z') prod_v M_v(z'_v | z_pa(v)), which np.einsum contracts factor by factor
+    (cost about K times the largest variable's size per factor, as in the engine's factored transitions).
+    """
+    masks = transition_zero_masks(spec)
+    for v, m in enumerate(masks):
+        empty = np.argwhere(m.sum(-1) == 0)
+        if len(empty):
+            var = spec.variables[v]
+            row = tuple(int(i) for i in empty[0])
+            when = dict(zip(var.parents, (spec.variable(p).labels[i] for p, i in zip(var.parents, row,
+                                                                                      strict=True)), strict=True))
+            zeros = [i for i, z in enumerate(spec.transition_zeros)
+                     if z.variable == var.name and all(when[p] == lab for p, lab in z.when.items())]
+            given = f"when {_assignment(spec, var.parents, row)}" if var.parents else "(no parents)"
+            raise QSRKError(f"spec.transition_zeros{zeros}: every value of {var.name}' {list(var.labels)} is declared "
+                            f"impossible {given}; expected at least one allowed value per CPT row")
+    if not spec.state_zeros:
+        return
+    allowed = state_zero_mask(spec)
+    if not allowed.any():
+        raise QSRKError(f"spec.state_zeros: all {spec.num_states} joint states are declared impossible; expected at "
+                        "least one allowed state (the initial distribution has no support)")
+    if not spec.transition_zeros:
+        return  # every allowed state can move to every allowed state
+    nvar = len(spec.variables)  # axes: z_v is v, z'_v is nvar + v
+    operands = [allowed.astype(np.float64), list(range(nvar, 2 * nvar))]
+    for v, var in enumerate(spec.variables):
+        operands += [masks[v].astype(np.float64), [spec.index(p) for p in var.parents] + [nvar + v]]
+    used = sorted({spec.index(p) for var in spec.variables for p in var.parents})
+    succ = np.einsum(*operands, used, optimize="greedy")
+    succ = np.expand_dims(succ, [u for u in range(nvar) if u not in used]) if used else np.reshape(succ, (1,) * nvar)
+    dead = np.argwhere((allowed > 0) & (np.broadcast_to(succ, spec.sizes) == 0))
+    if len(dead):
+        z = tuple(int(i) for i in dead[0])
+        options = []
+        for v, var in enumerate(spec.variables):
+            row = masks[v][tuple(z[spec.index(p)] for p in var.parents)]
+            options.append([lab for lab, ok in zip(var.labels, row, strict=True) if ok])
+        blocking = [i for i, sz in enumerate(spec.state_zeros)
+                    if all(lab in options[spec.index(n)] for n, lab in sz.state.items())]
+        allowed_next = "; ".join(f"{var.name}' in {o}" if len(o) < len(var.labels) else f"{var.name}' any"
+                                 for var, o in zip(spec.variables, options, strict=True))
+        raise QSRKError(f"spec.state_zeros{blocking} + spec.transition_zeros: the allowed joint state "
+                        f"({_assignment(spec, spec.variable_names, z)}) has no allowed successor: the transition "
+                        f"zeros leave {allowed_next}, and the state zeros forbid every such state; expected every "
+                        "allowed state to have an allowed successor")
 
 
 def qsrnet(metrics: Sequence[str] = METRICS, rcc_labels: Sequence[str] = RCC5, qtc_labels: Sequence[str] = QTC27,

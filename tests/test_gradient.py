@@ -11,8 +11,8 @@ from qsr_kinematics.gradient import (
     fit_gradient,
     to_params,
     to_unconstrained,
-    valid_params_check,
 )
+from qsr_kinematics.params import validate_params
 from qsr_kinematics.sampling import random_params, sample
 
 
@@ -39,7 +39,7 @@ def test_gradient_fit_increases_objective_and_stays_valid(objective):
                                                 progress=False))
     obj = np.array(hist["objective"])
     assert hist["best_objective"] > obj[0] + 1.0
-    assert valid_params_check(spec, params)
+    validate_params(spec, params)
 
 
 def test_discriminative_needs_labels():

@@ -33,7 +33,10 @@ def test_bad_model_files(tmp_path):
         load_model(tmp_path / "other.npz")
     spec = qsrnet()
     params = random_params(spec, 1)
-    bad = params._replace(transitions=(np.asarray(params.transitions[0]) * 2,) + tuple(params.transitions[1:]))
-    save_model(Model(spec, bad), tmp_path / "bad.npz")
-    with pytest.raises(QSRKError, match="rows summing to 1"):
+    save_model(Model(spec, params), tmp_path / "bad.npz")
+    with np.load(tmp_path / "bad.npz") as z:  # a Model validates its params, so corrupt the file itself
+        arrays = dict(z)
+    arrays["transitions.0"] = arrays["transitions.0"] * 2
+    np.savez(tmp_path / "bad.npz", **arrays)
+    with pytest.raises(QSRKError, match=r"bad.npz.transitions\[R\]: expected rows summing to 1"):
         load_model(tmp_path / "bad.npz")
