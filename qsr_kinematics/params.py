@@ -72,9 +72,10 @@ def _labels(spec: ModelSpec, names, index) -> str:
 
 
 def validate_params(spec: ModelSpec, params: Params, source: str = "params") -> None:
-    """Check user-provided parameters against the spec; raise QSRKError naming the array, the expected and the
-    actual value: shapes, finiteness, probability tables (rows summing to 1 within 1e-3), exactly 0 on every
-    declared transition zero and on the initial states the state zeros forbid, positive definite covariances.
+    """Check parameters against the spec; QSRKError names the array, the expected and the actual value.
+
+    Checks: shapes, finiteness, probability tables (rows summing to 1 within 1e-3), exactly 0 on every declared
+    transition zero and on the initial states the state zeros forbid, positive definite covariances.
 
     Declared zeros must be exactly 0 (not renormalised away): the engine uses the tables as given, so any mass
     there makes a declared-impossible transition or start possible. Every table this package writes

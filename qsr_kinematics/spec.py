@@ -272,8 +272,9 @@ def validate_spec(spec: ModelSpec) -> None:
 
 # ---- structural zeros ---------------------------------------------------------------------------------------
 def transition_zero_masks(spec: ModelSpec) -> tuple[np.ndarray, ...]:
-    """Per variable, a {0,1} float32 mask shaped like its CPT [*parent sizes, n_v]: 0 where the spec declares a
-    transition zero."""
+    """Per variable, a {0,1} float32 mask shaped like its CPT: 0 where the spec declares a transition zero.
+
+    Shapes [*parent sizes, n_v], as the CPTs (params.transition_shape)."""
     masks = []
     for var in spec.variables:
         masks.append(np.ones(tuple(len(spec.variable(p).labels) for p in var.parents) + (len(var.labels),),

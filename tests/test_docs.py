@@ -26,3 +26,16 @@ def test_api_md_lists_every_public_perception_name():
     text = (DOCS / "api.md").read_text()
     missing = [n for n in perception.__all__ if f"`{n}" not in text]
     assert not missing, f"docs/api.md lacks {missing}"
+
+
+def test_api_md_generated_blocks_are_current():
+    """Regenerating docs/api.md's generated blocks from the code changes nothing (so the tables cannot drift)."""
+    import sys
+
+    sys.path.insert(0, str(DOCS / "tools"))
+    try:
+        import api_core
+    finally:
+        sys.path.remove(str(DOCS / "tools"))
+    text = (DOCS / "api.md").read_text()
+    assert api_core.regenerated(text) == text, "docs/api.md is out of date: run .venv/bin/python docs/tools/api_core.py --write"

@@ -1,6 +1,6 @@
-"""Print the perception API table of docs/api.md from the package's signatures and docstrings.
+"""The perception block of docs/api.md from the package's signatures and docstrings.
 
-    python docs/tools/api_perception.py > /tmp/perception.md
+    python docs/tools/api_perception.py      # print it; `python docs/tools/api_core.py --write` rewrites both blocks
 """
 
 import sys
@@ -13,12 +13,12 @@ from api_core import first, names_table, sig  # noqa: E402
 import perception as p  # noqa: E402
 
 
-def main():
-    names_table("Perception (`perception`, docs/perception.md)", p, "{} entries")
-    print("\n### `Segmenter` methods\n\n| method | what it does |\n|---|---|")
-    for n in ("segment", "raw"):
-        print(f"| `{n}{sig(getattr(p.Segmenter, n))}` | {first(getattr(p.Segmenter, n))} |")
+def perception_block() -> str:
+    lines = names_table("Perception (`perception`, docs/perception.md)", p, "{} entries")
+    lines += ["", "### `Segmenter` methods", "", "| method | what it does |", "|---|---|"]
+    lines += [f"| `{n}{sig(getattr(p.Segmenter, n))}` | {first(getattr(p.Segmenter, n))} |" for n in ("segment", "raw")]
+    return "\n".join(lines) + "\n"
 
 
 if __name__ == "__main__":
-    main()
+    print(perception_block(), end="")

@@ -3,8 +3,9 @@
 Per pair (subject 1, object 2) and frame:
   m1 = surface distance of the two solids (0 when touching or overlapping),
   m2..m5 = calculi.centre_rates of the solids' volume centroids (backward differences, NaN at the first step),
-  RCC-5: DC if m1 > contact_distance; else EQ if each lies inside the other, PP if 1 lies inside 2, PPi if 2
-         lies inside 1, PO otherwise (so contact is PO). The refrigerator's region includes its interior,
+  RCC-5 = calculi.rcc_from_metrics(m1, inside ratios 0 or 1, containment 1): DC if m1 > contact_distance; else
+         EQ if each lies inside the other, PP if 1 lies inside 2, PPi if 2 lies inside 1, PO otherwise. The
+         refrigerator's region includes its interior,
   QTC = calculi.qtc_from_rates(m3, m4, m5, qtc_dead_zone) ("" at the first step), QDC = qdc_from_distance(m2).
 """
 
@@ -14,7 +15,13 @@ import numpy as np
 import pandas as pd
 
 from perception.pairs import PAPER_PAIRS
-from qsr_kinematics.calculi import Thresholds, centre_rates, qdc_from_distance, qtc_from_rates
+from qsr_kinematics.calculi import (
+    Thresholds,
+    centre_rates,
+    qdc_from_distance,
+    qtc_from_rates,
+    rcc_from_metrics,
+)
 
 from . import scene as S
 from .geometry import solid_centroid, solid_distance, solid_inside
@@ -42,24 +49,14 @@ def solids_at(states: dict, parts: dict) -> dict[str, tuple]:
     return out
 
 
-def rcc_exact(m1, inside_12, inside_21, contact: float = Thresholds.contact_distance) -> np.ndarray:
-    """RCC-5 labels [T] from the exact distance and containment (see module docstring)."""
-    m1 = np.asarray(m1, dtype=float)
-    a, b = np.asarray(inside_12, dtype=bool), np.asarray(inside_21, dtype=bool)
-    lab = np.where(m1 > contact, "DC", "PO").astype(object)
-    touching = m1 <= contact
-    lab[touching & a & ~b] = "PP"
-    lab[touching & b & ~a] = "PPi"
-    lab[touching & a & b] = "EQ"
-    return lab
-
-
 def pair_truth(t: np.ndarray, a: tuple, b: tuple, th: Thresholds) -> dict[str, np.ndarray]:
     """Exact metrics m1..m5 [T] and labels rcc, qtc, qdc [T] of one ordered pair of solids."""
     m1 = solid_distance(a, b)
     rates = centre_rates(t, solid_centroid(a), solid_centroid(b))
     out = {"m1": m1, "m2": rates[:, 0], "m3": rates[:, 1], "m4": rates[:, 2], "m5": rates[:, 3]}
-    out["rcc"] = rcc_exact(m1, solid_inside(a, b), solid_inside(b, a), th.contact_distance)
+    # exact containment is a share of 1 (all of the solid inside the other): the calculi's rule at containment 1
+    out["rcc"] = rcc_from_metrics(m1, th.contact_distance, np.asarray(solid_inside(a, b), dtype=float),
+                                  np.asarray(solid_inside(b, a), dtype=float), containment=1.0)
     out["qtc"] = qtc_from_rates(out["m3"], out["m4"], out["m5"], th.qtc_dead_zone)
     out["qdc"] = qdc_from_distance(out["m2"], th.qdc_boundaries, th.qdc_labels)
     return out
