@@ -5,8 +5,9 @@
 Each side runs in its own subprocess (so peak memory, VmHWM of /proc/self/status, is its own), warms up
 (compile) with one iteration, then times one more. dynamax's fit_em recompiles on every call, so its timed
 iteration includes that compile (about 2 s; reported separately as dynamax_compile_estimate_s where known).
-Last line: one JSON object with timings, peak memory and the ratios em_speedup_vs_dynamax and
-memory_ratio_vs_dynamax (dynamax peak / ours).
+Last line: one JSON object with timings, peak memory, the ratios em_speedup_vs_dynamax and
+memory_ratio_vs_dynamax (dynamax peak / ours), and loglik_match: both E-steps' log-likelihood of the data at
+the starting model agree (relative difference < 1e-4).
 """
 
 from __future__ import annotations
@@ -56,13 +57,14 @@ def worker_ours(batch, steps, batch_size):
         return mstep(spec, params, stats, prep.hyper, prep.centres, opt.prior), stats.log_likelihood
 
     t0 = time.perf_counter()
-    p1, _ = iteration(init)
+    p1, ll_init = iteration(init)
     warm = time.perf_counter() - t0
     t0 = time.perf_counter()
     p2, ll = iteration(p1)
     jax.block_until_ready(p2)
     return {"ours_em_iteration_s": time.perf_counter() - t0, "ours_first_iteration_s": warm,
             "ours_peak_rss_mb": _peak_rss_mb(), "ours_data_rss_mb": rss_data, "ours_loglik": ll,
+            "ours_loglik_at_init": float(ll_init),
             "ours_batch_size": batch_size}
 
 
@@ -84,9 +86,12 @@ def worker_dynamax(batch, steps):
     t0 = time.perf_counter()
     p2, lps = hmm.fit_em(p1, props, x, num_iters=1, verbose=False)
     jax.block_until_ready(p2)
-    return {"dynamax_em_iteration_s": time.perf_counter() - t0, "dynamax_first_iteration_s": warm,
-            "dynamax_peak_rss_mb": _peak_rss_mb(), "dynamax_data_rss_mb": rss_data,
-            "dynamax_log_prob": float(np.asarray(lps)[-1])}
+    seconds, peak = time.perf_counter() - t0, _peak_rss_mb()
+    # the E-step's log-likelihood at the starting model, for the correctness check (after the peak is read)
+    ll_init = jax.jit(jax.vmap(lambda e: hmm.filter(params, e).marginal_loglik))(x)
+    return {"dynamax_em_iteration_s": seconds, "dynamax_first_iteration_s": warm,
+            "dynamax_peak_rss_mb": peak, "dynamax_data_rss_mb": rss_data,
+            "dynamax_log_prob": float(np.asarray(lps)[-1]), "dynamax_loglik_at_init": float(jnp.sum(ll_init))}
 
 
 def _run_worker(args, which):
@@ -121,6 +126,10 @@ def main(argv=None):
         res.update(_run_worker(args, "dynamax"))
         res["em_speedup_vs_dynamax"] = res["dynamax_em_iteration_s"] / res["ours_em_iteration_s"]
         res["memory_ratio_vs_dynamax"] = res["dynamax_peak_rss_mb"] / res["ours_peak_rss_mb"]
+        # both E-steps score the same data under the same starting model
+        diff = abs(res["ours_loglik_at_init"] - res["dynamax_loglik_at_init"])
+        res["loglik_at_init_rel_diff"] = diff / max(1.0, abs(res["dynamax_loglik_at_init"]))
+        res["loglik_match"] = bool(res["loglik_at_init_rel_diff"] < 1e-4)
         print(f"dynamax: one EM iteration {res['dynamax_em_iteration_s']:.3f} s, peak RSS "
               f"{res['dynamax_peak_rss_mb']:.0f} MB")
         print(f"speed-up {res['em_speedup_vs_dynamax']:.1f}x, memory ratio {res['memory_ratio_vs_dynamax']:.1f}x")

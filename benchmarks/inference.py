@@ -3,7 +3,8 @@
     OPENBLAS_NUM_THREADS=1 python benchmarks/inference.py [--batch 1000] [--steps 120] [--repeats 3]
 
 Times, after JIT warm-up (medians): filter end to end (emissions included), smoothed marginals, and one
-OnlineFilter step for 20 pairs. Checks both engines give the same log-likelihood. Last line: one JSON object.
+OnlineFilter step for 20 pairs. Checks both engines give the same log-likelihoods and the same filtered and
+smoothed joint marginals (loglik_match, marginals_match). Last line: one JSON object.
 """
 
 from __future__ import annotations
@@ -27,6 +28,8 @@ from qsr_kinematics.online import OnlineFilter  # noqa: E402
 from qsr_kinematics.params import full_covariance  # noqa: E402
 from qsr_kinematics.sampling import random_params, sample  # noqa: E402
 from qsr_kinematics.spec import qsrnet  # noqa: E402
+
+MARGINAL_TOLERANCE = 1e-3  # float32 joint marginals of two exact engines (max abs difference over [B, T, K])
 
 
 def timed(fn, repeats):
@@ -116,6 +119,12 @@ def main(argv=None):
         res["max_abs_loglik_diff"] = float(np.max(np.abs(ll_dyn - ll_ours)))
         res["max_rel_loglik_diff"] = float(np.max(np.abs(ll_dyn - ll_ours) / np.maximum(1.0, np.abs(ll_dyn))))
         res["loglik_match"] = bool(res["max_rel_loglik_diff"] < 1e-4)
+        # the same posteriors, not only the same likelihood: joint marginals [B, T, K] of both engines
+        res["max_abs_filter_marginal_diff"] = float(jnp.max(jnp.abs(
+            engine.filter_joint(params, metrics).marginals - d_filter_full(x))))
+        res["max_abs_smooth_marginal_diff"] = float(jnp.max(jnp.abs(engine.smooth_joint(params, metrics) - d_smooth(x))))
+        res["marginals_match"] = bool(max(res["max_abs_filter_marginal_diff"],
+                                          res["max_abs_smooth_marginal_diff"]) < MARGINAL_TOLERANCE)
         for name in ("filter", "smooth"):
             peer = res[f"dynamax_{name}_s"]
             res[f"{name}_speedup_vs_dynamax"] = peer / res[f"{name}_s"]
@@ -126,6 +135,8 @@ def main(argv=None):
                   f"{res[f'{name}_joint_speedup_vs_dynamax']:.1f}x")
         print(f"log-likelihood: max |diff| {res['max_abs_loglik_diff']:.2e} (relative "
               f"{res['max_rel_loglik_diff']:.2e}) -> match = {res['loglik_match']}")
+        print(f"marginals: max |diff| filter {res['max_abs_filter_marginal_diff']:.2e}, smooth "
+              f"{res['max_abs_smooth_marginal_diff']:.2e} -> match = {res['marginals_match']}")
     print(f"online step, 20 pairs: {res['online_step_ms_20_pairs']:.3f} ms")
     print(json.dumps(res))
     return 0

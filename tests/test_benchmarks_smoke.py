@@ -1,29 +1,69 @@
-"""Each benchmark runs end to end at a smoke size and ends with one JSON object (the full sizes are not CI's)."""
+"""Each benchmark runs end to end at a smoke size, checks its own answers, and ends with one JSON object holding
+the fields its docs quote (the full sizes, and the speeds, are not CI's business)."""
 
 import json
+import math
 import os
 import pathlib
 import subprocess
 import sys
 
-import pytest
-
 BENCH = pathlib.Path(__file__).parent.parent / "benchmarks"
 
+TIMES = {
+    "inference.py": ["filter_s", "filter_joint_s", "smooth_s", "smooth_joint_s", "log_likelihood_s",
+                     "online_step_ms_20_pairs", "dynamax_filter_s", "dynamax_smooth_s", "filter_speedup_vs_dynamax",
+                     "filter_joint_speedup_vs_dynamax", "smooth_speedup_vs_dynamax",
+                     "smooth_joint_speedup_vs_dynamax"],
+    "em.py": ["ours_em_iteration_s", "ours_first_iteration_s", "ours_peak_rss_mb", "dynamax_em_iteration_s",
+              "dynamax_peak_rss_mb", "em_speedup_vs_dynamax", "memory_ratio_vs_dynamax"],
+    "qsrlib_speed.py": ["vectorised_s", "loop_s", "ratio", "min_ratio", "strings_ratio"],
+    "perception.py": ["segmentation_fps", "segmentation_ms_per_frame", "metrics_fps", "metrics_ms_per_frame"],
+}
 
-@pytest.mark.parametrize("script,args,key", [
-    ("inference.py", ["--batch", "4", "--steps", "20", "--repeats", "1"], "filter_speedup_vs_dynamax"),
-    ("em.py", ["--batch", "4", "--steps", "20"], "em_speedup_vs_dynamax"),
-    ("qsrlib_speed.py", ["--frames", "200", "--repeat", "1"], None),
-    ("perception.py", ["--frames", "4", "--width", "320", "--height", "240"], "metrics_fps"),
-])
-def test_benchmark_smoke(script, args, key):
+
+def _run(script, args):
     env = dict(os.environ, OPENBLAS_NUM_THREADS="1", PYTHONPATH=str(BENCH.parent))
     out = subprocess.run([sys.executable, str(BENCH / script), *args], capture_output=True, text=True, env=env,
                          timeout=600)
     assert out.returncode == 0, out.stderr[-2000:]
     result = json.loads(out.stdout.strip().splitlines()[-1])
-    if key is not None:
-        assert result[key] > 0
-    if script == "inference.py":
-        assert result["loglik_match"] is True
+    missing = [k for k in TIMES[script] if k not in result]
+    assert not missing, f"{script}: the JSON lacks {missing}"
+    for k in TIMES[script]:  # measured, so finite and positive (their size is not checked)
+        assert math.isfinite(result[k]) and result[k] > 0, (k, result[k])
+    return result
+
+
+def test_inference_benchmark_engines_agree():
+    r = _run("inference.py", ["--batch", "4", "--steps", "20", "--repeats", "1"])
+    assert (r["batch"], r["steps"], r["states"]) == (4, 20, 675)
+    assert r["loglik_match"] is True and r["max_rel_loglik_diff"] < 1e-4
+    # the posteriors themselves, not only the likelihood: dynamax's joint marginals [B, T, 675] to float32 accuracy
+    assert r["marginals_match"] is True
+    assert r["max_abs_filter_marginal_diff"] < 1e-3 and r["max_abs_smooth_marginal_diff"] < 1e-3
+
+
+def test_em_benchmark_engines_agree():
+    r = _run("em.py", ["--batch", "4", "--steps", "20"])
+    # both E-steps give the same log-likelihood of the data under the starting model
+    assert r["loglik_match"] is True and r["loglik_at_init_rel_diff"] < 1e-4
+    assert math.isfinite(r["ours_loglik"]) and r["ours_loglik"] != r["ours_loglik_at_init"]  # EM moved the model
+
+
+def test_qsrlib_benchmark_rows():
+    # the script exits non-zero unless the vectorised and the loop rows (and strings) are identical
+    r = _run("qsrlib_speed.py", ["--frames", "200", "--repeat", "1"])
+    assert r["frames"] == 200 and r["pairs"] == 6
+    assert set(r["calculi"]) >= {"rcc8", "qtcbs", "argd"} and all(c["rows"] > 0 for c in r["calculi"].values())
+
+
+def test_perception_benchmark_sees_the_objects():
+    r = _run("perception.py", ["--frames", "4", "--width", "320", "--height", "240"])
+    assert (r["frames"], r["width"], r["height"], r["pairs"]) == (4, 320, 240, 20)
+    assert r["mean_detections"] >= 3  # the shipped segmenter finds objects in the SimKitchen frames
+    assert set(r["metrics_stage_ms"]) == {"detections", "tracking", "clouds_and_m1"}
+
+
+def test_every_benchmark_has_a_smoke_test():
+    assert sorted(p.name for p in BENCH.glob("*.py")) == sorted(TIMES)

@@ -84,7 +84,13 @@ def test_centre_rates_window_is_the_backward_difference_over_w_steps():
     assert out[k, 1] == pytest.approx((d(c1[k], c2[k]) - d(c1[k - w], c2[k - w])) / dt)
     assert out[k, 2] == pytest.approx((d(c1[k - w], c2[k]) - d(c1[k - w], c2[k - w])) / dt)
     assert out[k, 3] == pytest.approx((d(c1[k], c2[k - w]) - d(c1[k - w], c2[k - w])) / dt)
-    np.testing.assert_array_equal(centre_rates(t, c1, c2), pair_rates(t, c1, c2))
+    # perception's default rates (RateOptions()) are the paper's consecutive-frame differences, by hand:
+    # m3 = (|c1 - c2|(k) - |c1 - c2|(k-1)) / dt, m4 with c1 held at k-1, m5 with c2 held at k-1
+    rates, dt = pair_rates(t, c1, c2), t[k] - t[k - 1]
+    assert np.isnan(rates[0, 1:]).all() and rates[k, 0] == pytest.approx(d(c1[k], c2[k]))
+    assert rates[k, 1] == pytest.approx((d(c1[k], c2[k]) - d(c1[k - 1], c2[k - 1])) / dt)
+    assert rates[k, 2] == pytest.approx((d(c1[k - 1], c2[k]) - d(c1[k - 1], c2[k - 1])) / dt)
+    assert rates[k, 3] == pytest.approx((d(c1[k], c2[k - 1]) - d(c1[k - 1], c2[k - 1])) / dt)
 
 
 def test_savgol_velocity_is_exact_for_polynomials_and_causal():
