@@ -102,6 +102,27 @@ def _value_and_grad(engine: Engine, objective: str):
                    static_argnames="patterns")
 
 
+@functools.lru_cache(maxsize=16)
+def _prior_value_and_grad(engine: Engine, prior: PriorOptions):
+    """(u, hyper) -> (log p(theta), its gradient wrt u), compiled once per spec and prior (run eagerly, it
+    costs a fraction of a second per call)."""
+    spec = engine.spec
+    return jax.jit(jax.value_and_grad(lambda u, hyper: log_prior(spec, to_params(spec, u), hyper, prior)))
+
+
+@functools.lru_cache(maxsize=16)
+def _adam_step(learning_rate: float):
+    """(optimiser, jitted step (u, state, grad, scale) -> (u, state)) with updates scale * grad (optax's update
+    run eagerly costs about half a second per step)."""
+    tx = optax.apply_if_finite(optax.adam(learning_rate), max_consecutive_errors=20)
+
+    def step(u, state, grad, scale):
+        updates, state = tx.update(jax.tree.map(lambda g: scale * g, grad), state, u)
+        return optax.apply_updates(u, updates), state
+
+    return tx, jax.jit(step)
+
+
 def objective_value(spec, u, source, prepared, opt: GradientOptions, engine=None):
     """(objective, gradient wrt u, steps) summed over all chunks, log prior included."""
     engine = engine or engine_for(spec)
@@ -116,7 +137,7 @@ def objective_value(spec, u, source, prepared, opt: GradientOptions, engine=None
         total += float(v)
         grad = g if grad is None else jax.tree.map(jnp.add, grad, g)
         steps += int(np.sum(chunk.lengths))
-    lp, g_lp = jax.value_and_grad(lambda x: log_prior(spec, to_params(spec, x), prepared.hyper, opt.prior))(u)
+    lp, g_lp = _prior_value_and_grad(engine, opt.prior)(u, prepared.hyper)
     return total + float(lp), jax.tree.map(jnp.add, grad, g_lp), steps
 
 
@@ -127,7 +148,7 @@ def fit_gradient(spec: ModelSpec, source: Callable[[], Iterable[Chunk]], init: P
     engine = engine_for(spec)
     prepared = prepared or prepare_source(spec, source)
     u = to_unconstrained(spec, init)
-    tx = optax.apply_if_finite(optax.adam(opt.learning_rate), max_consecutive_errors=20)
+    tx, adam_step = _adam_step(float(opt.learning_rate))
     state = tx.init(u)
     hist = {"objective": [], "iterations": 0, "converged": False, "objective_kind": opt.objective}
     best, best_u, since = -np.inf, u, 0
@@ -149,10 +170,7 @@ def fit_gradient(spec: ModelSpec, source: Callable[[], Iterable[Chunk]], init: P
                 break
             if it == opt.max_iters:
                 break
-            scale = -1.0 / max(steps, 1)  # minimise -objective per step
-            scaled = jax.tree.map(lambda g, s=scale: s * g, grad)
-            updates, state = tx.update(scaled, state, u)
-            u = optax.apply_updates(u, updates)
+            u, state = adam_step(u, state, grad, jnp.float32(-1.0 / max(steps, 1)))  # minimise -objective per step
             hist["iterations"] = it + 1
             bar.update(1)
     hist["seconds"] = time.perf_counter() - t0

@@ -106,7 +106,7 @@ def _dims(prior: PriorOptions, d: int):
 def psi_matrix(prior: PriorOptions, hyper: GroupHyper) -> np.ndarray:
     d = len(hyper.mu0)
     nu, _ = _dims(prior, d)
-    return (nu + d + 1.0) * prior.cov_scale * np.diag(hyper.var0)
+    return (nu + d + 1.0) * prior.cov_scale * (hyper.var0 * np.eye(d))  # diag(var0); traceable in hyper
 
 
 def ig_beta(prior: PriorOptions, hyper: GroupHyper) -> np.ndarray:
@@ -218,7 +218,7 @@ def _log_inverse_wishart(cov, psi, nu):
 
 
 def log_prior(spec: ModelSpec, params: Params, hyper: tuple[GroupHyper, ...], prior: PriorOptions):
-    """log p(theta) under the priors above (a JAX scalar; differentiable in params)."""
+    """log p(theta) under the priors above (a JAX scalar; differentiable in params, traceable in hyper)."""
     a = prior.pseudo_count
     total = 0.0
     for p, m in zip(params.initial, initial_zero_masks(spec), strict=True):
@@ -243,7 +243,7 @@ def log_prior(spec: ModelSpec, params: Params, hyper: tuple[GroupHyper, ...], pr
         else:
             var = jnp.reshape(jnp.asarray(gp.cov), (-1, d) if kind == "diag" else (-1, 1))
             beta = ig_beta(prior, h)
-            beta = beta if kind == "diag" else np.array([beta.mean()])
+            beta = beta if kind == "diag" else beta.mean()[None]
             total = total + jnp.sum(dist.InverseGamma(alpha, jnp.asarray(beta)).log_prob(var))
             total = total + jnp.sum(dist.Normal(mu0, jnp.sqrt(jnp.broadcast_to(var, mean.shape) / kappa))
                                     .log_prob(mean))
