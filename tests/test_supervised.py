@@ -10,17 +10,33 @@ from qsr_kinematics.spec import ModelSpec, ObservationGroup, Variable, independe
 
 
 def test_counting_recovers_the_sampling_model():
+    """Every estimate is within 4 standard errors of the truth, the errors derived from the sample sizes."""
     spec = ModelSpec("s", (Variable("A", ("x", "y", "z"), ("A", "B"), "a"), Variable("B", ("u", "v"), ("B",), "b")),
                      (ObservationGroup("g", ("m1", "m2"), ("A", "B"), "full"),))
     truth = random_params(spec, 0)
     labels, x, _ = sample(spec, truth, 400, 60, seed=1)
-    params, info = fit_supervised(spec, labels, x, np.full(400, 60))
-    for t_true, t_fit in zip(truth.transitions, params.transitions, strict=True):
-        tv = 0.5 * np.abs(np.asarray(t_true) - np.asarray(t_fit)).sum(-1).max()
-        assert tv < 0.08
-    np.testing.assert_allclose(params.observations[0].mean, truth.observations[0].mean, atol=0.03)
-    np.testing.assert_allclose(params.observations[0].cov, truth.observations[0].cov, atol=0.01)
+    a = 1.0
+    # CPT rows: binomial error of each entry from the row's N transitions, plus the pseudo-count's pull
+    params, info = fit_supervised(spec, labels, x, np.full(400, 60), SupervisedOptions(pseudo_count=a))
     assert info["transition_counts"][0].sum() == 400 * 59
+    for t_true, t_fit, counts in zip(truth.transitions, params.transitions, info["transition_counts"], strict=True):
+        p, n_row = np.asarray(t_true, np.float64), counts.sum(-1, keepdims=True)
+        assert n_row.min() > 500
+        bound = 4 * np.sqrt(p * (1 - p) / n_row) + a * p.shape[-1] / (n_row + a * p.shape[-1])
+        assert np.all(np.abs(np.asarray(t_fit) - p) <= bound)
+    # Gaussians, as the plain maximum-likelihood estimate (no shrinkage, no floor): per configuration with n
+    # samples, the mean's error has sd sqrt(S_jj / n) and the covariance's sd sqrt((S_ij^2 + S_ii S_jj) / n)
+    mle, info = fit_supervised(spec, labels, x, np.full(400, 60),
+                               SupervisedOptions(mean_strength=0.0, cov_strength=0.0, covariance_floor=0.0))
+    n = info["group_counts"][0][..., None]
+    assert n.min() > 1000
+    cov = np.asarray(truth.observations[0].cov, np.float64)
+    var = np.diagonal(cov, axis1=-2, axis2=-1)
+    mean_err = np.abs(np.asarray(mle.observations[0].mean) - truth.observations[0].mean)
+    assert np.all(mean_err <= 4 * np.sqrt(var / n))
+    cov_sd = np.sqrt((cov**2 + var[..., :, None] * var[..., None, :]) / n[..., None])
+    assert np.all(np.abs(np.asarray(mle.observations[0].cov) - cov) <= 4 * cov_sd)
+    assert np.max(cov_sd / np.sqrt(var[..., :, None] * var[..., None, :])) < 0.05  # i.e. <= 20 % of the scale
 
 
 def test_unseen_configurations_back_off_to_finite_values():
