@@ -116,13 +116,47 @@ def test_fit_model_methods_and_restarts():
 
 
 def test_semi_supervised_labels_clamp_in_em():
-    """Labels present on some rows: EM keeps them (the clamped states' posterior is the label)."""
+    """Labels present on some rows clamp their variables: under the EM fit the smoothed marginal of a clamped
+    variable is one-hot on its label, and clamping every variable at every step scores log p(m, z), equal to the
+    path's probability computed by hand."""
+    import reference as ref
+
+    from qsr_kinematics.inference import engine_for
+    from qsr_kinematics.tracks import tracks_to_batch
+
     spec = small_dbn("full")
     df = _tracks(spec, n=6, t=10)
+    full = tracks_to_batch(df, spec.metric_columns, spec.label_sets)
     rng = np.random.default_rng(0)
     df.loc[rng.random(len(df)) < 0.7, ["rcc", "qtc", "qdc"]] = ""
     model, hist = fit_model(spec, df, method="em", init="labels", max_iters=5, progress=False)
     assert np.all(np.diff(hist["log_posterior"]) >= -1e-3)
+    batch = tracks_to_batch(df, spec.metric_columns, spec.label_sets)
+    engine = engine_for(spec)
+    marginals = engine.smooth(model.params, batch.metrics, batch.lengths, batch.labels)
+    clamped = 0
+    for v, marg in enumerate(marginals):
+        lab = batch.labels[..., v]
+        on = lab >= 0
+        clamped += on.sum()
+        np.testing.assert_allclose(np.take_along_axis(np.asarray(marg), np.maximum(lab, 0)[..., None], -1)[on],
+                                   1.0, atol=1e-6)
+    assert clamped > 0.2 * batch.labels.size
+    # every step clamped: log p(m, z) of the true path, from the tables and scipy's Gaussian densities
+    loglik = np.asarray(engine.log_likelihood(model.params, full.metrics, full.lengths, full.labels))
+    states, _, _ = ref.dense_model(spec, model.params)
+    index = {z: i for i, z in enumerate(states)}
+    parents = [[spec.index(p) for p in var.parents] for var in spec.variables]
+    for b in range(len(full.lengths)):
+        n = full.lengths[b]
+        z = [tuple(int(i) for i in full.labels[b, t]) for t in range(n)]
+        by_hand = np.log(np.asarray(model.params.initial[0], np.float64)[z[0]])
+        for prev, nxt in zip(z, z[1:], strict=False):
+            by_hand += sum(np.log(float(model.params.transitions[v][tuple(prev[u] for u in parents[v]) + (nxt[v],)]))
+                           for v in range(len(spec.variables)))
+        emissions = ref.emission_loglik(spec, model.params, states, full.metrics[b, :n].astype(np.float64))
+        by_hand += sum(emissions[t, index[z[t]]] for t in range(n))
+        assert loglik[b] == pytest.approx(by_hand, rel=1e-5, abs=1e-3)
 
 
 def test_cli_fit_em_show_and_errors(tmp_path, capsys):

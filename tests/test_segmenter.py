@@ -506,3 +506,24 @@ def test_default_model_path(tmp_path, monkeypatch):
     (tmp_path / "logits.onnx").rename(tmp_path / "simkitchen_seg.onnx")
     (tmp_path / "logits.json").rename(tmp_path / "simkitchen_seg.json")
     assert load_default(threads=1).card.classes == tuple(LOGIT_CLASSES)
+
+
+def test_shipped_segmenter_accuracy_on_held_out_frames(tmp_path):
+    """The shipped ONNX model on 640 x 480 SimKitchen frames it was not trained on (seed 0; training used seeds
+    100 and 200): 6 frames 4 s apart of video 0 of set A and of set B (new shapes), mask IoU per class as
+    experiments.perception_eval measures it. Measured: mean 0.880 (A) and 0.874 (B); hand 0.73, the smallest."""
+    from experiments.perception_eval import IoUSegmenter
+    from experiments.simkitchen.dataset import generate_video
+    from perception.video import VideoFolder
+
+    for object_set in ("A", "B"):
+        seg = IoUSegmenter(load_default(threads=1))
+        out = generate_video(tmp_path, 0, seed=0, object_set=object_set, fps=0.25, duration=24.0)
+        video = VideoFolder(tmp_path / out["name"])
+        assert len(video) == 6 and video.frame(0)[0].shape == (480, 640, 3)
+        for k in range(len(video)):
+            seg.segment(*video.frame(k), source=str(video.rgb_files[k]))
+        iou = seg.iou()
+        assert np.nanmean(list(iou.values())) > 0.8, (object_set, iou)
+        assert min(iou.values()) > 0.6, (object_set, iou)  # every class is found, the hand included
+        assert min(iou[c] for c in ("refrigerator", "dining_table", "human")) > 0.9, (object_set, iou)
