@@ -19,6 +19,9 @@ TIMES = {
               "dynamax_peak_rss_mb", "em_speedup_vs_dynamax", "memory_ratio_vs_dynamax"],
     "qsrlib_speed.py": ["vectorised_s", "loop_s", "ratio", "min_ratio", "strings_ratio"],
     "perception.py": ["segmentation_fps", "segmentation_ms_per_frame", "metrics_fps", "metrics_ms_per_frame"],
+    "segmenter.py": [f"{name}_{unit}" for name in ("class_logits_decode", "class_logits_floor", "yolo_seg_decode",
+                                                   "simkitchen_decode", "simkitchen_class_maps", "onnxruntime",
+                                                   "segment") for unit in ("ms", "cpu_ms")],
 }
 
 
@@ -63,6 +66,13 @@ def test_perception_benchmark_sees_the_objects():
     assert (r["frames"], r["width"], r["height"], r["pairs"]) == (4, 320, 240, 20)
     assert r["mean_detections"] >= 3  # the shipped segmenter finds objects in the SimKitchen frames
     assert set(r["metrics_stage_ms"]) == {"detections", "tracking", "clouds_and_m1"}
+
+
+def test_segmenter_benchmark_decodes_its_inputs():
+    r = _run("segmenter.py", ["--runs", "2"])
+    assert r["class_logits_detections"] == 8  # the 8 synthetic objects
+    assert r["yolo_seg_detections"] >= 10  # the 10 synthetic objects survive NMS
+    assert r["simkitchen_logits_shape"] == [1, 10, 120, 160] and r["simkitchen_detections"] >= 5
 
 
 def test_every_benchmark_has_a_smoke_test():
