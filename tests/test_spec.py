@@ -123,10 +123,10 @@ def _dead_end_brute_force(spec):
 def test_dead_end_check_matches_brute_force_on_random_zeros():
     """The factored successor count (one einsum) agrees with enumerating K x K pairs, on random zeros."""
     rng = np.random.default_rng(0)
-    labels = {"R": ("a", "b", "c"), "Q": ("-", "0", "+"), "D": ("n", "f")}
-    parents = {"R": ["R", "Q"], "Q": ["Q"], "D": ["D", "Q"]}
+    labels = {"R": ("a", "b", "c"), "Q": ("-", "0", "+"), "D": ("n", "f"), "C": ("p", "q")}
+    parents = {"R": ["R", "Q"], "Q": ["Q"], "D": ["D", "Q"], "C": []}  # C: parentless, nobody's parent
     outcomes = {"accepted": 0, "dead end": 0}
-    for _ in range(60):
+    for _ in range(120):
         tz = []
         for name in labels:
             for _ in range(rng.integers(0, 6)):
