@@ -7,7 +7,6 @@ from specs import small_dbn
 from qsr_kinematics.em import Chunk, EMOptions, array_source, fit_em
 from qsr_kinematics.errors import QSRKError
 from qsr_kinematics.fitting import fit_model
-from qsr_kinematics.gradient import GradientOptions, fit_gradient
 from qsr_kinematics.learning import fit_supervised
 from qsr_kinematics.model_io import Model
 from qsr_kinematics.params import initial_zero_masks, state_zero_mask, transition_zero_masks, validate_params
@@ -64,7 +63,8 @@ def test_initial_mass_on_a_state_zero_is_rejected():
 
 
 def test_every_fit_writes_exact_zeros_where_the_spec_declares_them():
-    """random_params, counting, EM and gradient fits pass validate_params on a spec with both kinds of zero."""
+    """random_params, counting and EM fits pass validate_params on a spec with both kinds of zero (the gradient
+    fit: tests/test_gradient.py)."""
     spec = small_dbn(zeros=True)
     truth = random_params(spec, 0)
     labels, m, _ = sample(spec, truth, 8, 12, seed=1)
@@ -72,8 +72,6 @@ def test_every_fit_writes_exact_zeros_where_the_spec_declares_them():
     fitted = {"random": truth, "supervised": fit_supervised(spec, labels, m, lengths)[0]}
     src = array_source(m, lengths, None)
     fitted["em"] = fit_em(spec, src, random_params(spec, 2), EMOptions(max_iters=3, progress=False))[0]
-    fitted["gradient"] = fit_gradient(spec, src, random_params(spec, 3),
-                                      GradientOptions(max_iters=3, learning_rate=0.01, progress=False))[0]
     tmask, imask = transition_zero_masks(spec)[0], initial_zero_masks(spec)[0]
     assert (tmask == 0).sum() == 3 and (imask == 0).sum() == 3 and (state_zero_mask(spec) == imask).all()
     for name, params in fitted.items():
