@@ -1,6 +1,7 @@
 """Gradient fitting with optax: parameters valid by construction, exact objectives from the engine.
 
-Unconstrained form: CPT and initial logits (softmax over allowed entries; structural zeros stay exactly 0),
+Unconstrained form: CPT and initial logits (softmax over allowed entries; transition zeros and the initial
+states the state zeros forbid stay exactly 0),
 means as they are, covariances by Cholesky factor with log-diagonal (full, tied) or log-variances (diag,
 spherical): Sigma = L L^T + 1e-6 I.
 Objectives (maximised, full batch over all chunks, divided by the number of steps for the optimiser):
@@ -24,7 +25,12 @@ from tqdm.auto import tqdm
 from .em import Chunk, Prepared, prepare_source
 from .errors import QSRKError
 from .inference import Engine, check_inputs, engine_for, log_likelihood
-from .params import Gaussian, Params, full_covariance, group_config_shape, transition_zero_masks
+from .params import (
+    Gaussian,
+    Params,
+    initial_zero_masks,
+    transition_zero_masks,
+)
 from .priors import PriorOptions, log_prior
 from .spec import ModelSpec
 
@@ -69,7 +75,8 @@ def to_unconstrained(spec: ModelSpec, params: Params) -> dict:
 
 def to_params(spec: ModelSpec, u: dict) -> Params:
     masks = transition_zero_masks(spec)
-    initial = tuple(jax.nn.softmax(x.reshape(-1)).reshape(x.shape) for x in u["initial"])
+    initial = tuple(jax.nn.softmax(jnp.where(m > 0, x, -jnp.inf).reshape(-1)).reshape(x.shape)
+                    for x, m in zip(u["initial"], initial_zero_masks(spec), strict=True))
     transitions = tuple(jax.nn.softmax(jnp.where(m > 0, x, -jnp.inf), axis=-1)
                         for x, m in zip(u["transitions"], masks, strict=True))
     obs = []
@@ -100,6 +107,27 @@ def _value_and_grad(engine: Engine, objective: str):
     return jax.jit(jax.value_and_grad(lambda u, m, n, lab: fn(u, m, n, lab, objective)))
 
 
+@functools.lru_cache(maxsize=16)
+def _prior_value_and_grad(engine: Engine, prior: PriorOptions):
+    """(u, hyper) -> (log p(theta), its gradient wrt u), compiled once per spec and prior (run eagerly, it
+    costs a fraction of a second per call)."""
+    spec = engine.spec
+    return jax.jit(jax.value_and_grad(lambda u, hyper: log_prior(spec, to_params(spec, u), hyper, prior)))
+
+
+@functools.lru_cache(maxsize=16)
+def _adam_step(learning_rate: float):
+    """(optimiser, jitted step (u, state, grad, scale) -> (u, state)) with updates scale * grad (optax's update
+    run eagerly costs about half a second per step)."""
+    tx = optax.apply_if_finite(optax.adam(learning_rate), max_consecutive_errors=20)
+
+    def step(u, state, grad, scale):
+        updates, state = tx.update(jax.tree.map(lambda g: scale * g, grad), state, u)
+        return optax.apply_updates(u, updates), state
+
+    return tx, jax.jit(step)
+
+
 def objective_value(spec, u, source, prepared, opt: GradientOptions, engine=None):
     """(objective, gradient wrt u, steps) summed over all chunks, log prior included."""
     engine = engine or engine_for(spec)
@@ -113,7 +141,7 @@ def objective_value(spec, u, source, prepared, opt: GradientOptions, engine=None
         total += float(v)
         grad = g if grad is None else jax.tree.map(jnp.add, grad, g)
         steps += int(np.sum(chunk.lengths))
-    lp, g_lp = jax.value_and_grad(lambda x: log_prior(spec, to_params(spec, x), prepared.hyper, opt.prior))(u)
+    lp, g_lp = _prior_value_and_grad(engine, opt.prior)(u, prepared.hyper)
     return total + float(lp), jax.tree.map(jnp.add, grad, g_lp), steps
 
 
@@ -124,7 +152,7 @@ def fit_gradient(spec: ModelSpec, source: Callable[[], Iterable[Chunk]], init: P
     engine = engine_for(spec)
     prepared = prepared or prepare_source(spec, source)
     u = to_unconstrained(spec, init)
-    tx = optax.apply_if_finite(optax.adam(opt.learning_rate), max_consecutive_errors=20)
+    tx, adam_step = _adam_step(float(opt.learning_rate))
     state = tx.init(u)
     hist = {"objective": [], "iterations": 0, "converged": False, "objective_kind": opt.objective}
     best, best_u, since = -np.inf, u, 0
@@ -146,10 +174,7 @@ def fit_gradient(spec: ModelSpec, source: Callable[[], Iterable[Chunk]], init: P
                 break
             if it == opt.max_iters:
                 break
-            scale = -1.0 / max(steps, 1)  # minimise -objective per step
-            scaled = jax.tree.map(lambda g, s=scale: s * g, grad)
-            updates, state = tx.update(scaled, state, u)
-            u = optax.apply_updates(u, updates)
+            u, state = adam_step(u, state, grad, jnp.float32(-1.0 / max(steps, 1)))  # minimise -objective per step
             hist["iterations"] = it + 1
             bar.update(1)
     hist["seconds"] = time.perf_counter() - t0
@@ -157,16 +182,3 @@ def fit_gradient(spec: ModelSpec, source: Callable[[], Iterable[Chunk]], init: P
     params = jax.tree.map(lambda a: np.asarray(a, np.float32), to_params(spec, best_u))
     return params, hist
 
-
-def valid_params_check(spec: ModelSpec, params: Params) -> bool:
-    """True when every table is a distribution honouring structural zeros and every covariance is PD."""
-    for t, m in zip(params.transitions, transition_zero_masks(spec), strict=True):
-        t = np.asarray(t)
-        if np.any(t < 0) or np.any(np.abs(t.sum(-1) - 1) > 1e-4) or np.any(t[m == 0] != 0):
-            return False
-    for g, group in enumerate(spec.observations):
-        cov = np.asarray(full_covariance(group.covariance, jnp.asarray(params.observations[g].cov),
-                                         group_config_shape(spec, g), len(group.metrics)))
-        if np.any(np.linalg.eigvalsh(cov.reshape(-1, *cov.shape[-2:])) <= 0):
-            return False
-    return True

@@ -23,7 +23,14 @@ import numpy as np
 import numpyro.distributions as dist
 
 from .errors import QSRKError
-from .params import Gaussian, Params, full_covariance, group_config_shape, transition_zero_masks
+from .params import (
+    Gaussian,
+    Params,
+    full_covariance,
+    group_config_shape,
+    initial_zero_masks,
+    transition_zero_masks,
+)
 from .spec import ModelSpec
 
 
@@ -100,7 +107,7 @@ def _dims(prior: PriorOptions, d: int):
 def psi_matrix(prior: PriorOptions, hyper: GroupHyper) -> np.ndarray:
     d = len(hyper.mu0)
     nu, _ = _dims(prior, d)
-    return (nu + d + 1.0) * prior.cov_scale * np.diag(hyper.var0)
+    return (nu + d + 1.0) * prior.cov_scale * (hyper.var0 * np.eye(d))  # diag(var0); traceable in hyper
 
 
 def ig_beta(prior: PriorOptions, hyper: GroupHyper) -> np.ndarray:
@@ -118,11 +125,12 @@ def map_table(counts: np.ndarray, mask: np.ndarray | None, prior: PriorOptions) 
 
 
 def map_initial(spec: ModelSpec, counts, prior: PriorOptions) -> tuple[np.ndarray, ...]:
-    """Initial tables from expected counts (joint: one table over all variables; else one per variable)."""
+    """Initial tables from expected counts (joint: one table over all variables; else one per variable); the
+    states the state zeros forbid get exactly 0."""
     out = []
-    for c in counts:
+    for c, mask in zip(counts, initial_zero_masks(spec), strict=True):
         c = np.asarray(c, dtype=np.float64)
-        out.append(map_table(c.reshape(-1), None, prior).reshape(c.shape))
+        out.append(map_table(c.reshape(-1), mask.reshape(-1), prior).reshape(c.shape))
     return tuple(out)
 
 
@@ -213,11 +221,11 @@ def _log_inverse_wishart(cov, psi, nu):
 
 
 def log_prior(spec: ModelSpec, params: Params, hyper: tuple[GroupHyper, ...], prior: PriorOptions):
-    """log p(theta) under the priors above (a JAX scalar; differentiable in params)."""
+    """log p(theta) under the priors above (a JAX scalar; differentiable in params, traceable in hyper)."""
     a = prior.pseudo_count
     total = 0.0
-    for p in params.initial:
-        total = total + _log_dirichlet_rows(jnp.reshape(jnp.asarray(p), (1, -1)), None, a)
+    for p, m in zip(params.initial, initial_zero_masks(spec), strict=True):
+        total = total + _log_dirichlet_rows(jnp.reshape(jnp.asarray(p), (1, -1)), m.reshape(1, -1), a)
     for t, m in zip(params.transitions, transition_zero_masks(spec), strict=True):
         total = total + _log_dirichlet_rows(jnp.asarray(t), m, a)
     kappa = prior.mean_strength
@@ -238,7 +246,7 @@ def log_prior(spec: ModelSpec, params: Params, hyper: tuple[GroupHyper, ...], pr
         else:
             var = jnp.reshape(jnp.asarray(gp.cov), (-1, d) if kind == "diag" else (-1, 1))
             beta = ig_beta(prior, h)
-            beta = beta if kind == "diag" else np.array([beta.mean()])
+            beta = beta if kind == "diag" else beta.mean()[None]
             total = total + jnp.sum(dist.InverseGamma(alpha, jnp.asarray(beta)).log_prob(var))
             total = total + jnp.sum(dist.Normal(mu0, jnp.sqrt(jnp.broadcast_to(var, mean.shape) / kappa))
                                     .log_prob(mean))
