@@ -44,7 +44,7 @@ def _data(batch, steps):
 def worker_ours(batch, steps, batch_size):
     import jax
 
-    from qsr_kinematics.em import EMOptions, array_source, estep, mstep, prepare_source
+    from qsr_kinematics.learning.em import EMOptions, array_source, estep, mstep, prepare_source
 
     spec, metrics, init = _data(batch, steps)
     rss_data = _peak_rss_mb()

@@ -24,16 +24,16 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
 
-from qsr_kinematics.em import (  # noqa: E402
+from qsr_kinematics.inference import engine_for  # noqa: E402
+from qsr_kinematics.learning.em import (  # noqa: E402
     Chunk,  # noqa: E402
     EMOptions,
     array_source,
     fit_em,
     prepare_source,
 )
-from qsr_kinematics.fitting import initial_params  # noqa: E402
-from qsr_kinematics.inference import engine_for  # noqa: E402
-from qsr_kinematics.learning import fit_supervised  # noqa: E402
+from qsr_kinematics.learning.fit import initial_params  # noqa: E402
+from qsr_kinematics.learning.supervised import fit_supervised  # noqa: E402
 from qsr_kinematics.sampling import random_params, sample  # noqa: E402
 from qsr_kinematics.spec import qsrnet  # noqa: E402
 

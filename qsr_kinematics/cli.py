@@ -31,8 +31,8 @@ def _cmd_fit(args) -> int:
     for name in BAYES_ONLY if args.method != "bayes" else ():
         if getattr(args, name) is not None:
             raise QSRKError(f"fit: {_flag(name)} applies to --method bayes, got --method {args.method}")
+    from .learning import fit
     from .model_io import save_model
-    from .pipeline import fit
     from .spec import load_spec
 
     spec = load_spec(args.spec)
@@ -68,7 +68,7 @@ def _cmd_fit(args) -> int:
 
 
 def _cmd_show(args) -> int:
-    from .fitting import describe_model
+    from .learning import describe_model
     from .model_io import load_model
 
     print(describe_model(load_model(args.model), top=args.top))

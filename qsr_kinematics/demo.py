@@ -22,8 +22,9 @@ import sys
 import time
 from pathlib import Path
 
+from .learning import fit
 from .model_io import Model, save_model
-from .pipeline import evaluate, fit, predict, sample_tracks, thresholds_predict
+from .pipeline import evaluate, predict, sample_tracks, thresholds_predict
 from .sampling import random_params
 from .spec import independent_hmms, qsrnet
 from .tracks import write_tracks

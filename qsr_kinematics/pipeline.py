@@ -18,7 +18,6 @@ from .spec import ModelSpec
 from .tracks import KEY_COLUMNS, TrackBatch, tracks_to_batch, validate_tracks
 
 if TYPE_CHECKING:
-    from .learning import SupervisedOptions
     from .model_io import Model
 
 MODES = ("filter", "smooth", "viterbi")
@@ -32,44 +31,6 @@ def label_columns(spec: ModelSpec) -> list[str]:
 def batch_for(spec: ModelSpec, tracks: pd.DataFrame, source: str = "tracks") -> TrackBatch:
     """The table as a padded batch in the spec's metric columns and label sets."""
     return tracks_to_batch(tracks, spec.metric_columns, spec.label_sets, source)
-
-
-def fit(spec: ModelSpec, tracks, options: SupervisedOptions | None = None, source: str = "tracks",
-        method: str = "supervised", **kwargs) -> Model:
-    """Fit `spec` to a track table (or a Parquet path, streamed, for em/gradient).
-
-    method "supervised" (default; every variable needs its label column): Dirichlet-smoothed counting.
-    "em", "gradient", "bayes": see qsr_kinematics.fitting.fit_model (kwargs: init, restarts, max_iters, tol,
-    seed, progress, prior, batch_size, ...); label columns present on some rows clamp those steps.
-    """
-    if method != "supervised":
-        from .fitting import fit_model
-
-        model, _ = fit_model(spec, tracks, method=method, source_name=source, **kwargs)
-        return model
-    if kwargs:
-        raise QSRKError(f"fit: options {sorted(kwargs)} apply to em/gradient/bayes, not supervised fitting")
-    from .learning import fit_supervised
-    from .model_io import Model
-
-    if not isinstance(tracks, pd.DataFrame):
-        from .tracks import read_tracks
-
-        tracks = read_tracks(tracks)
-    missing = [v.name for v in spec.variables if not v.label_column or v.label_column not in tracks.columns]
-    if missing:
-        raise QSRKError(f"{source}: supervised fitting needs a label column for variables {missing} "
-                        f"(expected columns {[v.label_column for v in spec.variables]})")
-    batch = batch_for(spec, tracks, source)
-    params, info = fit_supervised(spec, batch.labels, batch.metrics, batch.lengths, options)
-    info = {"method": "supervised", "sequences": int(len(batch.lengths)), "steps": int(batch.lengths.sum()),
-            "transition_counts": {spec.variables[v].name: float(c.sum())
-                                  for v, c in enumerate(info["transition_counts"])},
-            "group_counts": {g.name: float(np.sum(c)) for g, c in zip(spec.observations, info["group_counts"],
-                                                                       strict=True)}}
-    from .fitting import check_fitted
-
-    return check_fitted(Model(spec, params, info), source)
 
 
 def predict(model: Model, tracks: pd.DataFrame, mode: str = "filter", source: str = "tracks") -> pd.DataFrame:

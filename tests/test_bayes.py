@@ -8,9 +8,9 @@ each entry's marginal is Beta. The sampler must reproduce those means and credib
 import numpy as np
 from scipy import stats
 
-from qsr_kinematics.bayes import BayesOptions, fit_bayes
-from qsr_kinematics.em import Chunk
-from qsr_kinematics.learning import count_statistics
+from qsr_kinematics.learning.bayes import BayesOptions, fit_bayes
+from qsr_kinematics.learning.em import Chunk
+from qsr_kinematics.learning.supervised import count_statistics
 from qsr_kinematics.params import transition_zero_masks
 from qsr_kinematics.sampling import random_params, sample
 from qsr_kinematics.spec import ModelSpec, ObservationGroup, TransitionZero, Variable

@@ -9,7 +9,9 @@ import pytest
 import reference as ref
 from specs import ALL_SMALL, small_dbn, three_parents
 
-from qsr_kinematics.em import (
+from qsr_kinematics.errors import QSRKError
+from qsr_kinematics.inference import check_inputs, emissions, engine_for, log_likelihood
+from qsr_kinematics.learning.em import (
     EMOptions,
     _estep_jit,
     array_source,
@@ -19,9 +21,8 @@ from qsr_kinematics.em import (
     mstep,
     prepare_source,
 )
-from qsr_kinematics.errors import QSRKError
-from qsr_kinematics.inference import check_inputs, emissions, engine_for, log_likelihood
-from qsr_kinematics.learning import SupervisedOptions, fit_supervised
+from qsr_kinematics.learning.priors import PriorOptions
+from qsr_kinematics.learning.supervised import SupervisedOptions, fit_supervised
 from qsr_kinematics.params import (
     full_covariance,
     group_config_shape,
@@ -29,7 +30,6 @@ from qsr_kinematics.params import (
     transition_zero_masks,
     validate_params,
 )
-from qsr_kinematics.priors import PriorOptions
 from qsr_kinematics.sampling import random_params, sample
 from qsr_kinematics.spec import ModelSpec, ObservationGroup, Variable, qsrnet
 

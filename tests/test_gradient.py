@@ -6,17 +6,17 @@ import pytest
 import reference as ref
 from specs import small_dbn
 
-from qsr_kinematics.em import EMOptions, array_source, fit_em, prepare_source
 from qsr_kinematics.errors import QSRKError
-from qsr_kinematics.gradient import (
+from qsr_kinematics.learning.em import EMOptions, array_source, fit_em, prepare_source
+from qsr_kinematics.learning.gradient import (
     GradientOptions,
     fit_gradient,
     objective_value,
     to_params,
     to_unconstrained,
 )
+from qsr_kinematics.learning.priors import log_prior
 from qsr_kinematics.params import Gaussian, initial_zero_masks, transition_zero_masks, validate_params
-from qsr_kinematics.priors import log_prior
 from qsr_kinematics.sampling import random_params, sample
 
 

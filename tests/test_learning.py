@@ -1,4 +1,4 @@
-"""fit_model / streaming / sharding / CLI fit --method em and show / experiments smoke."""
+"""fit (every method) / streaming / sharding / CLI fit --method em and show / experiments smoke."""
 
 import json
 import os
@@ -12,14 +12,14 @@ import pytest
 from specs import small_dbn
 
 from qsr_kinematics.cli import main
-from qsr_kinematics.em import EMOptions, array_source, fit_em
 from qsr_kinematics.errors import QSRKError
-from qsr_kinematics.fitting import describe_model, fit_model
+from qsr_kinematics.learning import describe_model, fit
+from qsr_kinematics.learning.em import EMOptions, array_source, fit_em
+from qsr_kinematics.learning.streaming import iter_track_frames, parquet_source
 from qsr_kinematics.model_io import Model, load_model
-from qsr_kinematics.pipeline import fit, sample_tracks
+from qsr_kinematics.pipeline import sample_tracks
 from qsr_kinematics.sampling import random_params
 from qsr_kinematics.spec import qsrnet
-from qsr_kinematics.streaming import iter_track_frames, parquet_source
 from qsr_kinematics.tracks import write_tracks
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -67,7 +67,7 @@ SHARD_SCRIPT = textwrap.dedent("""
     sys.path.insert(0, "tests")
     import jax, numpy as np
     from specs import small_dbn
-    from qsr_kinematics.em import EMOptions, array_source, fit_em
+    from qsr_kinematics.learning.em import EMOptions, array_source, fit_em
     from qsr_kinematics.sampling import random_params, sample
     spec = small_dbn("full")
     _, m, _ = sample(spec, random_params(spec, 0), 5, 9, seed=1)  # 5: padded to 6 for two devices
@@ -96,11 +96,11 @@ def test_two_devices_give_the_same_parameters_as_one():
     np.testing.assert_allclose(res["lp"][0], res["lp"][1], rtol=1e-5)
 
 
-def test_fit_model_methods_and_restarts():
+def test_fit_methods_and_restarts():
     spec = small_dbn("diag")
     df = _tracks(spec, n=5, t=8)
-    model, hist = fit_model(spec, df.drop(columns=["rcc"]), method="em", init="random", restarts=2, max_iters=3,
-                            progress=False)
+    model, hist = fit(spec, df.drop(columns=["rcc"]), method="em", init="random", restarts=2, max_iters=3,
+                      progress=False, history=True)
     assert len(hist["restarts"]) == 2 and hist["best_restart"] in (0, 1)
     best = max(h["log_posterior"][-1] for h in hist["restarts"])
     assert hist["log_posterior"][-1] == best
@@ -108,9 +108,9 @@ def test_fit_model_methods_and_restarts():
     sup = fit(spec, df)  # the default stays supervised counting
     assert sup.info["method"] == "supervised"
     with pytest.raises(QSRKError, match="method"):
-        fit_model(spec, df, method="magic")
+        fit(spec, df, method="magic")
     with pytest.raises(QSRKError, match="init"):
-        fit_model(spec, df, method="em", init="nope", progress=False)
+        fit(spec, df, method="em", init="nope", progress=False)
     with pytest.raises(QSRKError, match="label column"):
         fit(spec, df.drop(columns=["rcc"]))
 
@@ -129,7 +129,7 @@ def test_semi_supervised_labels_clamp_in_em():
     full = tracks_to_batch(df, spec.metric_columns, spec.label_sets)
     rng = np.random.default_rng(0)
     df.loc[rng.random(len(df)) < 0.7, ["rcc", "qtc", "qdc"]] = ""
-    model, hist = fit_model(spec, df, method="em", init="labels", max_iters=5, progress=False)
+    model, hist = fit(spec, df, method="em", init="labels", max_iters=5, progress=False, history=True)
     assert np.all(np.diff(hist["log_posterior"]) >= -1e-3)
     batch = tracks_to_batch(df, spec.metric_columns, spec.label_sets)
     engine = engine_for(spec)

@@ -4,10 +4,10 @@ import numpy as np
 import pytest
 from specs import small_dbn
 
-from qsr_kinematics.em import Chunk, EMOptions, array_source, fit_em
 from qsr_kinematics.errors import QSRKError
-from qsr_kinematics.fitting import fit_model
-from qsr_kinematics.learning import fit_supervised
+from qsr_kinematics.learning import fit
+from qsr_kinematics.learning.em import Chunk, EMOptions, array_source, fit_em
+from qsr_kinematics.learning.supervised import fit_supervised
 from qsr_kinematics.model_io import Model
 from qsr_kinematics.params import initial_zero_masks, state_zero_mask, transition_zero_masks, validate_params
 from qsr_kinematics.sampling import random_params, sample
@@ -36,7 +36,7 @@ def test_mass_on_a_declared_transition_zero_is_rejected():
         Model(spec, bad)
     with pytest.raises(QSRKError, match=r"init.transitions\[R\]: P\(R' = PP \| R=DC, Q=0\)"):
         labels, m, _ = sample(spec, params, 2, 5, seed=0)
-        fit_model(spec, Chunk(m, np.full(2, 5, np.int32), labels), method="em", init=bad, max_iters=1,
+        fit(spec, Chunk(m, np.full(2, 5, np.int32), labels), method="em", init=bad, max_iters=1,
                   progress=False)
     with pytest.raises(QSRKError, match=r"params.transitions\[R\]: P\(R' = PP \| R=DC, Q=0\)"):
         sample(spec, bad, 2, 5)

@@ -5,9 +5,9 @@ import pytest
 
 from qsr_kinematics.calculi import RCC5, dead_zone_from_rates, rcc_from_centre_distance
 from qsr_kinematics.errors import QSRKError
-from qsr_kinematics.fitting import threshold_pseudo_labels
 from qsr_kinematics.inference import engine_for
-from qsr_kinematics.learning import _additive_backoff
+from qsr_kinematics.learning.fit import threshold_pseudo_labels
+from qsr_kinematics.learning.supervised import _additive_backoff
 from qsr_kinematics.sampling import CONTACT_SIZE, random_params, sample
 from qsr_kinematics.spec import qsrnet
 
@@ -126,7 +126,7 @@ def test_sampled_dynamics_keep_relations_physical():
 
 
 def test_init_decides_the_container_once_per_containment_episode():
-    from qsr_kinematics.fitting import _one_container_per_episode
+    from qsr_kinematics.learning.fit import _one_container_per_episode
 
     rcc = np.array([["DC", "PP", "PPi", "PP", "PO", "PPi", "PP"],
                     ["PP", "PPi", "DC", "PPi", "PPi", "EQ", "PP"]], dtype=object)

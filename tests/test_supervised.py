@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from qsr_kinematics.errors import QSRKError
-from qsr_kinematics.learning import SupervisedOptions, fit_supervised
+from qsr_kinematics.learning.supervised import SupervisedOptions, fit_supervised
 from qsr_kinematics.model_io import Model
 from qsr_kinematics.pipeline import evaluate, fit, predict, sample_tracks, thresholds_predict
 from qsr_kinematics.sampling import random_params, sample
@@ -87,7 +87,7 @@ def test_evaluate_is_per_pair_then_averaged():
 def test_cpt_backoff_shrinks_rows_toward_the_own_parent_row():
     from specs import small_dbn
 
-    from qsr_kinematics.priors import PriorOptions, map_table, map_transitions
+    from qsr_kinematics.learning.priors import PriorOptions, map_table, map_transitions
 
     spec = small_dbn("full")  # R | R, Q (3 x 3 -> 3);  Q | Q;  D | D, Q
     rng = np.random.default_rng(0)

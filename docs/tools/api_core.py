@@ -15,7 +15,8 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).parent))
 
 import qsr_kinematics as q  # noqa: E402
-from qsr_kinematics import calculi, emissions, factored, params, tracks  # noqa: E402
+from qsr_kinematics import calculi, inference, learning, params, tracks  # noqa: E402
+from qsr_kinematics.inference import emissions, factored  # noqa: E402
 
 API_MD = Path(__file__).resolve().parents[1] / "api.md"
 
@@ -45,17 +46,18 @@ def names_table(title, module, constant="the {} labels") -> list[str]:
 
 def core_block() -> str:
     lines = names_table("Core (`qsr_kinematics`)", q)
+    lines += [""] + names_table("Inference, pure functions (`qsr_kinematics.inference`)", inference)
+    lines += [""] + names_table("Learning (`qsr_kinematics.learning`)", learning)
     for cls, names in ((q.Engine, ["log_likelihood", "filter", "filter_joint", "smooth", "smooth_joint", "viterbi",
                                    "emission_log_likelihoods", "variable_marginals", "unravel", "initial_joint",
-                                   "prepare", "prepare_labels", "to_carry", "from_carry"]),
+                                   "tables", "to_carry", "from_carry"]),
                        (q.OnlineFilter, ["step", "reset"])):
         lines += ["", f"### `{cls.__name__}` methods", "", "| method | what it does |", "|---|---|"]
         lines += [f"| `{n}{sig(getattr(cls, n))}` | {first(getattr(cls, n))} |" for n in names]
     lines += ["", "### Building blocks", "", "| name | signature | what it does |", "|---|---|---|"]
     for mod, names in ((factored, ["make_plan", "make_schedule", "best_carry", "stage_factors", "sum_product",
-                                   "max_product"]),
-                       (emissions, ["features", "pattern_coefficients", "group_coefficients", "loglik_selected",
-                                    "loglik_gathered", "group_loglik", "present_patterns"]),
+                                   "log_sum_product", "max_product"]),
+                       (emissions, ["features", "pattern_table", "loglik_any_pattern", "present_patterns"]),
                        (params, ["full_covariance", "transition_zero_masks", "state_zero_mask", "initial_zero_masks",
                                  "validate_params"]),
                        (calculi, ["centre_rates", "qtc_from_rates", "qdc_from_distance", "rcc_from_metrics",

@@ -1,4 +1,4 @@
-"""One entry point for learning: fit_model(spec, data, method=...) -> (Model, history).
+"""The one entry point for learning: fit(spec, data, method=...) -> Model (with history=True: (Model, history)).
 
 methods: "supervised" (Dirichlet-smoothed counting, learning.fit_supervised), "em" (MAP-EM, semi-supervised
 whenever some label columns are present), "gradient" (optax on the marginal or conditional log-likelihood),
@@ -20,16 +20,16 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from .calculi import Thresholds, dead_zone_from_rates, rcc_from_centre_distance, threshold_labels
+from ..calculi import Thresholds, dead_zone_from_rates, rcc_from_centre_distance, threshold_labels
+from ..errors import QSRKError
+from ..model_io import Model, validate_model
+from ..params import Params, cov_shape, full_covariance, group_config_shape, validate_params
+from ..sampling import random_params
+from ..spec import ModelSpec
+from ..tracks import TrackBatch, tracks_to_batch
 from .em import RESCALE_ADVICE, Chunk, EMOptions, array_source, fit_em, prepare_source
-from .errors import QSRKError
-from .learning import SupervisedOptions, fit_supervised
-from .model_io import Model, validate_model
-from .params import Params, cov_shape, full_covariance, group_config_shape, validate_params
 from .priors import PriorOptions
-from .sampling import random_params
-from .spec import ModelSpec
-from .tracks import TrackBatch, tracks_to_batch
+from .supervised import SupervisedOptions, fit_supervised
 
 METHODS = ("supervised", "em", "gradient", "bayes")
 INITS = ("thresholds", "labels", "random")
@@ -41,7 +41,7 @@ def as_source(spec: ModelSpec, data, batch_size: int = 256, source_name: str = "
     if isinstance(data, str | os.PathLike):
         p = Path(data)
         if p.suffix.lower() not in (".parquet", ".pq"):
-            from .tracks import read_tracks
+            from ..tracks import read_tracks
 
             data = read_tracks(p)
         else:
@@ -145,12 +145,12 @@ def initial_params(spec: ModelSpec, chunk: Chunk, init, seed: int = 0) -> Params
     return params
 
 
-def fit_model(spec: ModelSpec, data, method: str = "supervised", init="thresholds", restarts: int = 1,
+def _fit(spec: ModelSpec, data, method: str = "supervised", init="thresholds", restarts: int = 1,
               max_iters: int = 100, tol: float = 1e-5, seed: int = 0, progress: bool = True,
               prior: PriorOptions | None = None, batch_size: int = 256, shard: bool = True,
               objective: str = "generative", learning_rate: float = 0.05, supervised: SupervisedOptions | None = None,
               bayes_samples: int = 200, bayes_warmup: int = 200, source_name: str = "tracks"):
-    """Fit `spec` to data; returns (Model, history). See the module docstring for methods and inits.
+    """Fit `spec` to data; returns (Model, history). See `fit` and the module docstring.
 
     history: {"method", "restarts": [per-restart history], "best_restart", ...the best restart's entries}.
     """
@@ -213,6 +213,35 @@ def fit_model(spec: ModelSpec, data, method: str = "supervised", init="threshold
     history.setdefault("steps", stats.steps)
     model = Model(spec, params, _info(spec, method, history, stats.transitions, _group_counts(stats)))
     return check_fitted(model, source_name), history
+
+
+ITERATIVE_OPTIONS = ("init", "restarts", "max_iters", "tol", "seed", "progress", "prior", "batch_size", "shard",
+                     "objective", "learning_rate", "bayes_samples", "bayes_warmup")
+
+
+def fit(spec: ModelSpec, data, method: str = "supervised", *, supervised: SupervisedOptions | None = None,
+        source: str = "tracks", history: bool = False, **options):
+    """Fit `spec` to a track table (a DataFrame, a .csv/.parquet path, streamed for em/gradient, or a Chunk).
+
+    method "supervised" (default; every variable needs its label column): Dirichlet-smoothed counting with
+    `supervised` settings. "em", "gradient", "bayes" take `options` (init, restarts, max_iters, tol, seed,
+    progress, prior, batch_size, shard, objective, learning_rate, bayes_samples, bayes_warmup; see the module
+    docstring); label columns present on some rows clamp those steps. Returns the Model, or (Model, history)
+    with history=True. The model is checked as `load_model` checks a file, so a fit never returns a model that
+    another command would refuse; it fails and says why instead.
+    """
+    unknown = sorted(set(options) - set(ITERATIVE_OPTIONS))
+    if unknown:
+        raise QSRKError(f"fit: unknown option(s) {unknown}; expected some of {list(ITERATIVE_OPTIONS)}")
+    if method == "supervised" and options:
+        raise QSRKError(f"fit: options {sorted(options)} apply to em/gradient/bayes, not supervised fitting")
+    if method == "supervised" and isinstance(data, pd.DataFrame):
+        missing = [v.name for v in spec.variables if not v.label_column or v.label_column not in data.columns]
+        if missing:
+            raise QSRKError(f"{source}: supervised fitting needs a label column for variables {missing} "
+                            f"(expected columns {[v.label_column for v in spec.variables]})")
+    model, hist = _fit(spec, data, method=method, supervised=supervised, source_name=source, **options)
+    return (model, hist) if history else model
 
 
 def check_fitted(model: Model, source: str = "tracks") -> Model:

@@ -24,10 +24,11 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm.auto import tqdm
 
-from .errors import QSRKError
+from ..errors import QSRKError
+from ..inference import Engine, check_inputs, emissions, engine_for
+from ..params import Params, full_covariance, group_config_shape
+from ..spec import ModelSpec
 from .expected_counts import chunk_statistics
-from .inference import Engine, check_inputs, emissions, engine_for
-from .params import Params, full_covariance, group_config_shape
 from .priors import (
     GroupHyper,
     PriorOptions,
@@ -40,7 +41,6 @@ from .priors import (
     map_transitions,
     metric_moments,
 )
-from .spec import ModelSpec
 
 # What to do when a fit's numbers break down (non-finite objective, covariances not positive definite).
 RESCALE_ADVICE = ("rescale the metrics to comparable units (e.g. metres and metres per second, not pixels next "

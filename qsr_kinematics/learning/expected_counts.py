@@ -22,9 +22,9 @@ import string
 import jax
 import jax.numpy as jnp
 
-from .inference import Engine, emissions, messages
-from .inference.factored import stage_factors
-from .params import Params
+from ..inference import Engine, emissions, messages
+from ..inference.factored import stage_factors
+from ..params import Params
 
 
 def _letter(token) -> str:

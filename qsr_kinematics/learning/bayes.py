@@ -17,11 +17,11 @@ import numpyro
 import numpyro.distributions as dist
 from numpyro.infer import MCMC, NUTS
 
+from ..inference import check_inputs, engine_for, log_likelihood
+from ..params import Params, initial_zero_masks, transition_zero_masks
+from ..spec import ModelSpec
 from .em import Chunk, EMOptions, Prepared, array_source, fit_em, prepare_source
-from .inference import check_inputs, engine_for, log_likelihood
-from .params import Params, initial_zero_masks, transition_zero_masks
 from .priors import PriorOptions, log_prior
-from .spec import ModelSpec
 
 
 @dataclass(frozen=True)

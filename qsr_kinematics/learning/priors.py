@@ -22,8 +22,8 @@ import jax.numpy as jnp
 import numpy as np
 import numpyro.distributions as dist
 
-from .errors import QSRKError
-from .params import (
+from ..errors import QSRKError
+from ..params import (
     Gaussian,
     Params,
     full_covariance,
@@ -31,7 +31,7 @@ from .params import (
     initial_zero_masks,
     transition_zero_masks,
 )
-from .spec import ModelSpec
+from ..spec import ModelSpec
 
 
 @dataclass(frozen=True)

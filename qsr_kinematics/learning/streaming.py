@@ -14,10 +14,10 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from ..errors import QSRKError
+from ..spec import ModelSpec
+from ..tracks import KEY_COLUMNS, tracks_to_batch
 from .em import Chunk
-from .errors import QSRKError
-from .spec import ModelSpec
-from .tracks import KEY_COLUMNS, tracks_to_batch
 
 TIME_MULTIPLE = 16  # chunks are padded in time to a multiple of this, to bound recompilation
 

@@ -15,16 +15,16 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .errors import QSRKError
-from .params import (
+from ..errors import QSRKError
+from ..params import (
     Gaussian,
     Params,
     group_config_shape,
     initial_shapes,
     transition_shape,
 )
+from ..spec import ModelSpec
 from .priors import PriorOptions, map_initial, map_transitions
-from .spec import ModelSpec
 
 
 @dataclass(frozen=True)

@@ -22,17 +22,17 @@ import numpy as np
 import optax
 from tqdm.auto import tqdm
 
-from .em import Chunk, Prepared, prepare_source
-from .errors import QSRKError
-from .inference import Engine, check_inputs, engine_for, log_likelihood
-from .params import (
+from ..errors import QSRKError
+from ..inference import Engine, check_inputs, engine_for, log_likelihood
+from ..params import (
     Gaussian,
     Params,
     initial_zero_masks,
     transition_zero_masks,
 )
+from ..spec import ModelSpec
+from .em import Chunk, Prepared, prepare_source
 from .priors import PriorOptions, log_prior
-from .spec import ModelSpec
 
 OBJECTIVES = ("generative", "discriminative")
 JITTER = 1e-6
