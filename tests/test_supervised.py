@@ -2,9 +2,10 @@ import numpy as np
 import pytest
 
 from qsr_kinematics.errors import QSRKError
+from qsr_kinematics.learning import fit
 from qsr_kinematics.learning.supervised import SupervisedOptions, fit_supervised
 from qsr_kinematics.model_io import Model
-from qsr_kinematics.pipeline import evaluate, fit, predict, sample_tracks, thresholds_predict
+from qsr_kinematics.pipeline import evaluate, predict, sample_tracks, thresholds_predict
 from qsr_kinematics.sampling import random_params, sample
 from qsr_kinematics.spec import ModelSpec, ObservationGroup, Variable, independent_hmms, qsrnet
 
