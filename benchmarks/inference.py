@@ -124,7 +124,8 @@ def main(argv=None):
         # the same posteriors, not only the same likelihood: joint marginals [B, T, K] of both engines
         res["max_abs_filter_marginal_diff"] = float(jnp.max(jnp.abs(
             engine.filter_joint(params, metrics).marginals - d_filter_full(x))))
-        res["max_abs_smooth_marginal_diff"] = float(jnp.max(jnp.abs(engine.smooth_joint(params, metrics) - d_smooth(x))))
+        res["max_abs_smooth_marginal_diff"] = float(jnp.max(jnp.abs(engine.smooth_joint(params, metrics).marginals
+                                                                    - d_smooth(x))))
         res["marginals_match"] = bool(max(res["max_abs_filter_marginal_diff"],
                                           res["max_abs_smooth_marginal_diff"]) < MARGINAL_TOLERANCE)
         for name in ("filter", "smooth"):

@@ -103,7 +103,7 @@ def test_new_missingness_patterns_never_recompile():
 def test_online_init_step_reset_and_active_pairs():
     params, x = _data(4, b=3, t=12)
     engine = engine_for(SPEC)
-    tables = engine.tables(params)
+    tables = engine.tables(params, pattern_tables=True)
     batch = filter(engine, params, x)
     state = online_init(engine, tables, 3)
     step = jax.jit(lambda s, m, a: online_step(engine, tables, s, m, a))

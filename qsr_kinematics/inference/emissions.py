@@ -4,8 +4,8 @@ For one group over d metrics and an observed subset o (a missingness pattern), t
 N(mu_o, S_oo). Its log-density is quadratic in x, so for all S configurations at once
     log N(x_o | mu_o[s], S_oo[s]) = phi(x) @ W_o[:, s],   phi(x) = [1, x_i, x_i x_j (i <= j)]
 with x centred (for float32 accuracy) and unobserved entries set to 0. The coefficients of all 2^d patterns
-are computed at once (`pattern_table`); scoring does one matrix product per pattern present, chosen at run
-time (`loglik_any_pattern`), so missingness is data, never a compile-time constant. A fully missing group
+of a pattern known only at run time come from one masked Cholesky (`coefficients`); scoring does one matrix
+product per pattern present (`loglik_any_pattern`), so missingness is data, never a compile-time constant. A fully missing group
 contributes 0.
 """
 
@@ -53,43 +53,55 @@ def group_centre(mean: jnp.ndarray) -> jnp.ndarray:
     return jax.lax.stop_gradient(jnp.mean(mean, axis=0))
 
 
-def pattern_table(mean: jnp.ndarray, cov: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
-    """(centre [d], W [2^d, F, S]): the coefficients of every missingness pattern at once (pattern 0: W = 0).
+def _observed_bits(pattern, d: int, dtype):
+    """pattern id (int or traced) -> observed [d] as 0/1 of `dtype`."""
+    return ((jnp.asarray(pattern)[..., None] >> jnp.arange(d)) & 1).astype(dtype)
 
-    For pattern p with observed set o, the masked covariance  C_p = D S D + (I - D)  (D = diag(o)) is block
-    diagonal with S_oo and an identity, so one batched Cholesky gives log det S_oo and inv(S_oo) embedded.
-    mean [S, d], cov [S, d, d].
+
+def coefficients(mean: jnp.ndarray, cov: jnp.ndarray, centre: jnp.ndarray, pattern) -> jnp.ndarray:
+    """W [..., F, S] with phi(x) @ W = log N(x_o | mean_o, cov_oo) for the observed set o of `pattern` (an int,
+    a traced int, or an array of them for [..., F, S]); pattern 0 gives W = 0.
+
+    The masked covariance  C = D S D + (I - D)  (D = diag(o)) is block diagonal with S_oo and an identity, so
+    one Cholesky gives log det S_oo and inv(S_oo) embedded, for a pattern known only at run time.
+    mean [S, d], cov [S, d, d], centre [d].
     """
     s, d = mean.shape
-    centre = group_centre(mean)
-    observed = jnp.asarray([[(p >> i) & 1 for i in range(d)] for p in range(2**d)], mean.dtype)  # [P, d]
-    outer = observed[:, :, None] * observed[:, None, :]
+    observed = _observed_bits(pattern, d, mean.dtype)[..., None, :]  # [..., 1, d]
+    outer = observed[..., :, None] * observed[..., None, :]
     eye = jnp.eye(d, dtype=mean.dtype)
-    masked = cov[None] * outer[:, None] + (eye - jnp.eye(d) * observed[:, :, None])[:, None]  # [P, S, d, d]
+    masked = cov * outer + eye * (1.0 - observed)[..., None, :]  # [..., S, d, d]
     chol = jnp.linalg.cholesky(masked)
-    prec = jax.scipy.linalg.cho_solve((chol, True), jnp.broadcast_to(eye, masked.shape)) * outer[:, None]
+    prec = jax.scipy.linalg.cho_solve((chol, True), jnp.broadcast_to(eye, masked.shape)) * outer
     mu = mean - centre
-    p_mu = jnp.einsum("psij,sj->psi", prec, mu)
+    p_mu = jnp.einsum("...sij,sj->...si", prec, mu)
     logdet = 2.0 * jnp.sum(jnp.log(jnp.diagonal(chol, axis1=-2, axis2=-1)), axis=-1)
-    const = -0.5 * jnp.sum(mu * p_mu, axis=-1) - 0.5 * logdet - 0.5 * jnp.sum(observed, -1)[:, None] * LOG_2PI
+    const = -0.5 * jnp.sum(mu * p_mu, axis=-1) - 0.5 * logdet - 0.5 * jnp.sum(observed, -1) * LOG_2PI
     i, j = _pairs(d)
-    quad = jnp.where(i == j, -0.5, -1.0) * prec[:, :, i, j]
-    w = jnp.concatenate([const[..., None], p_mu, quad], axis=-1)  # [P, S, F]
-    w = w * (jnp.arange(2**d) > 0).astype(w.dtype)[:, None, None]  # a fully missing group scores 0
-    return centre, jnp.swapaxes(w, 1, 2)
+    quad = jnp.where(i == j, -0.5, -1.0) * prec[..., i, j]
+    w = jnp.concatenate([const[..., None], p_mu, quad], axis=-1)  # [..., S, F]
+    w = w * (jnp.asarray(pattern) > 0).astype(w.dtype)[..., None, None]  # a fully missing group scores 0
+    return jnp.swapaxes(w, -1, -2)
 
 
-def loglik_any_pattern(x: jnp.ndarray, centre: jnp.ndarray, table: jnp.ndarray, batch_last: bool = False):
+def pattern_table(mean: jnp.ndarray, cov: jnp.ndarray, centre: jnp.ndarray) -> jnp.ndarray:
+    """W [2^d, F, S]: the coefficients of every missingness pattern at once (for gathering per row)."""
+    return coefficients(mean, cov, centre, jnp.arange(2 ** mean.shape[-1]))
+
+
+def loglik_any_pattern(x: jnp.ndarray, centre: jnp.ndarray, mean: jnp.ndarray, cov: jnp.ndarray,
+                       table: jnp.ndarray | None = None, batch_last: bool = False):
     """log p(x_observed | s) for x [T, B, d] with any missingness: [T, B, S], or [T, S, B] with batch_last.
 
-    table [2^d, F, S] from `pattern_table`. Patterns are data, not compile-time constants: one matrix
-    product per pattern present (a `lax.cond` skips absent ones), so new occlusion patterns never recompile.
-    Small inputs (online steps) gather each row's coefficients instead: work N x F x S whatever the patterns.
+    Patterns are data, not compile-time constants: for each pattern present (a `lax.cond` skips the absent
+    ones) its coefficients are computed and scored with one matrix product, so a new occlusion pattern never
+    recompiles. With a precomputed `table` ([2^d, F, S], `pattern_table`) small inputs (online steps) gather
+    each row's coefficients instead: work N x F x S whatever the patterns.
     """
-    t, b, _ = x.shape
+    t, b, d = x.shape
     phi = features(x, centre)  # [T, B, F]
     pat = pattern_index(~jnp.isnan(x))  # [T, B]
-    if t * b <= 64:
+    if table is not None and t * b <= 64:
         ll = jnp.einsum("tbf,tbfs->tbs", phi, table[pat])
         return jnp.swapaxes(ll, 1, 2) if batch_last else ll
 
@@ -99,14 +111,17 @@ def loglik_any_pattern(x: jnp.ndarray, centre: jnp.ndarray, table: jnp.ndarray, 
         return jax.lax.dot_general(jnp.broadcast_to(w.T, (t,) + w.T.shape), phi, (((2,), (2,)), ((0,), (0,))))
 
     sel = pat[:, None, :] if batch_last else pat[..., None]
-    full = table.shape[0] - 1
+    full = 2**d - 1
 
     def add_pattern(p, out):
-        here = pat == p
-        return jax.lax.cond(jnp.any(here), lambda o: jnp.where(sel == p, product(table[p]), o), lambda o: o, out)
+        def score(o):
+            w = table[p] if table is not None else coefficients(mean, cov, centre, p)
+            return jnp.where(sel == p, product(w), o)
+        return jax.lax.cond(jnp.any(pat == p), score, lambda o: o, out)
 
     # the fully observed pattern is the common case: scored for every row first, the others patched in
-    out = jnp.where(sel == full, product(table[full]), 0.0)
+    w_full = table[full] if table is not None else coefficients(mean, cov, centre, full)
+    out = jnp.where(sel == full, product(w_full), 0.0)
     return jax.lax.fori_loop(1, full, add_pattern, out)
 
 

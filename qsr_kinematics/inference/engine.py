@@ -33,7 +33,8 @@ class Tables(NamedTuple):
 
     factors / back_factors: per stage of the forward / backward plan (linear, arranged for the schedule);
     log_factors / log_back_factors: the same in log space for the canonical-layout log-space passes;
-    emission: per group (centre [d], W [2^d, F, S] with configurations in carry order);
+    emission: per group (centre [d], mean [S, d], cov [S, d, d], all patterns' W [2^d, F, S] or None), the
+    configurations in carry order;
     initial: p(z_1) in carry layout [1 on the batch axis]; inv_norm: 1 / N(z) in carry layout (or None);
     support_factors: the forward factors of the indicators T > 0 (which states can follow which);
     has_zeros: [] bool, some CPT entry is an exact zero (then reachability must be tracked, see messages).
@@ -143,8 +144,9 @@ class Engine:
         p = p * self.state_mask
         return p / jnp.sum(p)
 
-    def tables(self, params: Params) -> Tables:
-        """The per-call tables of `params` (differentiable)."""
+    def tables(self, params: Params, pattern_tables: bool = False) -> Tables:
+        """The per-call tables of `params` (differentiable). pattern_tables: also the coefficients of every
+        missingness pattern (for many small calls, e.g. an online filter, that gather them per row)."""
         spec = self.spec
         trans = tuple(jnp.asarray(t) for t in params.transitions)
         factors = stage_factors(self.forward_plan, spec, trans, schedule=self.forward_schedule)
@@ -159,11 +161,12 @@ class Engine:
         indicators = tuple((t > 0).astype(t.dtype) for t in trans)
         support = stage_factors(self.forward_plan, spec, indicators, schedule=self.forward_schedule)
         has_zeros = jnp.any(jnp.stack([jnp.any(t == 0) for t in trans]))
-        return Tables(factors, back, log_f, log_b, self.emission_tables(params),
+        return Tables(factors, back, log_f, log_b, self.emission_tables(params, pattern_tables),
                       self.states_in_carry(self.initial_joint(params)), inv_norm, support, has_zeros)
 
-    def emission_tables(self, params: Params) -> tuple:
-        """Per group: (centre [d], W [2^d, F, S]) with the group's configurations in the carry's order."""
+    def emission_tables(self, params: Params, pattern_tables: bool = False) -> tuple:
+        """Per group: (centre [d], mean [S, d], cov [S, d, d], W [2^d, F, S] or None), the configurations in
+        the carry's order of the group's variables."""
         out = []
         for g, group in enumerate(self.spec.observations):
             gp = params.observations[g]
@@ -173,7 +176,9 @@ class Engine:
             mean = jnp.transpose(jnp.asarray(gp.mean), order + [len(cfg)]).reshape(-1, d)
             cov = full_covariance(group.covariance, jnp.asarray(gp.cov), cfg, d)
             cov = jnp.transpose(cov, order + [len(cfg), len(cfg) + 1]).reshape(-1, d, d)
-            out.append(emissions.pattern_table(mean, cov))
+            centre = emissions.group_centre(mean)
+            table = emissions.pattern_table(mean, cov, centre) if pattern_tables else None
+            out.append((centre, mean, cov, table))
         return tuple(out)
 
     def _group_order(self, g: int) -> list[int]:
@@ -192,8 +197,8 @@ class Engine:
             in_carry = [x for x in tokens if x == "a" or x in given]
             vars_sorted = [x for x in in_carry if x != "a"]
             batch_last = in_carry[-1] == "a"
-            centre, w = tables.emission[g]
-            ll = emissions.loglik_any_pattern(metrics_tb[..., self.group_metric_index[g]], centre, w, batch_last)
+            ll = emissions.loglik_any_pattern(metrics_tb[..., self.group_metric_index[g]], *tables.emission[g],
+                                              batch_last=batch_last)
             if batch_last:
                 ll = ll.reshape((t,) + tuple(self.sizes[v] for v in vars_sorted) + (b,))
                 laid = vars_sorted + ["a"]

@@ -65,8 +65,8 @@ def _concrete(x) -> bool:
 
 
 def check_inputs(engine: Engine, metrics, lengths=None, labels=None):
-    """Validate shapes always and values when concrete; return (metrics [B, T, M] float32 with padding set
-    to NaN, lengths [B] int32, labels [B, T, V] int32 or None)."""
+    """Validate shapes always and values when concrete; return (metrics [B, T, M] float32, lengths [B] int32,
+    labels [B, T, V] int32 or None). Steps at or after a sequence's length are ignored by every function."""
     m = metrics if isinstance(metrics, jax.Array) else np.asarray(metrics, dtype=np.float32)
     if m.ndim == 2:
         m = m[None]
@@ -91,8 +91,6 @@ def check_inputs(engine: Engine, metrics, lengths=None, labels=None):
                 raise QSRKError(f"lengths: expected [{b}] integers in 1..{t_len}, got {n.dtype} in "
                                 f"{n.min()}..{n.max()}")
         lengths = jnp.asarray(lengths, jnp.int32)
-    valid = jnp.arange(t_len)[None, :] < lengths[:, None]
-    m = jnp.where(valid[..., None], m, jnp.nan)
     if labels is not None:
         want = (b, t_len, len(engine.sizes))
         if tuple(np.shape(labels)) != want or not jnp.issubdtype(jnp.result_type(labels), jnp.integer):
@@ -110,8 +108,10 @@ def check_inputs(engine: Engine, metrics, lengths=None, labels=None):
 
 
 def _time_major(metrics, lengths, labels):
+    """[B, T, ...] -> time-major [T, B, ...] with padding steps' metrics set to NaN, and valid [T, B]."""
     valid = jnp.arange(metrics.shape[1])[:, None] < lengths[None, :]
-    return (jnp.swapaxes(metrics, 0, 1), valid, None if labels is None else jnp.swapaxes(labels, 0, 1))
+    x = jnp.where(valid[..., None], jnp.swapaxes(metrics, 0, 1), jnp.nan)
+    return x, valid, None if labels is None else jnp.swapaxes(labels, 0, 1)
 
 
 def _variables_bt(engine: Engine, kept) -> dict:

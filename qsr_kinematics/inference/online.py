@@ -2,7 +2,7 @@
 
 Pure (jit / vmap friendly; the state is a pytree you own):
 
-    engine = engine_for(model.spec); tables = engine.tables(model.params)
+    engine = engine_for(model.spec); tables = engine.tables(model.params, pattern_tables=True)
     state = online_init(engine, tables, num_pairs=20)
     state, out = online_step(engine, tables, state, metrics, active=None)   # metrics [pairs, M], NaN = missing
     out.marginals["R"]            # [pairs, n_R] = p(R_t | m_1:t)
@@ -56,7 +56,7 @@ class OnlineStep(NamedTuple):
 @functools.partial(jax.jit, static_argnames=("engine",))
 def _tables_jit(engine: Engine, params: Params) -> Tables:
     """One compiled call (eager, the tables are a few hundred small ops, each compiled on first use)."""
-    return engine.tables(params)
+    return engine.tables(params, pattern_tables=True)
 
 
 def _tables(engine: Engine, tables_or_params) -> Tables:

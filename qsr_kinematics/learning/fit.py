@@ -168,8 +168,8 @@ def _fit(spec: ModelSpec, data, method: str = "supervised", init="thresholds", r
                             f"{[v.label_column for v in spec.variables]}")
         params, info = fit_supervised(spec, chunk.labels, chunk.metrics, chunk.lengths, supervised)
         hist = {"method": "supervised", "sequences": int(len(chunk.lengths)), "steps": int(chunk.lengths.sum())}
-        model = Model(spec, params, _info(spec, "supervised", hist, info["transition_counts"], info["group_counts"]))
-        return check_fitted(model, source_name), hist
+        info = _info(spec, "supervised", hist, info["transition_counts"], info["group_counts"])
+        return check_fitted(spec, params, info, source_name), hist
     prepared = prepare_source(spec, source, source_name)
     first = _first_chunk(source)
     runs = []
@@ -211,8 +211,8 @@ def _fit(spec: ModelSpec, data, method: str = "supervised", init="thresholds", r
     stats = _expected_counts(spec, params, source, prepared, shard)
     history.setdefault("sequences", stats.sequences)  # gradient and bayes histories may not count them
     history.setdefault("steps", stats.steps)
-    model = Model(spec, params, _info(spec, method, history, stats.transitions, _group_counts(stats)))
-    return check_fitted(model, source_name), history
+    info = _info(spec, method, history, stats.transitions, _group_counts(stats))
+    return check_fitted(spec, params, info, source_name), history
 
 
 ITERATIVE_OPTIONS = ("init", "restarts", "max_iters", "tol", "seed", "progress", "prior", "batch_size", "shard",
@@ -244,23 +244,24 @@ def fit(spec: ModelSpec, data, method: str = "supervised", *, supervised: Superv
     return (model, hist) if history else model
 
 
-def check_fitted(model: Model, source: str = "tracks") -> Model:
-    """`model` when load_model would accept it as a file (model_io.validate_model); otherwise QSRKError saying
-    why the fit gives an unusable model and what to change in the data or the spec."""
+def check_fitted(spec: ModelSpec, params: Params, info: dict, source: str = "tracks") -> Model:
+    """The fitted Model when load_model would accept it as a file (Model's own checks, then
+    model_io.validate_model); otherwise QSRKError saying why the fit gives an unusable model and what to
+    change in the data or the spec."""
     try:
+        model = Model(spec, params, info)
         validate_model(model, source="model")
     except QSRKError as exc:
-        raise QSRKError(f"{source}: the fit gives a model that cannot be used ({exc}){_dependence(model)}; "
+        raise QSRKError(f"{source}: the fit gives a model that cannot be used ({exc}){_dependence(spec, params)}; "
                         f"{RESCALE_ADVICE}") from None
     return model
 
 
-def _dependence(model: Model) -> str:
+def _dependence(spec: ModelSpec, params: Params) -> str:
     """', metrics ... of group g are (nearly) linearly dependent (c1 m1 + c2 m2 ... = 0)' for the first group
     whose covariance is not positive definite, or '' (the cause is elsewhere, e.g. an overflow)."""
-    spec = model.spec
     for g, group in enumerate(spec.observations):
-        cov = np.asarray(model.params.observations[g].cov, np.float64)
+        cov = np.asarray(params.observations[g].cov, np.float64)
         if cov.shape != cov_shape(spec, g) or not np.all(np.isfinite(cov)):
             continue
         d = len(group.metrics)
