@@ -91,7 +91,8 @@ def overlay_frames(video_dir, pairs: PairSet, show: list[tuple[str, str]], relat
     total = len(range(0, len(times), every))
     total = total if max_frames is None else min(total, max_frames)
     written = 0
-    with tqdm(total=total, unit="frame", desc=f"overlay {name}", disable=not progress) as bar:
+    # disable=None: tqdm draws the bar on a terminal only, so logs and captured stderr stay one line per error
+    with tqdm(total=total, unit="frame", desc=f"overlay {name}", disable=None if progress else True) as bar:
         for k, (frame,) in enumerate(tracked_frames(views, pairs.objects, segmenter, keep_rgb=True)):
             if k % every:
                 continue

@@ -196,7 +196,7 @@ def perceive(video_dirs: Sequence, pairs: PairSet | None = None, segmenter=None,
     if progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=sum(len(v[0]) for v in views), unit="frame", desc="perceive")
+        bar = tqdm(total=sum(len(v[0]) for v in views), unit="frame", desc="perceive", disable=None)  # terminal only
     try:
         tables = [perceive_video(v, pairs, segmenter, options, bar.update if bar else None, views=w)
                   for v, w in zip(video_dirs, views, strict=True)]

@@ -297,7 +297,8 @@ def fit_em(spec: ModelSpec, source: Callable[[], Iterable[Chunk]], init: Params,
     hist = {"log_posterior": [], "log_likelihood": [], "log_prior": [], "iterations": 0, "converged": False}
     t0 = time.perf_counter()
     params = jax.tree.map(lambda a: np.asarray(a, np.float32), init)
-    with tqdm(total=opt.max_iters, desc=desc, leave=False, disable=not opt.progress) as bar:
+    # disable=None: tqdm draws the bar on a terminal only (logs and captured stderr stay clean)
+    with tqdm(total=opt.max_iters, desc=desc, leave=False, disable=None if opt.progress else True) as bar:
         for it in range(opt.max_iters + 1):
             stats = estep(spec, params, source, prepared.centres, opt.shard, engine)
             lpost, ll, lp = log_posterior_parts(spec, params, stats, prepared, opt.prior)

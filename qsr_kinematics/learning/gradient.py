@@ -157,7 +157,8 @@ def fit_gradient(spec: ModelSpec, source: Callable[[], Iterable[Chunk]], init: P
     hist = {"objective": [], "iterations": 0, "converged": False, "objective_kind": opt.objective}
     best, best_u, since = -np.inf, u, 0
     t0 = time.perf_counter()
-    with tqdm(total=opt.max_iters, desc=desc, leave=False, disable=not opt.progress) as bar:
+    # disable=None: tqdm draws the bar on a terminal only (logs and captured stderr stay clean)
+    with tqdm(total=opt.max_iters, desc=desc, leave=False, disable=None if opt.progress else True) as bar:
         for it in range(opt.max_iters + 1):
             value, grad, steps = objective_value(spec, u, source, prepared, opt, engine)
             hist["objective"].append(value)
