@@ -45,10 +45,11 @@ def _unchunk(tree, t_len: int):
 
 def scan_chunks(engine: Engine, tables: Tables, step, carry, metrics_tb, valid_tb, labels_tb, log_space: bool,
                 keep_evidence: bool = False):
-    """Run `step(carry, (evidence_t, valid_t)) -> (carry, out_t)` over all T steps.
+    """Run `step(carry, (evidence_t, shift_t, valid_t)) -> (carry, out_t)` over all T steps.
 
     metrics [T, B, M], valid [T, B], labels [T, B, V] or None. Evidence is [*carry] per step, or canonical
-    [B, *sizes] with log_space. It is computed per chunk of time inside an outer scan, unless keep_evidence
+    [B, *sizes] with log_space; shift [B] is its maximum over states (computed vectorised over the chunk, off
+    the sequential path; unused in log space). It is computed per chunk of time inside an outer scan, unless keep_evidence
     (the smoother's forward pass, which stores [T, ...] messages anyway): then once for all T, outside the
     scan, and returned as well. Returns (carry, outs [T, ...]) or (carry, (outs, evidence [T, ...])).
     """
@@ -56,7 +57,7 @@ def scan_chunks(engine: Engine, tables: Tables, step, carry, metrics_tb, valid_t
         le = engine.evidence(tables, metrics_tb, labels_tb)
         # the barrier keeps XLA from fusing the emission product into the scan's consumers (10-20% slower)
         le = jax.lax.optimization_barrier(engine.from_carry(le, lead=1) if log_space else le)
-        carry, outs = jax.lax.scan(step, carry, (le, valid_tb))
+        carry, outs = jax.lax.scan(step, carry, (le, _shifts(engine, le, log_space), valid_tb))
         return carry, (outs, le)
     t_len, b = metrics_tb.shape[:2]
     c = chunk_length(t_len, b, engine.num_states)
@@ -68,7 +69,7 @@ def scan_chunks(engine: Engine, tables: Tables, step, carry, metrics_tb, valid_t
         le = engine.evidence(tables, m, lab)
         if log_space:
             le = engine.from_carry(le, lead=1)
-        return jax.lax.scan(step, carry, (le, v))
+        return jax.lax.scan(step, carry, (le, _shifts(engine, le, log_space), v))
 
     carry, outs = jax.lax.scan(chunk, carry, xs)
     return carry, _unchunk(outs, t_len)
@@ -97,8 +98,14 @@ def variables_from_log(engine: Engine, la) -> tuple:
     return tuple(out)
 
 
-def _max_states(engine: Engine, le):
-    shift = jnp.max(le, axis=engine.state_axes)
+def _shifts(engine: Engine, le, log_space: bool):
+    """Per step the linear pass's shift [T, B]; nothing to compute for the log-space pass (zeros)."""
+    return jnp.zeros(le.shape[:2], le.dtype) if log_space else _max_states(engine, le, lead=1)
+
+
+def _max_states(engine: Engine, le, lead: int = 0):
+    """max over states of carry-laid evidence [*lead, *carry] -> [*lead, B] (0 where every state is -inf)."""
+    shift = jnp.max(le, axis=tuple(lead + a for a in engine.state_axes))
     return jnp.where(jnp.isfinite(shift), shift, 0.0)
 
 
@@ -131,25 +138,36 @@ def forward_linear(engine: Engine, tables: Tables, metrics_tb, valid_tb, labels_
     allowed = jnp.ones_like(init) if engine.state_mask is None else \
         jnp.broadcast_to(engine.states_in_carry(engine.state_mask), init.shape)
 
-    def step(carry, xs):
+    def lost_mass(s, pred, support):
+        """[B] bool: the step's normaliser, or a reachable state's prediction, fell below UNDERFLOW."""
+        if support is None:  # every allowed state is reachable: no CPT entry is an exact zero
+            low = pred if engine.state_mask is None else jnp.where(allowed > 0, pred, 1.0)
+            return (s < UNDERFLOW) | (jnp.min(low, axis=engine.state_axes) < UNDERFLOW)
+        return (s < UNDERFLOW) | (jnp.max(jnp.where(pred < UNDERFLOW, support, 0.0), axis=engine.state_axes) > 0)
+
+    def step(carry, xs, track_support: bool):
         prior, alpha_prev, support = carry
-        le, valid = xs
-        shift = _max_states(engine, le)
+        le, shift, valid = xs
         u = prior * jnp.exp(le - per_seq(shift))
         s = engine.sum_states(u)
         alpha = jnp.where(per_seq(valid), _divide(u, per_seq(_positive(s))), alpha_prev)
         logc = jnp.where(valid, jnp.log(_positive(s)) + shift, 0.0)
         pred = engine.predict(tables, alpha)
-        support = jax.lax.cond(tables.has_zeros,
-                               lambda: engine.reachable(tables, support * (le > -jnp.inf).astype(u.dtype)),
-                               lambda: allowed)
-        lost = (s < UNDERFLOW) | (jnp.max(jnp.where(pred < UNDERFLOW, support, 0.0), axis=engine.state_axes) > 0)
+        if track_support:
+            support = engine.reachable(tables, support * (le > -jnp.inf).astype(u.dtype))
+        lost = lost_mass(s, pred, support if track_support else None)
         kept = {"none": None, "variables": variables_in_carry(engine, alpha), "joint": alpha}[keep]
         return (pred, alpha, support), (kept, logc, jnp.any(lost & valid))
 
-    support0 = jnp.where(init > 0, allowed, 0.0)
-    _, outs = scan_chunks(engine, tables, step, (init, init, support0), metrics_tb, valid_tb, labels_tb, False,
-                          keep_evidence=keep == "joint")
+    def run(track_support: bool):
+        support0 = jnp.where(init > 0, allowed, 0.0) if track_support else jnp.zeros((), init.dtype)
+        _, outs = scan_chunks(engine, tables, lambda c, x: step(c, x, track_support), (init, init, support0),
+                              metrics_tb, valid_tb, labels_tb, False, keep_evidence=keep == "joint")
+        return outs
+
+    # The exact support is tracked only when some CPT entry is an exact zero: one scan or the other, chosen
+    # once per call, so the common case pays for no second predict and no per-step branch.
+    outs = jax.lax.cond(tables.has_zeros, lambda: run(True), lambda: run(False))
     (kept, logc, lost), le = outs if keep == "joint" else (outs, None)
     return kept, logc, jnp.any(lost), le
 
@@ -167,7 +185,7 @@ def forward_log(engine: Engine, tables: Tables, metrics_tb, valid_tb, labels_tb,
 
     def step(carry, xs):
         lprior, la_prev = carry
-        le, valid = xs
+        le, _, valid = xs
         lu = lprior + le
         logc = safe_logsumexp(lu.reshape(b, -1), axis=-1)
         ok = jnp.isfinite(logc) & valid
@@ -196,8 +214,8 @@ def smooth_linear(engine: Engine, tables: Tables, alphas, le, valid_tb, keep: st
     uniform = jnp.full(le.shape[1:], 1.0 / engine.num_states, le.dtype)
 
     def step(beta_next, xs):
-        alpha_t, le_n, valid_n, valid_t = xs
-        v = beta_next * jnp.exp(le_n - per_seq(_max_states(engine, le_n))) * mask
+        alpha_t, le_n, shift_n, valid_n, valid_t = xs
+        v = beta_next * jnp.exp(le_n - per_seq(shift_n)) * mask
         s_v = engine.sum_states(v)
         beta = engine.back_predict(tables, _divide(v, per_seq(_positive(s_v))))
         beta = _divide(beta, per_seq(_positive(engine.sum_states(beta))))
@@ -209,7 +227,7 @@ def smooth_linear(engine: Engine, tables: Tables, alphas, le, valid_tb, keep: st
         kept = variables_in_carry(engine, gamma) if keep == "variables" else gamma
         return beta, (kept, under)
 
-    xs = (alphas[:-1], le[1:], valid_tb[1:], valid_tb[:-1])
+    xs = (alphas[:-1], le[1:], _max_states(engine, le[1:], lead=1), valid_tb[1:], valid_tb[:-1])
     _, (kept, under) = jax.lax.scan(step, uniform, xs, reverse=True)
     last = variables_in_carry(engine, alphas[-1]) if keep == "variables" else alphas[-1]
     kept = jax.tree.map(lambda rest, x: jnp.concatenate([rest, x[None]], axis=0), kept, last)
@@ -256,7 +274,7 @@ def viterbi_log(engine: Engine, tables: Tables, metrics_tb, valid_tb, labels_tb)
 
     def step(carry, xs):
         lprior, delta_prev, logp = carry
-        le, valid = xs
+        le, _, valid = xs
         new = lprior + le.reshape(b, k)
         mx = jnp.max(new, axis=-1)
         mx = jnp.where(jnp.isfinite(mx), mx, 0.0)  # keeps float32 precision over long sequences
