@@ -31,7 +31,7 @@ from ..errors import QSRKError
 from ..params import Params
 from .engine import Engine, Tables, engine_for
 from .factored import log_sum_product, safe_log, safe_logsumexp
-from .messages import UNDERFLOW, _divide, _positive, variables_from_log
+from .messages import UNDERFLOW, _divide, _positive, variables_from_log, variables_in_carry
 
 
 class OnlineState(NamedTuple):
@@ -108,11 +108,9 @@ def _step(engine: Engine, tables: Tables, state: OnlineState, x, active):
     le = engine.emissions(tables, x[None])[0]  # [*carry]
     fast, lost = _linear_step(engine, tables, state.log_prior, le)
     use_log = jnp.any(lost & active)
-    la, logc, log_prior = jax.lax.cond(use_log,
-                                       lambda: _log_step(engine, tables, state.log_prior, le), lambda: fast)
-    pairs = x.shape[0]
+    marg, logc, log_prior = jax.lax.cond(use_log,
+                                         lambda: _log_step(engine, tables, state.log_prior, le), lambda: fast)
     log_prior = jnp.where(active[:, None], log_prior, state.log_prior)
-    marg = variables_from_log(engine, la.reshape((pairs,) + engine.sizes))
     marg = {name: jnp.where(active[:, None], p, jnp.nan) for name, p in zip(engine.variable_names, marg, strict=True)}
     labels = {name: jnp.where(active, jnp.argmax(p, axis=-1), -1).astype(jnp.int32) for name, p in marg.items()}
     new = OnlineState(log_prior, state.steps + active.astype(jnp.int32))
@@ -120,7 +118,7 @@ def _step(engine: Engine, tables: Tables, state: OnlineState, x, active):
 
 
 def _linear_step(engine: Engine, tables: Tables, log_prior, le):
-    """-> ((log alpha [pairs, K], log c [pairs], next log prior [pairs, K]), lost [pairs])."""
+    """-> ((per-variable marginals [pairs, n_v], log c [pairs], next log prior [pairs, K]), lost [pairs])."""
     pairs = log_prior.shape[0]
     shape = (pairs,) + engine.sizes
     top = jnp.max(log_prior, axis=-1)
@@ -138,13 +136,12 @@ def _linear_step(engine: Engine, tables: Tables, log_prior, le):
         jnp.broadcast_to(engine.states_in_carry(engine.state_mask), u.shape)
     support = jax.lax.cond(tables.has_zeros, lambda: engine.reachable(tables, exact_support), lambda: allowed)
     lost = flushed | (s < UNDERFLOW) | (jnp.max(jnp.where(pred < UNDERFLOW, support, 0.0), axis=engine.state_axes) > 0)
-    la = safe_log(engine.from_carry(alpha)).reshape(pairs, -1)
     logc = jnp.log(_positive(s)) + shift + top
-    return (la, logc, safe_log(engine.from_carry(pred)).reshape(pairs, -1)), lost
+    return (variables_in_carry(engine, alpha), logc, safe_log(engine.from_carry(pred)).reshape(pairs, -1)), lost
 
 
 def _log_step(engine: Engine, tables: Tables, log_prior, le):
-    """-> (log alpha [pairs, K], log c [pairs], next log prior [pairs, K]), in log space throughout."""
+    """-> (per-variable marginals [pairs, n_v], log c [pairs], next log prior [pairs, K]), in log space."""
     pairs = log_prior.shape[0]
     lu = log_prior + engine.from_carry(le).reshape(pairs, -1)
     logc = safe_logsumexp(lu, axis=-1)
@@ -152,7 +149,7 @@ def _log_step(engine: Engine, tables: Tables, log_prior, le):
     la = jnp.where(ok[:, None], lu - jnp.where(ok, logc, 0.0)[:, None], log_prior)
     shaped = la.reshape((pairs,) + engine.sizes) + engine.log_inv_norm(tables)
     nxt = log_sum_product(engine.forward_plan, tables.log_factors, shaped) + engine.log_mask()
-    return la, logc, nxt.reshape(pairs, -1)
+    return variables_from_log(engine, la.reshape((pairs,) + engine.sizes)), logc, nxt.reshape(pairs, -1)
 
 
 class OnlineResult(NamedTuple):
