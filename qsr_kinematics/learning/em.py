@@ -163,7 +163,8 @@ def estep(spec: ModelSpec, params: Params, source: Callable[[], Iterable[Chunk]]
         n_real = len(chunk.lengths)
         chunk, weights = _pad_batch(chunk, ndev)
         m, lengths, labels = check_inputs(engine, chunk.metrics, chunk.lengths, chunk.labels)
-        host = np.asarray(m)
+        host = np.asarray(m).copy()
+        host[np.arange(host.shape[1])[None, :] >= np.asarray(lengths)[:, None]] = np.nan  # padding has no pattern
         for g, idx in enumerate(engine.group_metric_index):
             seen[g].update(emissions.present_patterns(host[..., idx]))
         patterns = tuple(tuple(sorted(s)) for s in seen)
