@@ -133,9 +133,9 @@ def test_semi_supervised_labels_clamp_in_em():
     assert np.all(np.diff(hist["log_posterior"]) >= -1e-3)
     batch = tracks_to_batch(df, spec.metric_columns, spec.label_sets)
     engine = engine_for(spec)
-    marginals = engine.smooth(model.params, batch.metrics, batch.lengths, batch.labels)
+    marginals = engine.smooth(model.params, batch.metrics, batch.lengths, batch.labels).marginals
     clamped = 0
-    for v, marg in enumerate(marginals):
+    for v, marg in enumerate(marginals[name] for name in spec.variable_names):
         lab = batch.labels[..., v]
         on = lab >= 0
         clamped += on.sum()

@@ -204,7 +204,9 @@ def _log_dirichlet_rows(table, mask, a: float):
         if len(cols) == 1:
             continue  # a one-point support: density 1
         x = x / jnp.sum(x, -1, keepdims=True)
-        total = total + jnp.sum(dist.Dirichlet(jnp.full(x.shape, 1.0 + a)).log_prob(x))
+        # no support check: a float32 row renormalised over 27 entries can miss numpyro's simplex tolerance by
+        # rounding alone, which read as -inf (and stopped EM) although every entry is positive
+        total = total + jnp.sum(dist.Dirichlet(jnp.full(x.shape, 1.0 + a), validate_args=False).log_prob(x))
     return total
 
 
