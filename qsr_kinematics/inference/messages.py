@@ -120,6 +120,17 @@ def _divide(x, s):
     return x * jnp.exp(-jnp.log(s))
 
 
+def lost_mass(engine: Engine, s, pred, support=None):
+    """[B] bool: a step's normaliser s [B], or the prediction pred [*carry] of a state the chain can reach,
+    fell below UNDERFLOW. support [*carry] in {0, 1}: the reachable states; None: every allowed state (no CPT
+    entry is an exact zero). Shared by the batch passes and the online step."""
+    if support is None:
+        low = pred if engine.state_mask is None else jnp.where(engine.states_in_carry(engine.state_mask) > 0,
+                                                                pred, 1.0)
+        return (s < UNDERFLOW) | (jnp.min(low, axis=engine.state_axes) < UNDERFLOW)
+    return (s < UNDERFLOW) | (jnp.max(jnp.where(pred < UNDERFLOW, support, 0.0), axis=engine.state_axes) > 0)
+
+
 # ---- forward -------------------------------------------------------------------------------------------
 def forward_linear(engine: Engine, tables: Tables, metrics_tb, valid_tb, labels_tb, keep: str):
     """Filter in linear space. keep: "none", "variables" or "joint" (the alphas [T, *carry]).
@@ -138,13 +149,6 @@ def forward_linear(engine: Engine, tables: Tables, metrics_tb, valid_tb, labels_
     allowed = jnp.ones_like(init) if engine.state_mask is None else \
         jnp.broadcast_to(engine.states_in_carry(engine.state_mask), init.shape)
 
-    def lost_mass(s, pred, support):
-        """[B] bool: the step's normaliser, or a reachable state's prediction, fell below UNDERFLOW."""
-        if support is None:  # every allowed state is reachable: no CPT entry is an exact zero
-            low = pred if engine.state_mask is None else jnp.where(allowed > 0, pred, 1.0)
-            return (s < UNDERFLOW) | (jnp.min(low, axis=engine.state_axes) < UNDERFLOW)
-        return (s < UNDERFLOW) | (jnp.max(jnp.where(pred < UNDERFLOW, support, 0.0), axis=engine.state_axes) > 0)
-
     def step(carry, xs, track_support: bool):
         prior, alpha_prev, support = carry
         le, shift, valid = xs
@@ -155,7 +159,7 @@ def forward_linear(engine: Engine, tables: Tables, metrics_tb, valid_tb, labels_
         pred = engine.predict(tables, alpha)
         if track_support:
             support = engine.reachable(tables, support * (le > -jnp.inf).astype(u.dtype))
-        lost = lost_mass(s, pred, support if track_support else None)
+        lost = lost_mass(engine, s, pred, support if track_support else None)
         kept = {"none": None, "variables": variables_in_carry(engine, alpha), "joint": alpha}[keep]
         return (pred, alpha, support), (kept, logc, jnp.any(lost & valid))
 

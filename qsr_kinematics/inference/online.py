@@ -31,7 +31,7 @@ from ..errors import QSRKError
 from ..params import Params
 from .engine import Engine, Tables, engine_for
 from .factored import log_sum_product, safe_log, safe_logsumexp
-from .messages import UNDERFLOW, _divide, _positive, variables_from_log, variables_in_carry
+from .messages import UNDERFLOW, _divide, _positive, lost_mass, variables_from_log, variables_in_carry
 
 
 class OnlineState(NamedTuple):
@@ -132,10 +132,9 @@ def _linear_step(engine: Engine, tables: Tables, log_prior, le):
     alpha = _divide(u, engine.per_sequence(_positive(s)))
     pred = engine.predict(tables, alpha)
     exact_support = engine.to_carry(jnp.isfinite(log_prior).reshape(shape).astype(u.dtype))
-    allowed = jnp.ones_like(u) if engine.state_mask is None else \
-        jnp.broadcast_to(engine.states_in_carry(engine.state_mask), u.shape)
-    support = jax.lax.cond(tables.has_zeros, lambda: engine.reachable(tables, exact_support), lambda: allowed)
-    lost = flushed | (s < UNDERFLOW) | (jnp.max(jnp.where(pred < UNDERFLOW, support, 0.0), axis=engine.state_axes) > 0)
+    lost = flushed | jax.lax.cond(tables.has_zeros,
+                                  lambda: lost_mass(engine, s, pred, engine.reachable(tables, exact_support)),
+                                  lambda: lost_mass(engine, s, pred))
     logc = jnp.log(_positive(s)) + shift + top
     return (variables_in_carry(engine, alpha), logc, safe_log(engine.from_carry(pred)).reshape(pairs, -1)), lost
 
