@@ -2,8 +2,12 @@
 
 initial:      joint spec -> ([n_1, ..., n_V],); independent -> ([n_1], ..., [n_V])
 transitions:  per variable v, [*parent sizes (in spec order), n_v], each row sums to 1 over the last axis
-observations: per group g, Gaussian(mean [*given sizes, d_g], cov) with cov by kind:
-              full [*given, d, d], diag [*given, d], tied [d, d], spherical [*given]
+observations: per group g, by the group's kind (cov by covariance kind: full [*c, d, d], diag [*c, d],
+              tied [d, d], spherical [*c], with c the configuration shape):
+              gaussian   Gaussian(mean [*given, d], cov)                       c = given sizes
+              student_t  StudentT(mean [*given, d], cov, dof [*given])
+              mixture    Mixture(weights [*given, K], mean [*given, K, d], cov)  c = given sizes + (K,)
+              threshold  Threshold(boundaries [n_b], sigma [], tails [2])
 """
 
 from __future__ import annotations
@@ -16,7 +20,7 @@ import numpy as np
 from .errors import QSRKError
 from .spec import ModelSpec, initial_zero_masks, state_zero_mask, transition_zero_masks
 
-__all__ = ["Gaussian", "Params", "cov_shape", "full_covariance", "group_config_shape", "initial_shapes",
+__all__ = ["Gaussian", "Mixture", "Params", "StudentT", "Threshold", "cov_shape", "group_shapes", "full_covariance", "group_config_shape", "initial_shapes",
            "initial_zero_masks", "state_zero_mask", "transition_shape", "transition_zero_masks", "validate_params"]
 
 
@@ -25,6 +29,37 @@ class Gaussian(NamedTuple):
 
     mean: jnp.ndarray
     cov: jnp.ndarray
+
+
+class StudentT(NamedTuple):
+    """A multivariate Student-t per configuration: location mean [*given, d], scale matrix cov (by covariance
+    kind), degrees of freedom dof [*given] (> 0)."""
+
+    mean: jnp.ndarray
+    cov: jnp.ndarray
+    dof: jnp.ndarray
+
+
+class Mixture(NamedTuple):
+    """A K-component Gaussian mixture per configuration: weights [*given, K] (rows sum to 1), component means
+    [*given, K, d] and covariances (by covariance kind, configurations [*given, K])."""
+
+    weights: jnp.ndarray
+    mean: jnp.ndarray
+    cov: jnp.ndarray
+
+
+class Threshold(NamedTuple):
+    """The noisy-threshold density of one metric given a variable (inference/kinds.py): the intervals'
+    boundaries [n_b] (increasing), the metric's noise sigma [] (> 0) and the mean excess beyond the outer
+    boundaries of the noise-free metric on the two open intervals, tails [2] = (below b_1, above b_n), > 0."""
+
+    boundaries: jnp.ndarray
+    sigma: jnp.ndarray
+    tails: jnp.ndarray
+
+
+GROUP_TYPES = {"gaussian": Gaussian, "student_t": StudentT, "mixture": Mixture, "threshold": Threshold}
 
 
 class Params(NamedTuple):
@@ -50,10 +85,31 @@ def group_config_shape(spec: ModelSpec, g: int) -> tuple[int, ...]:
     return tuple(len(spec.variable(x).labels) for x in spec.observations[g].given)
 
 
+def component_shape(spec: ModelSpec, g: int) -> tuple[int, ...]:
+    """The shape of a group's Gaussian components: its configurations, and K for a mixture."""
+    group = spec.observations[g]
+    cfg = group_config_shape(spec, g)
+    return cfg + (group.components,) if group.kind == "mixture" else cfg
+
+
 def cov_shape(spec: ModelSpec, g: int) -> tuple[int, ...]:
     group = spec.observations[g]
-    d, cfg = len(group.metrics), group_config_shape(spec, g)
+    d, cfg = len(group.metrics), component_shape(spec, g)
     return {"full": cfg + (d, d), "diag": cfg + (d,), "tied": (d, d), "spherical": cfg}[group.covariance]
+
+
+def group_shapes(spec: ModelSpec, g: int) -> dict[str, tuple[int, ...]]:
+    """The shape of each array of group g's parameters, by field name of its kind's NamedTuple."""
+    group = spec.observations[g]
+    d, cfg = len(group.metrics), group_config_shape(spec, g)
+    if group.kind == "threshold":
+        return {"boundaries": (len(group.rule.boundaries),), "sigma": (), "tails": (2,)}
+    shapes = {"mean": component_shape(spec, g) + (d,), "cov": cov_shape(spec, g)}
+    if group.kind == "student_t":
+        shapes["dof"] = cfg
+    if group.kind == "mixture":
+        shapes = {"weights": cfg + (group.components,), **shapes}
+    return shapes
 
 
 def full_covariance(kind: str, cov: jnp.ndarray, config_shape: tuple[int, ...], d: int) -> jnp.ndarray:
@@ -120,9 +176,37 @@ def validate_params(spec: ModelSpec, params: Params, source: str = "params") -> 
                         f"got {len(params.observations)}")
     for g, gp in enumerate(params.observations):
         group = spec.observations[g]
-        check(gp.mean, group_config_shape(spec, g) + (len(group.metrics),), f"observations[{group.name}].mean")
-        c = check(gp.cov, cov_shape(spec, g), f"observations[{group.name}].cov")
-        full = np.asarray(full_covariance(group.covariance, jnp.asarray(c), group_config_shape(spec, g),
-                                          len(group.metrics)))
-        if np.any(np.linalg.eigvalsh(full.reshape(-1, *full.shape[-2:])) <= 0):
-            raise QSRKError(f"{source}.observations[{group.name}].cov: expected positive definite covariances")
+        where = f"observations[{group.name}]"
+        kind_type = GROUP_TYPES[group.kind]
+        if not isinstance(gp, tuple) or len(gp) != len(kind_type._fields):
+            raise QSRKError(f"{source}.{where}: expected {kind_type.__name__}({', '.join(kind_type._fields)}) for a "
+                            f"{group.kind} group, got {type(gp).__name__}")
+        arrays = {name: check(a, shape, f"{where}.{name}")
+                  for (name, shape), a in zip(group_shapes(spec, g).items(), gp, strict=True)}
+        if "cov" in arrays:
+            full = np.asarray(full_covariance(group.covariance, jnp.asarray(arrays["cov"]), component_shape(spec, g),
+                                              len(group.metrics)))
+            if np.any(np.linalg.eigvalsh(full.reshape(-1, *full.shape[-2:])) <= 0):
+                raise QSRKError(f"{source}.{where}.cov: expected positive definite covariances")
+        if group.kind == "student_t":
+            dof = arrays["dof"]
+            if np.any(dof <= 0):
+                raise QSRKError(f"{source}.{where}.dof: expected degrees of freedom > 0, got min {dof.min():.6g}")
+            if group.dof is not None and np.any(np.abs(dof - group.dof) > 1e-6 * group.dof):
+                raise QSRKError(f"{source}.{where}.dof: the spec fixes dof = {group.dof}, got {np.unique(dof)[:5]}")
+        if group.kind == "mixture":
+            w = arrays["weights"]
+            if np.any(w < 0) or np.max(np.abs(w.sum(-1) - 1)) > 1e-3:
+                raise QSRKError(f"{source}.{where}.weights: expected rows of non-negative weights summing to 1, "
+                                f"got row sums in [{w.sum(-1).min():.6g}, {w.sum(-1).max():.6g}]")
+        if group.kind == "threshold":
+            b, sigma, tails = arrays["boundaries"], arrays["sigma"], arrays["tails"]
+            if np.any(np.diff(b) <= 0):
+                raise QSRKError(f"{source}.{where}.boundaries: expected strictly increasing values, got {list(b)}")
+            if not group.fit_boundaries and np.any(np.abs(b - np.asarray(group.rule.boundaries)) >
+                                                   1e-6 * (1 + np.abs(b))):
+                raise QSRKError(f"{source}.{where}.boundaries: the spec fixes them at {list(group.rule.boundaries)}"
+                                f" (fit_boundaries false), got {list(b)}")
+            if not sigma > 0 or np.any(tails <= 0):
+                raise QSRKError(f"{source}.{where}: expected sigma > 0 and tails > 0, got sigma {float(sigma):.6g}, "
+                                f"tails {list(tails)}")

@@ -37,7 +37,10 @@ from .calculi import QDC_BOUNDARIES, QTC_SYMBOLS
 from .errors import QSRKError
 from .params import (
     Gaussian,
+    Mixture,
     Params,
+    StudentT,
+    Threshold,
     full_covariance,
     group_config_shape,
     initial_shapes,
@@ -236,6 +239,9 @@ def random_params(spec: ModelSpec, seed: int = 0) -> Params:
         transitions.append(table.astype(np.float32))
     observations = []
     for g, group in enumerate(spec.observations):
+        if group.kind == "threshold":
+            observations.append(_random_threshold(group, rng))
+            continue
         cfg_shape = group_config_shape(spec, g)
         given = tuple(spec.index(x) for x in group.given)
         d = len(group.metrics)
@@ -250,8 +256,69 @@ def random_params(spec: ModelSpec, seed: int = 0) -> Params:
             full = np.stack([_random_cov(rng, s) for s in spread.reshape(n_cfg, d)]).reshape(cfg_shape + (d, d))
             cov = {"full": full, "diag": np.diagonal(full, axis1=-2, axis2=-1),
                    "spherical": np.mean(np.diagonal(full, axis1=-2, axis2=-1), axis=-1)}[group.covariance]
-        observations.append(Gaussian(mean.astype(np.float32), np.asarray(cov, dtype=np.float32)))
+        observations.append(_of_kind(group, mean, np.asarray(cov), rng))
     return Params(tuple(initial), tuple(transitions), tuple(observations))
+
+
+def _random_threshold(group, rng) -> Threshold:
+    """The rule's boundaries; noise a tenth and tails twice the typical interval width (x U(0.8, 1.25))."""
+    b = np.asarray(group.rule.boundaries, dtype=np.float64)
+    width = float(np.mean(np.diff(b))) if len(b) > 1 else max(abs(float(b[0])), 1.0)
+    jitter = rng.uniform(0.8, 1.25, size=3)
+    return Threshold(b.astype(np.float32), np.float32(0.1 * width * jitter[0]),
+                     (2.0 * width * jitter[1:]).astype(np.float32))
+
+
+def _of_kind(group, mean: np.ndarray, cov: np.ndarray, rng):
+    """A group's parameters of its kind around one Gaussian per configuration (mean [*cfg, d], cov by kind):
+    student_t: dof the spec's or U(3, 10); mixture: K components around the Gaussian, each with half its
+    spread along a random direction and weights ~ Dirichlet(2)."""
+    f32 = np.float32
+    if group.kind == "gaussian":
+        return Gaussian(mean.astype(f32), cov.astype(f32))
+    cfg = mean.shape[:-1]
+    if group.kind == "student_t":
+        dof = np.full(cfg, group.dof) if group.dof is not None else rng.uniform(3.0, 10.0, size=cfg)
+        return StudentT(mean.astype(f32), cov.astype(f32), dof.astype(f32))
+    k, d = group.components, mean.shape[-1]
+    full = np.asarray(full_covariance(group.covariance, cov, cfg, d))
+    std = np.sqrt(np.diagonal(full, axis1=-2, axis2=-1))  # [*cfg, d]
+    means = mean[..., None, :] + rng.normal(size=cfg + (k, d)) * std[..., None, :]
+    if group.covariance == "tied":
+        comp_cov = cov * 0.5
+    else:
+        comp_cov = np.broadcast_to(np.expand_dims(cov, len(cfg)), cfg + (k,) + cov.shape[len(cfg):]) * 0.5
+    weights = rng.dirichlet(np.full(k, 2.0), size=cfg)
+    return Mixture(weights.astype(f32), means.astype(f32), np.ascontiguousarray(comp_cov).astype(f32))
+
+
+def draw_group(spec: ModelSpec, g: int, gp, config: np.ndarray, rng) -> np.ndarray:
+    """Metrics of group g [N, d] drawn given its configurations config [N, n_given] (label indices)."""
+    group = spec.observations[g]
+    n, d = config.shape[0], len(group.metrics)
+    cfg = tuple(config.T)
+    if group.kind == "threshold":
+        b, sigma, tails = (np.asarray(a, np.float64) for a in gp)
+        interval = group.rule.interval_of_labels(spec.variable(group.given[0]).labels)[config[:, 0]]
+        edges = np.concatenate([[b[0]], b, [b[-1]]])
+        u = edges[interval] + rng.random(n) * (edges[interval + 1] - edges[interval])
+        u = np.where(interval == 0, b[0] - rng.exponential(tails[0], n), u)
+        u = np.where(interval == len(b), b[-1] + rng.exponential(tails[1], n), u)
+        return (u + sigma * rng.normal(size=n))[:, None]
+    comp = group_config_shape(spec, g)
+    mean = np.asarray(gp.mean, dtype=np.float64)
+    if group.kind == "mixture":
+        comp = comp + (group.components,)
+        w = np.asarray(gp.weights, np.float64)[cfg]
+        k = _categorical(np.random.default_rng(rng.integers(2**32)), w / w.sum(-1, keepdims=True))
+        cfg = cfg + (k,)
+    full = np.asarray(full_covariance(group.covariance, np.asarray(gp.cov), comp, d), dtype=np.float64)
+    chol = np.linalg.cholesky(full)[cfg] if full.ndim > 2 else np.linalg.cholesky(full)
+    x = mean[cfg] + np.einsum("...ij,...j->...i", chol, rng.normal(size=(n, d)))
+    if group.kind == "student_t":  # a Gaussian scaled by sqrt(nu / chi2_nu)
+        nu = np.asarray(gp.dof, np.float64)[cfg]
+        x = mean[cfg] + (x - mean[cfg]) * np.sqrt(nu / rng.chisquare(nu))[:, None]
+    return x
 
 
 def _categorical(rng, probs: np.ndarray) -> np.ndarray:
@@ -265,7 +332,7 @@ def sample(spec: ModelSpec, params: Params, num_sequences: int, num_steps: int, 
            max_rejections: int = 100):
     """Draw labelled sequences: (labels [B, T, V] int32, metrics [B, T, M] float32, columns M).
 
-    Ancestral sampling: z_1 ~ initial, z_t ~ prod_v T_v, m_t | z_t from the groups' Gaussians. Joint states
+    Ancestral sampling: z_1 ~ initial, z_t ~ prod_v T_v, m_t | z_t from the groups' densities (draw_group). Joint states
     declared impossible (state_zeros) are redrawn, i.e. each step samples the renormalised allowed chain.
     Every metric must belong to one group only (a product of groups over one metric is not generative).
     """
@@ -322,14 +389,8 @@ def sample(spec: ModelSpec, params: Params, num_sequences: int, num_steps: int, 
     metrics = np.zeros((b, num_steps, len(columns)), dtype=np.float32)
     for g, group in enumerate(spec.observations):
         given = [spec.index(x) for x in group.given]
-        d = len(group.metrics)
-        cfg = tuple(labels[..., v] for v in given)
-        mean = np.asarray(params.observations[g].mean, dtype=np.float64)[cfg]
-        cov = np.asarray(full_covariance(group.covariance, np.asarray(params.observations[g].cov),
-                                         group_config_shape(spec, g), d), dtype=np.float64)
-        chol = np.linalg.cholesky(cov)[cfg] if cov.ndim > 2 else np.linalg.cholesky(cov)
-        noise = rng.normal(size=(b, num_steps, d))
-        x = mean + np.einsum("...ij,...j->...i", chol, noise)
+        x = draw_group(spec, g, params.observations[g], labels[..., given].reshape(-1, len(given)), rng)
+        x = x.reshape(b, num_steps, -1)
         for i, m in enumerate(group.metrics):
             metrics[..., columns.index(m)] = x[..., i]
     return labels, metrics, columns

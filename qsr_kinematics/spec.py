@@ -3,7 +3,10 @@
 A spec is plain data (frozen dataclasses), serialisable to and from JSON. The joint hidden state is the tuple
 of all variables, laid out as an array [n_1, ..., n_V] in declaration order (flattened in C order, K states).
 The transition factorises over the spec's parent sets: p(z' | z) = prod_v p(z'_v | z_pa(v)).
-Each observation group is a Gaussian over some metric columns given some of the variables.
+Each observation group is a density over some metric columns given some of the variables, of one kind:
+"gaussian" (one Gaussian per configuration), "student_t" (a multivariate Student-t per configuration),
+"mixture" (a K-component Gaussian mixture per configuration) or "threshold" (one metric given one variable
+whose labels are intervals of it, rules.ThresholdRule; the noisy-threshold density of inference/kinds.py).
 """
 
 from __future__ import annotations
@@ -15,10 +18,12 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from .calculi import METRICS, QDC_LABELS, QTC27, RCC5
+from .calculi import METRICS, QDC_BOUNDARIES, QDC_LABELS, QTC27, QTC_SYMBOLS, RCC5, Thresholds
 from .errors import QSRKError
+from .rules import ThresholdRule
 
 COVARIANCE_KINDS = ("full", "diag", "tied", "spherical")
+OBSERVATION_KINDS = ("gaussian", "student_t", "mixture", "threshold")
 INITIAL_KINDS = ("joint", "independent")
 DEFAULT_MAX_JOINT_STATES = 20000
 SPEC_FORMAT = 1
@@ -36,12 +41,65 @@ class Variable:
 
 @dataclass(frozen=True)
 class ObservationGroup:
-    """m_group(t) | given(t) ~ N(mean[given], cov[given]) over the listed metric columns."""
+    """m_group(t) | given(t) over the listed metric columns, a density of kind `kind` (see module docstring).
+
+    covariance: the Gaussian / Student-t / mixture components' covariance kind. dof: student_t's degrees of
+    freedom, fixed, or None to fit them. components: mixture's K. rule: threshold's intervals (its metric is
+    the group's one metric, its variable the group's one given variable); fit_boundaries: threshold's
+    boundaries are fitted too (else fixed at the rule's).
+    """
 
     name: str
     metrics: tuple[str, ...]
     given: tuple[str, ...]
     covariance: str = "full"
+    kind: str = "gaussian"
+    dof: float | None = None
+    components: int = 1
+    rule: ThresholdRule | None = None
+    fit_boundaries: bool = False
+
+    def to_dict(self) -> dict:
+        """The JSON form: only the fields of the group's kind (a Gaussian group reads as before kinds)."""
+        d = {"name": self.name, "metrics": list(self.metrics), "given": list(self.given)}
+        if self.kind != "threshold":
+            d["covariance"] = self.covariance
+        if self.kind != "gaussian":
+            d["kind"] = self.kind
+        if self.kind == "student_t":
+            d["dof"] = self.dof
+        if self.kind == "mixture":
+            d["components"] = self.components
+        if self.kind == "threshold":
+            rule = self.rule.to_dict()
+            d.update({k: rule[k] for k in ("boundaries", "intervals")})
+            if self.rule.component is not None:
+                d["component"] = self.rule.component
+            d["fit_boundaries"] = self.fit_boundaries
+        return d
+
+
+def threshold_group(variable: Variable, metric: str, boundaries: Sequence[float] | None = None,
+                    intervals: Sequence | None = None, component: int | None = None, name: str | None = None,
+                    fit_boundaries: bool = False) -> ObservationGroup:
+    """A noisy-threshold group: `metric` given `variable`, whose labels (or label symbol `component`) are the
+    intervals of `metric` cut at `boundaries`. Defaults from the calculi: QDC's boundaries for QDC labels;
+    for a QTC symbol the dead zone [-0.05, 0.05] m/s with intervals "-", "0", "+"; intervals otherwise the
+    variable's labels in order."""
+    if intervals is None:
+        intervals = QTC_SYMBOLS if component is not None else variable.labels
+    if boundaries is None:
+        if component is not None and tuple(intervals) == QTC_SYMBOLS:
+            boundaries = (-Thresholds.qtc_dead_zone, Thresholds.qtc_dead_zone)
+        elif component is None and tuple(variable.labels) == QDC_LABELS:
+            boundaries = QDC_BOUNDARIES
+        else:
+            raise QSRKError(f"threshold group for {variable.name} on {metric}: expected boundaries (no calculus "
+                            f"default for labels {list(variable.labels)[:6]})")
+    rule = ThresholdRule(metric, tuple(boundaries), tuple(intervals), component)
+    suffix = f"{component}" if component is not None else ""
+    return ObservationGroup(name or f"{variable.name}{suffix}_{metric}", (metric,), (variable.name,),
+                            kind="threshold", rule=rule, fit_boundaries=fit_boundaries)
 
 
 @dataclass(frozen=True)
@@ -111,6 +169,7 @@ class ModelSpec:
     # -- JSON -------------------------------------------------------------------------------------------------
     def to_dict(self) -> dict:
         d = asdict(self)
+        d["observations"] = [g.to_dict() for g in self.observations]
         d["format"] = SPEC_FORMAT
         return d
 
@@ -161,12 +220,7 @@ def spec_from_dict(d: Mapping) -> ModelSpec:
         _require_keys(v, where, ["name", "labels", "parents"], ["label_column"])
         variables.append(Variable(v["name"], _str_tuple(v["labels"], f"{where}.labels"),
                                   _str_tuple(v["parents"], f"{where}.parents"), v.get("label_column")))
-    groups = []
-    for i, g in enumerate(d["observations"]):
-        where = f"spec.observations[{i}]"
-        _require_keys(g, where, ["name", "metrics", "given"], ["covariance"])
-        groups.append(ObservationGroup(g["name"], _str_tuple(g["metrics"], f"{where}.metrics"),
-                                       _str_tuple(g["given"], f"{where}.given"), g.get("covariance", "full")))
+    groups = [_group_from_dict(g, f"spec.observations[{i}]", variables) for i, g in enumerate(d["observations"])]
     tzeros = []
     for i, z in enumerate(d.get("transition_zeros", ())):
         _require_keys(z, f"spec.transition_zeros[{i}]", ["variable", "to"], ["when"])
@@ -177,6 +231,61 @@ def spec_from_dict(d: Mapping) -> ModelSpec:
         szeros.append(StateZero(dict(z["state"])))
     return ModelSpec(d["name"], tuple(variables), tuple(groups), d.get("initial", "joint"), tuple(tzeros),
                      tuple(szeros), int(d.get("max_joint_states", DEFAULT_MAX_JOINT_STATES)))
+
+
+def _group_from_dict(g: Mapping, where: str, variables: Sequence[Variable]) -> ObservationGroup:
+    """One observation group from JSON. A threshold group may be written {"kind": "threshold", "metric": m,
+    "variable": v, "boundaries": [...], "intervals": [...], "component": c} (see threshold_group's defaults)."""
+    if not isinstance(g, Mapping):
+        raise QSRKError(f"{where}: expected an object, got {type(g).__name__}")
+    kind = g.get("kind", "gaussian")
+    if kind not in OBSERVATION_KINDS:
+        raise QSRKError(f"{where}.kind: expected one of {list(OBSERVATION_KINDS)}, got {kind!r}")
+    if kind == "threshold":
+        _require_keys(g, where, ["kind"], ["name", "metric", "metrics", "variable", "given", "boundaries",
+                                           "intervals", "component", "fit_boundaries"])
+        metric = g.get("metric", None)
+        if metric is None:
+            metrics = _str_tuple(g.get("metrics", ()), f"{where}.metrics")
+            if len(metrics) != 1:
+                raise QSRKError(f"{where}.metric: a threshold group observes one metric, got {list(metrics)}")
+            metric = metrics[0]
+        var = g.get("variable", None)
+        if var is None:
+            given = _str_tuple(g.get("given", ()), f"{where}.given")
+            if len(given) != 1:
+                raise QSRKError(f"{where}.variable: a threshold group is given one variable, got {list(given)}")
+            var = given[0]
+        named = [v for v in variables if v.name == var]
+        if not named:
+            raise QSRKError(f"{where}.variable: {var!r} is not a declared variable; declared: "
+                            f"{[v.name for v in variables]}")
+        if not isinstance(metric, str):
+            raise QSRKError(f"{where}.metric: expected a metric column name, got {metric!r}")
+        b = g.get("boundaries")
+        if b is not None and (isinstance(b, str) or not isinstance(b, Sequence) or not all(
+                isinstance(x, int | float) and not isinstance(x, bool) for x in b)):
+            raise QSRKError(f"{where}.boundaries: expected a list of numbers, got {b!r}")
+        iv = g.get("intervals")
+        if iv is not None and (isinstance(iv, str) or not isinstance(iv, Sequence)):
+            raise QSRKError(f"{where}.intervals: expected a list of labels, got {iv!r}")
+        fb = g.get("fit_boundaries", False)
+        if not isinstance(fb, bool):
+            raise QSRKError(f"{where}.fit_boundaries: expected true or false, got {fb!r}")
+        try:
+            return threshold_group(named[0], metric, b, iv, g.get("component"), g.get("name"), fb)
+        except QSRKError as exc:
+            raise QSRKError(f"{where}: {exc}") from None
+    _require_keys(g, where, ["name", "metrics", "given"], ["covariance", "kind", "dof", "components"])
+    dof = g.get("dof")
+    if dof is not None and (isinstance(dof, bool) or not isinstance(dof, int | float)):
+        raise QSRKError(f"{where}.dof: expected a number > 0 or null (fitted), got {dof!r}")
+    components = g.get("components", 1)
+    if isinstance(components, bool) or not isinstance(components, int):
+        raise QSRKError(f"{where}.components: expected an integer >= 1, got {components!r}")
+    return ObservationGroup(g["name"], _str_tuple(g["metrics"], f"{where}.metrics"),
+                            _str_tuple(g["given"], f"{where}.given"), g.get("covariance", "full"), kind,
+                            None if dof is None else float(dof), components)
 
 
 def validate_spec(spec: ModelSpec) -> None:
@@ -243,6 +352,24 @@ def validate_spec(spec: ModelSpec) -> None:
             raise QSRKError(f"{where}.given: a variable is listed twice in {list(g.given)}")
         if g.covariance not in COVARIANCE_KINDS:
             raise QSRKError(f"{where}.covariance: expected one of {list(COVARIANCE_KINDS)}, got {g.covariance!r}")
+        if g.kind not in OBSERVATION_KINDS:
+            raise QSRKError(f"{where}.kind: expected one of {list(OBSERVATION_KINDS)}, got {g.kind!r}")
+        if g.kind == "student_t" and g.dof is not None and not (math.isfinite(g.dof) and g.dof > 0):
+            raise QSRKError(f"{where}.dof: expected a number > 0 or null (fitted), got {g.dof!r}")
+        if g.kind == "mixture" and not (isinstance(g.components, int) and g.components >= 1):
+            raise QSRKError(f"{where}.components: expected an integer >= 1, got {g.components!r}")
+        if g.kind == "threshold":
+            if len(g.metrics) != 1 or len(g.given) != 1:
+                raise QSRKError(f"{where}: a threshold group observes one metric given one variable, got metrics "
+                                f"{list(g.metrics)} given {list(g.given)}")
+            if g.rule is None or g.rule.metric != g.metrics[0]:
+                raise QSRKError(f"{where}.rule: expected a ThresholdRule on {g.metrics[0]!r}, got {g.rule!r}")
+            if not g.rule.boundaries:
+                raise QSRKError(f"{where}.boundaries: expected at least one boundary, got none")
+            if g.given[0] in names:
+                g.rule.validate(where, spec.variables[names.index(g.given[0])].labels)
+        elif g.rule is not None:
+            raise QSRKError(f"{where}.rule: only threshold groups have a rule (kind {g.kind!r})")
         if len(g.metrics) > 16:
             raise QSRKError(f"{where}.metrics: at most 16 metrics per group (missingness patterns), got "
                             f"{len(g.metrics)}")

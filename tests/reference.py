@@ -7,7 +7,9 @@ the observed metrics. Only for small specs (K up to a few hundred).
 import itertools
 
 import numpy as np
-from scipy.stats import multivariate_normal
+from scipy import integrate
+from scipy.special import logsumexp
+from scipy.stats import multivariate_normal, multivariate_t, norm
 
 
 def dense_model(spec, params):
@@ -47,8 +49,63 @@ def full_cov(kind, cov, d):
     return np.eye(d) * cov[..., None, None]
 
 
+def threshold_logpdf(m, boundaries, sigma, tails, interval):
+    """log int_I p(u | I) N(m; u, sigma^2) du by numerical quadrature (scipy.integrate.quad, float64), the
+    integrand scaled by its value near its peak u* so that points far from the interval stay in range."""
+    b = np.asarray(boundaries, float)
+    sigma = float(sigma)
+    if interval == 0:
+        s = float(tails[0])
+        lo, hi = b[0] - 80 * s - 80 * sigma, b[0]
+        log_dens = lambda u: -(b[0] - u) / s - np.log(s)  # noqa: E731
+        peak = m + sigma**2 / s
+    elif interval == len(b):
+        s = float(tails[1])
+        lo, hi = b[-1], b[-1] + 80 * s + 80 * sigma
+        log_dens = lambda u: -(u - b[-1]) / s - np.log(s)  # noqa: E731
+        peak = m - sigma**2 / s
+    else:
+        lo, hi = b[interval - 1], b[interval]
+        log_dens = lambda u: -np.log(hi - lo)  # noqa: E731
+        peak = m
+    peak = min(max(peak, lo), hi)
+
+    def log_f(u):
+        return log_dens(u) + norm.logpdf(m, u, sigma)
+
+    top = log_f(peak)
+    a, c = max(lo, peak - 40 * sigma), min(hi, peak + 40 * sigma)
+    val, _ = integrate.quad(lambda u: np.exp(log_f(u) - top), a, c, points=[peak] if a < peak < c else None,
+                            limit=400, epsabs=0, epsrel=1e-10)
+    return top + np.log(val)
+
+
+def _group_logpdf(group, gp, cfg, xo, o):
+    """One configuration's log-density of the observed columns o of rows xo [N, |o|] (scipy)."""
+    d = len(group.metrics)
+    if group.kind == "threshold":
+        raise AssertionError("threshold groups are scored elementwise")
+    mean = np.asarray(gp.mean, dtype=float)
+    if group.kind == "mixture":
+        cov = full_cov(group.covariance, gp.cov, d)
+        w = np.asarray(gp.weights, float)[cfg]
+        parts = []
+        for k in range(group.components):
+            c = cov if group.covariance == "tied" else cov[cfg + (k,)]
+            parts.append(np.log(w[k]) + np.atleast_1d(multivariate_normal.logpdf(xo, mean[cfg + (k,)][o],
+                                                                                  c[np.ix_(o, o)])))
+        return logsumexp(np.stack(parts), axis=0)
+    cov = full_cov(group.covariance, gp.cov, d)
+    c = cov if group.covariance == "tied" else cov[cfg]
+    if group.kind == "student_t":
+        nu = float(np.asarray(gp.dof, float)[cfg])
+        return np.atleast_1d(multivariate_t.logpdf(xo, mean[cfg][o], c[np.ix_(o, o)], df=nu))
+    return np.atleast_1d(multivariate_normal.logpdf(xo, mean[cfg][o], c[np.ix_(o, o)]))
+
+
 def emission_loglik(spec, params, states, x):
-    """x [T, M] (NaN missing) -> [T, K]: scipy's log-density of each group's observed metrics, per state.
+    """x [T, M] (NaN missing) -> [T, K]: scipy's log-density of each group's observed metrics, per state
+    (threshold groups: numerical integration, threshold_logpdf).
 
     Rows are grouped by missingness pattern, so long fully observed sequences stay cheap.
     """
@@ -57,10 +114,20 @@ def emission_loglik(spec, params, states, x):
     for g, group in enumerate(spec.observations):
         idx = [cols.index(m) for m in group.metrics]
         given = [spec.index(n) for n in group.given]
-        d = len(idx)
-        mean = np.asarray(params.observations[g].mean, dtype=float)
-        cov = full_cov(group.covariance, params.observations[g].cov, d)
+        gp = params.observations[g]
         xg = x[:, idx]
+        if group.kind == "threshold":
+            interval = group.rule.interval_of_labels(spec.variable(group.given[0]).labels)
+            table = {}
+            for t in np.flatnonzero(~np.isnan(xg[:, 0])):
+                for lab in range(len(interval)):
+                    table[t, lab] = threshold_logpdf(float(xg[t, 0]), gp.boundaries, gp.sigma, gp.tails,
+                                                     int(interval[lab]))
+            for (t, lab), v in table.items():
+                for i, z in enumerate(states):
+                    if z[given[0]] == lab:
+                        out[t, i] += v
+            continue
         observed = ~np.isnan(xg)
         for pattern in {tuple(row) for row in observed}:
             o = np.array(pattern)
@@ -71,9 +138,7 @@ def emission_loglik(spec, params, states, x):
             for i, z in enumerate(states):
                 cfg = tuple(z[u] for u in given)
                 if cfg not in cache:
-                    c = cov if group.covariance == "tied" else cov[cfg]
-                    cache[cfg] = np.atleast_1d(multivariate_normal.logpdf(xg[np.ix_(rows, o)], mean[cfg][o],
-                                                                          c[np.ix_(o, o)]))
+                    cache[cfg] = _group_logpdf(group, gp, cfg, xg[np.ix_(rows, o)], o)
                 out[rows, i] += cache[cfg]
     return out
 

@@ -35,3 +35,25 @@ ALL_SMALL = [
     small_dbn("full"), small_dbn("diag"), small_dbn("tied"), small_dbn("spherical"),
     small_dbn("full", "independent"), small_dbn("full", zeros=True), three_parents(),
 ]
+
+
+def kinds_dbn(covariance="full", dof=None, fit_boundaries=False):
+    """small_dbn's structure with one group of every non-Gaussian kind: a Student-t over (m1, m2) | R, D, a
+    2-component mixture over m4 | Q, noisy thresholds of m3 | Q and of m5 | D."""
+    from qsr_kinematics.spec import threshold_group
+
+    variables = (Variable("R", ("DC", "PO", "PP"), ("R", "Q"), "rcc"),
+                 Variable("Q", ("-", "0", "+"), ("Q",), "qtc"),
+                 Variable("D", ("near", "far"), ("D", "Q"), "qdc"))
+    return ModelSpec(
+        "kinds",
+        variables,
+        (ObservationGroup("contact", ("m1", "m2"), ("R", "D"), covariance, "student_t", dof=dof),
+         ObservationGroup("rate", ("m4",), ("Q",), "diag" if covariance == "full" else covariance, "mixture",
+                          components=2),
+         threshold_group(variables[1], "m3", (-0.05, 0.05), fit_boundaries=fit_boundaries),
+         threshold_group(variables[2], "m5", (1.0,))),
+    )
+
+
+KIND_SPECS = [kinds_dbn("full"), kinds_dbn("diag", dof=4.0), kinds_dbn("spherical", fit_boundaries=True)]

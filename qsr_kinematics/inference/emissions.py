@@ -58,13 +58,15 @@ def _observed_bits(pattern, d: int, dtype):
     return ((jnp.asarray(pattern)[..., None] >> jnp.arange(d)) & 1).astype(dtype)
 
 
-def coefficients(mean: jnp.ndarray, cov: jnp.ndarray, centre: jnp.ndarray, pattern) -> jnp.ndarray:
+def coefficients(mean: jnp.ndarray, cov: jnp.ndarray, centre: jnp.ndarray, pattern, normalised: bool = True,
+                 with_logdet: bool = False):
     """W [..., F, S] with phi(x) @ W = log N(x_o | mean_o, cov_oo) for the observed set o of `pattern` (an int,
     a traced int, or an array of them for [..., F, S]); pattern 0 gives W = 0.
 
     The masked covariance  C = D S D + (I - D)  (D = diag(o)) is block diagonal with S_oo and an identity, so
     one Cholesky gives log det S_oo and inv(S_oo) embedded, for a pattern known only at run time.
-    mean [S, d], cov [S, d, d], centre [d].
+    normalised=False: without -0.5 log det S_oo - 0.5 |o| log 2 pi, i.e. phi @ W = -0.5 (Mahalanobis distance)^2;
+    with_logdet: also return log det S_oo [..., S]. mean [S, d], cov [S, d, d], centre [d].
     """
     s, d = mean.shape
     observed = _observed_bits(pattern, d, mean.dtype)[..., None, :]  # [..., 1, d]
@@ -76,12 +78,15 @@ def coefficients(mean: jnp.ndarray, cov: jnp.ndarray, centre: jnp.ndarray, patte
     mu = mean - centre
     p_mu = jnp.einsum("...sij,sj->...si", prec, mu)
     logdet = 2.0 * jnp.sum(jnp.log(jnp.diagonal(chol, axis1=-2, axis2=-1)), axis=-1)
-    const = -0.5 * jnp.sum(mu * p_mu, axis=-1) - 0.5 * logdet - 0.5 * jnp.sum(observed, -1) * LOG_2PI
+    const = -0.5 * jnp.sum(mu * p_mu, axis=-1)
+    if normalised:
+        const = const - 0.5 * logdet - 0.5 * jnp.sum(observed, -1) * LOG_2PI
     i, j = _pairs(d)
     quad = jnp.where(i == j, -0.5, -1.0) * prec[..., i, j]
     w = jnp.concatenate([const[..., None], p_mu, quad], axis=-1)  # [..., S, F]
     w = w * (jnp.asarray(pattern) > 0).astype(w.dtype)[..., None, None]  # a fully missing group scores 0
-    return jnp.swapaxes(w, -1, -2)
+    w = jnp.swapaxes(w, -1, -2)
+    return (w, logdet) if with_logdet else w
 
 
 def pattern_table(mean: jnp.ndarray, cov: jnp.ndarray, centre: jnp.ndarray) -> jnp.ndarray:
@@ -89,23 +94,18 @@ def pattern_table(mean: jnp.ndarray, cov: jnp.ndarray, centre: jnp.ndarray) -> j
     return coefficients(mean, cov, centre, jnp.arange(2 ** mean.shape[-1]))
 
 
-def loglik_any_pattern(x: jnp.ndarray, centre: jnp.ndarray, mean: jnp.ndarray, cov: jnp.ndarray,
-                       table: jnp.ndarray | None = None, batch_last: bool = False):
-    """log p(x_observed | s) for x [T, B, d] with any missingness: [T, B, S], or [T, S, B] with batch_last.
-
-    Patterns are data, not compile-time constants: for each pattern present (a `lax.cond` skips the absent
-    ones) its coefficients are computed and scored with one matrix product, so a new occlusion pattern never
-    recompiles. With a precomputed `table` ([2^d, F, S], `pattern_table`) small inputs (online steps) gather
-    each row's coefficients instead: work N x F x S whatever the patterns.
-    """
+def any_pattern(x: jnp.ndarray, centre: jnp.ndarray, weights_for, finish=None, batch_last: bool = False):
+    """The per-pattern driver of every quadratic-form density: for x [T, B, d] (NaN = missing), each pattern p
+    present (a `lax.cond` skips the absent ones) gets (W [F, S'], aux) = weights_for(p), the quadratic form
+    q = phi(x) @ W [T, B, S'] ([T, S', B] with batch_last) and the density finish(q, aux, p) [T, B, S] on its
+    rows (finish None: q itself). Rows with nothing observed score 0. Patterns are data: a new occlusion
+    pattern never recompiles."""
     t, b, d = x.shape
     phi = features(x, centre)  # [T, B, F]
     pat = pattern_index(~jnp.isnan(x))  # [T, B]
-    if table is not None and t * b <= 64:
-        ll = jnp.einsum("tbf,tbfs->tbs", phi, table[pat])
-        return jnp.swapaxes(ll, 1, 2) if batch_last else ll
+    finish = finish or (lambda q, aux, p: q)
 
-    def product(w):  # w [F, S]
+    def product(w):  # w [F, S']
         if not batch_last:
             return phi @ w
         return jax.lax.dot_general(jnp.broadcast_to(w.T, (t,) + w.T.shape), phi, (((2,), (2,)), ((0,), (0,))))
@@ -115,14 +115,33 @@ def loglik_any_pattern(x: jnp.ndarray, centre: jnp.ndarray, mean: jnp.ndarray, c
 
     def add_pattern(p, out):
         def score(o):
-            w = table[p] if table is not None else coefficients(mean, cov, centre, p)
-            return jnp.where(sel == p, product(w), o)
+            w, aux = weights_for(p)
+            return jnp.where(sel == p, finish(product(w), aux, p), o)
         return jax.lax.cond(jnp.any(pat == p), score, lambda o: o, out)
 
     # the fully observed pattern is the common case: scored for every row first, the others patched in
-    w_full = table[full] if table is not None else coefficients(mean, cov, centre, full)
-    out = jnp.where(sel == full, product(w_full), 0.0)
+    w_full, aux_full = weights_for(full)
+    out = jnp.where(sel == full, finish(product(w_full), aux_full, full), 0.0)
     return jax.lax.fori_loop(1, full, add_pattern, out)
+
+
+def loglik_any_pattern(x: jnp.ndarray, centre: jnp.ndarray, mean: jnp.ndarray, cov: jnp.ndarray,
+                       table: jnp.ndarray | None = None, batch_last: bool = False):
+    """log N(x_observed | mean_s, cov_s) for x [T, B, d] with any missingness: [T, B, S], or [T, S, B] with
+    batch_last (`any_pattern`: one matrix product per pattern present). With a precomputed `table`
+    ([2^d, F, S], `pattern_table`) small inputs (online steps) gather each row's coefficients instead: work
+    N x F x S whatever the patterns.
+    """
+    t, b, d = x.shape
+    if table is not None and t * b <= 64:
+        phi = features(x, centre)
+        ll = jnp.einsum("tbf,tbfs->tbs", phi, table[pattern_index(~jnp.isnan(x))])
+        return jnp.swapaxes(ll, 1, 2) if batch_last else ll
+
+    def weights_for(p):
+        return (table[p] if table is not None else coefficients(mean, cov, centre, p)), None
+
+    return any_pattern(x, centre, weights_for, batch_last=batch_last)
 
 
 def present_patterns(x: np.ndarray) -> tuple[int, ...]:

@@ -22,9 +22,9 @@ from typing import NamedTuple
 import jax.numpy as jnp
 import numpy as np
 
-from ..params import Params, full_covariance, group_config_shape, state_zero_mask
+from ..params import Params, state_zero_mask
 from ..spec import ModelSpec
-from . import emissions
+from . import kinds
 from .factored import best_carry, make_plan, make_schedule, safe_log, stage_factors, sum_product
 
 
@@ -33,8 +33,7 @@ class Tables(NamedTuple):
 
     factors / back_factors: per stage of the forward / backward plan (linear, arranged for the schedule);
     log_factors / log_back_factors: the same in log space for the canonical-layout log-space passes;
-    emission: per group (centre [d], mean [S, d], cov [S, d, d], all patterns' W [2^d, F, S] or None), the
-    configurations in carry order;
+    emission: per group its kind's table (kinds.group_table), the configurations in carry order;
     initial: p(z_1) in carry layout [1 on the batch axis]; inv_norm: 1 / N(z) in carry layout (or None);
     support_factors: the forward factors of the indicators T > 0 (which states can follow which);
     has_zeros: [] bool, some CPT entry is an exact zero (then reachability must be tracked, see messages).
@@ -75,6 +74,7 @@ class Engine:
             np.array([self.metric_columns.index(m) for m in g.metrics], dtype=np.int32) for g in spec.observations
         )
         self.group_given_index = tuple(tuple(spec.index(x) for x in g.given) for g in spec.observations)
+        self.label_intervals = tuple(kinds.label_intervals(spec, g) for g in range(len(spec.observations)))
         self.state_mask = state_zero_mask(spec).reshape(-1) if spec.state_zeros else None
 
     def __repr__(self) -> str:
@@ -165,21 +165,10 @@ class Engine:
                       self.states_in_carry(self.initial_joint(params)), inv_norm, support, has_zeros)
 
     def emission_tables(self, params: Params, pattern_tables: bool = False) -> tuple:
-        """Per group: (centre [d], mean [S, d], cov [S, d, d], W [2^d, F, S] or None), the configurations in
-        the carry's order of the group's variables."""
-        out = []
-        for g, group in enumerate(self.spec.observations):
-            gp = params.observations[g]
-            cfg = group_config_shape(self.spec, g)
-            d = len(group.metrics)
-            order = self._group_order(g)
-            mean = jnp.transpose(jnp.asarray(gp.mean), order + [len(cfg)]).reshape(-1, d)
-            cov = full_covariance(group.covariance, jnp.asarray(gp.cov), cfg, d)
-            cov = jnp.transpose(cov, order + [len(cfg), len(cfg) + 1]).reshape(-1, d, d)
-            centre = emissions.group_centre(mean)
-            table = emissions.pattern_table(mean, cov, centre) if pattern_tables else None
-            out.append((centre, mean, cov, table))
-        return tuple(out)
+        """Per group its kind's table (kinds.group_table), the configurations in the carry's order of the
+        group's variables (pattern_tables: a Gaussian group's coefficients of every missingness pattern)."""
+        return tuple(kinds.group_table(self.spec, g, params.observations[g], self._group_order(g), pattern_tables)
+                     for g in range(len(self.spec.observations)))
 
     def _group_order(self, g: int) -> list[int]:
         """Positions (within the group's given variables) in the carry's order of those variables."""
@@ -197,8 +186,8 @@ class Engine:
             in_carry = [x for x in tokens if x == "a" or x in given]
             vars_sorted = [x for x in in_carry if x != "a"]
             batch_last = in_carry[-1] == "a"
-            ll = emissions.loglik_any_pattern(metrics_tb[..., self.group_metric_index[g]], *tables.emission[g],
-                                              batch_last=batch_last)
+            ll = kinds.group_loglik(self.spec, g, tables.emission[g], metrics_tb[..., self.group_metric_index[g]],
+                                    self.label_intervals[g], batch_last)
             if batch_last:
                 ll = ll.reshape((t,) + tuple(self.sizes[v] for v in vars_sorted) + (b,))
                 laid = vars_sorted + ["a"]

@@ -1,0 +1,123 @@
+"""Observation-group kinds (Student-t, mixture, noisy threshold): the engine against the dense float64
+reference (scipy densities, numerical integration for thresholds), with missing metrics and clamped labels."""
+
+import itertools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import reference as ref
+from specs import KIND_SPECS
+
+from qsr_kinematics.inference import engine_for
+from qsr_kinematics.inference.kinds import threshold_loglik
+from qsr_kinematics.sampling import random_params, sample
+
+
+def _data(spec, seed, b=3, t=8):
+    params = random_params(spec, seed)
+    _, x, _ = sample(spec, params, b, t, seed=seed + 100)
+    rng = np.random.default_rng(seed + 7)
+    x[rng.random(x.shape) < 0.25] = np.nan
+    x[0, 3, :] = np.nan  # a fully missing step
+    return params, x, np.array([t, t - 3, 1][:b])
+
+
+@pytest.mark.parametrize("index", range(len(KIND_SPECS)))
+def test_every_inference_call_matches_the_dense_reference(index):
+    spec = KIND_SPECS[index]
+    params, x, lengths = _data(spec, 30 + index)
+    rng = np.random.default_rng(index)
+    labels = np.where(rng.random(x.shape[:2] + (3,)) < 0.3, rng.integers(0, 2, size=x.shape[:2] + (3,)),
+                      -1).astype(np.int32)
+    engine = engine_for(spec)
+    states, init, trans = ref.dense_model(spec, params)
+    for lab in (None, labels):
+        loglik = np.asarray(engine.log_likelihood(params, x, lengths, labels=lab))
+        filt = np.asarray(engine.filter_joint(params, x, lengths, labels=lab).marginals)
+        smooth = np.asarray(engine.smooth_joint(params, x, lengths, labels=lab).marginals)
+        vit = engine.viterbi(params, x, lengths, labels=lab)
+        for b in range(x.shape[0]):
+            n = lengths[b]
+            ll = ref.emission_loglik(spec, params, states, x[b, :n].astype(np.float64))
+            if lab is not None:
+                allowed = np.array([[all(row[v] < 0 or row[v] == z[v] for v in range(3)) for z in states]
+                                    for row in lab[b, :n]])
+                with np.errstate(divide="ignore"):
+                    ll = ll + np.log(allowed)
+            lik, alpha, gamma = ref.forward_backward(init, trans, ll)
+            np.testing.assert_allclose(loglik[b], lik, rtol=1e-5, atol=2e-3)
+            np.testing.assert_allclose(filt[b, :n], alpha, atol=2e-4)
+            np.testing.assert_allclose(smooth[b, :n], gamma, atol=2e-4)
+            _, best = ref.viterbi(init, trans, ll)
+            path = np.asarray(vit.states)[b, :n]
+            np.testing.assert_allclose(ref.path_log_prob(init, trans, ll, path), best, rtol=1e-5, atol=2e-3)
+
+
+def test_emission_log_likelihoods_match_reference_per_state():
+    spec = KIND_SPECS[0]
+    params, x, lengths = _data(spec, 3, b=2, t=6)
+    le = np.asarray(engine_for(spec).emission_log_likelihoods(params, x, lengths))
+    states = list(itertools.product(*[range(n) for n in spec.sizes]))
+    for b in range(2):
+        n = lengths[b]
+        np.testing.assert_allclose(le[b, :n], ref.emission_loglik(spec, params, states, x[b, :n].astype(float)),
+                                   rtol=1e-4, atol=2e-3)
+
+
+BOUNDARIES = np.array([-0.05, 0.05, 0.4])
+TAILS = np.array([0.2, 0.3])
+
+
+@pytest.mark.parametrize("sigma", [1e-3, 0.02, 0.3])
+def test_threshold_density_matches_quadrature(sigma):
+    """Every interval kind (lower tail, bounded, upper tail) at points up to 8 sigma past the boundaries."""
+    m = np.concatenate([BOUNDARIES[:, None] + sigma * np.array([-8, -3, -1, -0.2, 0, 0.2, 1, 3, 8])[None, :]]
+                       ).reshape(-1)
+    got = np.asarray(threshold_loglik(jnp.asarray(m, jnp.float32), jnp.asarray(BOUNDARIES, jnp.float32),
+                                      jnp.float32(sigma), jnp.asarray(TAILS, jnp.float32)))
+    for i, mi in enumerate(m):
+        for k in range(len(BOUNDARIES) + 1):
+            expect = ref.threshold_logpdf(float(mi), BOUNDARIES, sigma, TAILS, k)
+            np.testing.assert_allclose(got[i, k], expect, atol=2e-3 + 1e-4 * abs(expect))
+
+
+def test_threshold_density_is_normalised_and_finite_far_out():
+    sigma = 0.02
+    grid = np.linspace(-10, 10, 400_001)
+    ll = np.asarray(threshold_loglik(jnp.asarray(grid, jnp.float32), jnp.asarray(BOUNDARIES, jnp.float32),
+                                     jnp.float32(sigma), jnp.asarray(TAILS, jnp.float32)), dtype=np.float64)
+    mass = np.trapezoid(np.exp(ll), grid, axis=0)
+    np.testing.assert_allclose(mass, 1.0, atol=2e-4)
+    far = np.asarray(threshold_loglik(jnp.asarray([-1e4, 1e4, 1e-30], jnp.float32), jnp.asarray(BOUNDARIES,
+                     jnp.float32), jnp.float32(1e-6), jnp.asarray(TAILS, jnp.float32)))
+    assert not np.isnan(far).any()
+    assert np.isfinite(far[2, 1]) and np.isclose(far[2, 1], -np.log(0.1), atol=1e-4)
+
+
+def test_vanishing_noise_is_the_rule_and_missing_scores_zero():
+    rng = np.random.default_rng(0)
+    m = rng.uniform(-1, 1.5, size=2000)
+    ll = np.asarray(threshold_loglik(jnp.asarray(m, jnp.float32), jnp.asarray(BOUNDARIES, jnp.float32),
+                                     jnp.float32(1e-5), jnp.asarray(TAILS, jnp.float32)))
+    np.testing.assert_array_equal(ll.argmax(-1), np.searchsorted(BOUNDARIES, m, side="right"))
+    nan = np.asarray(threshold_loglik(jnp.asarray([np.nan], jnp.float32), jnp.asarray(BOUNDARIES, jnp.float32),
+                                      jnp.float32(0.1), jnp.asarray(TAILS, jnp.float32)))
+    np.testing.assert_array_equal(nan, 0.0)
+
+
+def test_gradients_of_every_kind_are_finite_under_jit_and_vmap():
+    spec = KIND_SPECS[0]
+    params, x, lengths = _data(spec, 5)
+    engine = engine_for(spec)
+
+    def total(p):
+        return jnp.sum(engine.log_likelihood(p, x, lengths))
+
+    grads = jax.jit(jax.grad(total))(params)
+    for leaf in jax.tree.leaves(grads.observations):
+        assert np.isfinite(np.asarray(leaf)).all()
+    per_seq = jax.vmap(lambda xi, n: engine.log_likelihood(params, xi[None], n[None])[0])(x, jnp.asarray(lengths))
+    np.testing.assert_allclose(np.asarray(per_seq), np.asarray(engine.log_likelihood(params, x, lengths)),
+                               rtol=1e-5)
