@@ -9,6 +9,8 @@ from qsr_kinematics.lazy import lazy_exports
 
 # module -> the public names it defines
 _EXPORTS = {
+    ".boxes": ("box_coverage", "box_tracks", "check_boxes", "join_labels", "lift_centre", "read_box_labels",
+               "read_boxes", "rectangle_gap"),
     ".camera": ("CameraModel", "camera_from_dict", "stitch"),
     ".clouds": ("CloudOptions", "frame_clouds", "object_cloud"),
     ".decoders": ("Detection",),
@@ -22,7 +24,8 @@ _EXPORTS = {
 }
 
 __all__ = [
-    "PAPER_PAIRS", "CameraModel", "CloudIndex", "CloudOptions", "Detection", "ModelCard", "PairSet",
+    "box_coverage", "box_tracks", "check_boxes", "join_labels", "lift_centre", "read_box_labels", "read_boxes",
+    "rectangle_gap", "PAPER_PAIRS", "CameraModel", "CloudIndex", "CloudOptions", "Detection", "ModelCard", "PairSet",
     "PerceptionOptions", "RateOptions", "Segmenter", "Tracker", "TrackerOptions", "VideoFolder", "camera_from_dict",
     "card_from_dict", "default_model_path", "detections_from_ids", "frame_clouds", "load_card", "load_default",
     "load_pairs", "object_cloud", "pair_rates", "pair_set", "perceive", "perceive_video", "preprocess",

@@ -2,6 +2,7 @@
 
 qsrk perceive VIDEO_DIR [VIDEO_DIR ...] --out tracks.parquet [--model MODEL.onnx | --masks] [--pairs FILE] ...
 qsrk overlay VIDEO_DIR --out overlay.gif [--tracks TABLE [--qsr-model MODEL.npz]] [--show hand:bottle ...] ...
+qsrk boxes BOXES.csv --out tracks.parquet [--pairs FILE] [--labels LABELS.csv] [--camera camera.json --depth-dir DIR]
 """
 
 from __future__ import annotations
@@ -25,8 +26,15 @@ def _add_source_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--threads", type=int, default=None, help="onnxruntime intra-op threads")
 
 
+def _add_rate_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--rate-method", default="difference", choices=["difference", "savgol"],
+                   help="m3..m5: backward differences (default) or a causal Savitzky-Golay derivative")
+    p.add_argument("--rate-window", type=int, default=1, help="frames of the rate window (default 1, the paper's)")
+    p.add_argument("--savgol-order", type=int, default=2, help="Savitzky-Golay polynomial degree (default 2)")
+
+
 def register(subparsers) -> None:
-    """Add the `perceive` and `overlay` subparsers."""
+    """Add the `perceive`, `overlay` and `boxes` subparsers."""
     p = subparsers.add_parser("perceive", help="RGB-D video folders -> metric-track table (segment, track, "
                                                "point clouds, m1..m5)",
                               description="Segment (or read masks), track, back-project and measure m1..m5 for "
@@ -34,10 +42,7 @@ def register(subparsers) -> None:
     p.add_argument("videos", nargs="+", help="video folders (rgb/, depth/, camera.json; or camera subfolders)")
     p.add_argument("--out", required=True, help="track table to write (.parquet or .csv)")
     _add_source_args(p)
-    p.add_argument("--rate-method", default="difference", choices=["difference", "savgol"],
-                   help="m3..m5: backward differences (default) or a causal Savitzky-Golay derivative")
-    p.add_argument("--rate-window", type=int, default=1, help="frames of the rate window (default 1, the paper's)")
-    p.add_argument("--savgol-order", type=int, default=2, help="Savitzky-Golay polynomial degree (default 2)")
+    _add_rate_args(p)
     p.add_argument("--outliers", default="grid", choices=["grid", "knn", "none"],
                    help="statistical outlier removal (default grid: image neighbours)")
     p.add_argument("--erode", type=int, default=1, help="mask erosion in pixels (default 1)")
@@ -65,6 +70,25 @@ def register(subparsers) -> None:
     o.add_argument("--max-frames", type=int, default=None, help="stop after this many output frames")
     o.add_argument("--no-progress", action="store_true", help="no progress bar")
     o.set_defaults(func=run_overlay)
+
+    b = subparsers.add_parser("boxes", help="per-frame 2-D boxes -> metric-track table (m1..m7, pixels or metres)",
+                              description="Turn per-frame 2-D boxes (sequence, frame, t, object, x1, y1, x2, y2) "
+                                          "into the metric-track table: gap, centre distance, its rates and the "
+                                          "boxes' coverage per ordered pair (docs/tracks.md).")
+    b.add_argument("boxes", help="boxes table (.csv or .parquet): sequence, frame, t, object, x1, y1, x2, y2")
+    b.add_argument("--out", required=True, help="track table to write (.parquet or .csv)")
+    b.add_argument("--pairs", help="JSON/YAML pairs file (perception/pairs.py); default: all ordered pairs of "
+                                   "each sequence's objects")
+    b.add_argument("--labels", help="label table: sequence, frame, subject, object and label columns")
+    b.add_argument("--unknown-labels", default="error", choices=["error", "drop"],
+                   help="label rows that match no track row: refuse (default) or drop them with a warning")
+    b.add_argument("--camera", help="camera.json (with --depth-dir): metres from the depth inside each box")
+    b.add_argument("--depth-dir", help="depth frames, one subfolder per sequence (or the frames themselves for "
+                                       "one sequence), named by frame number")
+    b.add_argument("--signed-gap", action="store_true",
+                   help="m1 < 0 for overlapping boxes: minus the penetration depth (default: 0 when they overlap)")
+    _add_rate_args(b)
+    b.set_defaults(func=run_boxes)
 
 
 def _segmenter(args):
@@ -122,6 +146,45 @@ def run_perceive(args) -> int:
                       "frames_per_second": round(frames / seconds, 2) if seconds > 0 else None,
                       "m1_missing_share": round(float(df["m1"].isna().mean()), 4),
                       "segmenter": str(segmenter.model_path) if segmenter is not None else "masks/ folders"}))
+    return 0
+
+
+def run_boxes(args) -> int:
+    from qsr_kinematics.outputs import Output, check_outputs
+    from qsr_kinematics.tracks import write_tracks
+
+    check_outputs([Output("--out", args.out, "table")], {"BOXES": args.boxes, "--pairs": args.pairs,
+                                                         "--labels": args.labels, "--camera": args.camera},
+                  videos=[args.depth_dir] if args.depth_dir else ())
+    if (args.camera is None) != (args.depth_dir is None):
+        raise QSRKError("--camera and --depth-dir: give both (metres) or neither (pixels)")
+
+    from .boxes import box_tracks, read_box_labels, read_boxes
+    from .metrics import RateOptions
+    from .pairs import load_pairs
+
+    camera = None
+    if args.camera:
+        from .camera import camera_from_dict
+
+        path = Path(args.camera)
+        try:
+            camera = camera_from_dict(json.loads(path.read_text()), source=str(path))
+        except FileNotFoundError:
+            raise QSRKError(f"--camera: {path}: no such file") from None
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+            raise QSRKError(f"--camera: {path}: cannot read JSON: {err}") from None
+    t0 = time.perf_counter()
+    df = box_tracks(read_boxes(args.boxes), load_pairs(args.pairs) if args.pairs else None,
+                    read_box_labels(args.labels) if args.labels else None, camera, args.depth_dir,
+                    RateOptions(args.rate_method, args.rate_window, args.savgol_order), args.signed_gap,
+                    args.unknown_labels, source=str(args.boxes))
+    write_tracks(df, args.out)
+    print(json.dumps({"out": str(args.out), "sequences": int(df["sequence"].nunique()), "rows": len(df),
+                      "pairs": int(df.groupby(["subject", "object"]).ngroups),
+                      "units": "metres" if camera is not None else "pixels",
+                      "m1_missing_share": round(float(df["m1"].isna().mean()), 4),
+                      "seconds": round(time.perf_counter() - t0, 2)}))
     return 0
 
 

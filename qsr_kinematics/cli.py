@@ -110,6 +110,21 @@ def _cmd_evaluate(args) -> int:
     return 0
 
 
+def _cmd_smooth_rates(args) -> int:
+    from .outputs import Output, check_outputs
+
+    check_outputs([Output("--out", args.out, "table")], {"IN": args.tracks})
+    from .tracks import read_tracks, write_tracks
+    from .transforms import smooth_rates
+
+    columns = [c.strip() for item in args.columns for c in item.split(",") if c.strip()]
+    out = smooth_rates(read_tracks(args.tracks), args.window, args.method, columns, args.order, source=args.tracks)
+    write_tracks(out, args.out)
+    print(f"smooth-rates: {', '.join(columns)} ({args.method}, window {args.window}) over {len(out)} rows -> "
+          f"{args.out}")
+    return 0
+
+
 def _cmd_sample(args) -> int:
     from .outputs import Output, check_outputs
 
@@ -222,6 +237,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="track table to write (.csv or .parquet)")
     p.add_argument("--save-model", help="with --spec: also write the drawn model (.npz)")
     p.set_defaults(func=_cmd_sample)
+    p = sub.add_parser("tracks", help="transforms of a track table (smooth-rates)")
+    tsub = p.add_subparsers(dest="transform", required=True, metavar="TRANSFORM")
+    p = tsub.add_parser("smooth-rates", help="causally smooth rate columns per track (online-safe)",
+                        description="Smooth rate columns along each (sequence, subject, object) track using only "
+                                    "past and present steps (docs/tracks.md).")
+    p.add_argument("tracks", metavar="IN", help="track table (.csv or .parquet)")
+    p.add_argument("--out", required=True, help="output table (.csv or .parquet)")
+    p.add_argument("--window", type=int, required=True, help="steps in the causal window (the current one included)")
+    p.add_argument("--method", choices=["average", "savgol"], default="average",
+                   help="average: mean of the window (default); savgol: least-squares polynomial at the newest step")
+    p.add_argument("--order", type=int, default=2, help="savgol: polynomial degree, < window (default 2)")
+    p.add_argument("--columns", nargs="+", default=["m3,m4,m5"],
+                   help="columns to smooth, space- or comma-separated (default m3 m4 m5)")
+    p.set_defaults(func=_cmd_smooth_rates)
     for module in COMMAND_MODULES:
         importlib.import_module(module).register(sub)
     return ap

@@ -2,13 +2,18 @@
 
 One row per (sequence, time step, ordered object pair):
   sequence (str), t (float s, strictly increasing per sequence and pair), subject, object (str),
-  m1..m5 (float, NaN = missing), any further metric columns, optional label columns (e.g. rcc, qtc, qdc;
-  "" or NaN = unlabelled). See docs/tracks.md.
+  metric columns (float, NaN = missing: m1..m5 for the presets, any the spec observes), optional label columns
+  (e.g. rcc, qtc, qdc; "" or NaN = unlabelled). See docs/tracks.md.
+
+A table needs only what its use needs: reading checks the key columns, t and that the metric columns present
+(named m<number>) are numeric; each use checks its own metric columns (a spec's `metric_columns`, the
+thresholds baseline's m1..m5).
 """
 
 from __future__ import annotations
 
 import os
+import re
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import NamedTuple
@@ -21,6 +26,7 @@ from .errors import QSRKError
 from .outputs import TABLE_SUFFIXES, atomic_output
 
 KEY_COLUMNS = ("sequence", "subject", "object")
+METRIC_NAME = re.compile(r"m[0-9]+")  # columns named so are metrics by convention: checked numeric on reading
 MAX_MAGNITUDE = 1e15  # largest |metric| or |t| accepted: float32 squares of it stay finite (see _check_magnitudes)
 
 
@@ -41,8 +47,15 @@ class TrackBatch(NamedTuple):
     keys: pd.DataFrame
 
 
+def present_metric_columns(df: pd.DataFrame) -> list[str]:
+    """The table's columns named m<number> (m1, m2, ..., m12), in table order."""
+    return [c for c in df.columns if isinstance(c, str) and METRIC_NAME.fullmatch(c)]
+
+
 def read_tracks(path: str | os.PathLike) -> pd.DataFrame:
-    """Read a track table from .csv or .parquet and check its basic schema."""
+    """Read a track table from .csv or .parquet and check what every use needs: the key columns, t (see
+    validate_tracks) and that the m<number> columns present are numbers. Which metric columns a table must
+    have depends on its use: the commands check theirs (e.g. a spec's metric_columns)."""
     path = Path(path)
     if not path.exists():
         raise QSRKError(f"{path}: no such file")
@@ -58,7 +71,7 @@ def read_tracks(path: str | os.PathLike) -> pd.DataFrame:
         raise
     except Exception as exc:  # the reader's own message is the useful part
         raise QSRKError(f"{path}: cannot read track table: {_one_line(exc)}") from exc
-    validate_tracks(df, source=str(path))
+    validate_tracks(df, present_metric_columns(df), source=str(path))
     return df
 
 
@@ -122,14 +135,19 @@ def validate_tracks(
 ) -> None:
     """Check a track table; raise QSRKError naming the column, the row and the problem.
 
-    Checks: required columns, at least one row, numeric metrics and t (finite, |x| <= MAX_MAGNITUDE; NaN = a
+    metric_columns: the metric columns this use needs (default m1..m5, the presets'); others are not checked.
+    Checks: the key columns, t and metric_columns present, at least one row, numeric metrics and t (finite, |x| <= MAX_MAGNITUDE; NaN = a
     missing metric), t strictly increasing per (sequence, subject, object), no
     duplicate rows, and (when label_sets is given) that every non-empty label is one of its column's labels.
     """
-    required = ["sequence", "t", "subject", "object", *metric_columns]
-    for col in required:
+    metric_columns = list(metric_columns)
+    for col in ["sequence", "t", "subject", "object"]:
         if col not in df.columns:
             raise QSRKError(f"{source}: missing column {col!r} (have {list(df.columns)})")
+    for col in metric_columns:
+        if col not in df.columns:
+            raise QSRKError(f"{source}: missing column {col!r} (this use needs the metric columns "
+                            f"{metric_columns}; have {list(df.columns)})")
     if len(df) == 0:
         raise QSRKError(f"{source}: expected at least one row, got none (a header without data)")
     for col in KEY_COLUMNS:
