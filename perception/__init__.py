@@ -24,12 +24,12 @@ _EXPORTS = {
 }
 
 __all__ = [
-    "box_coverage", "box_tracks", "check_boxes", "join_labels", "lift_centre", "read_box_labels", "read_boxes",
-    "rectangle_gap", "PAPER_PAIRS", "CameraModel", "CloudIndex", "CloudOptions", "Detection", "ModelCard", "PairSet",
-    "PerceptionOptions", "RateOptions", "Segmenter", "Tracker", "TrackerOptions", "VideoFolder", "camera_from_dict",
-    "card_from_dict", "default_model_path", "detections_from_ids", "frame_clouds", "load_card", "load_default",
-    "load_pairs", "object_cloud", "pair_rates", "pair_set", "perceive", "perceive_video", "preprocess",
-    "savgol_velocity", "stitch", "tracked_frames",
+    "PAPER_PAIRS", "CameraModel", "CloudIndex", "CloudOptions", "Detection", "ModelCard", "PairSet",
+    "PerceptionOptions", "RateOptions", "Segmenter", "Tracker", "TrackerOptions", "VideoFolder", "box_coverage",
+    "box_tracks", "camera_from_dict", "card_from_dict", "check_boxes", "default_model_path", "detections_from_ids",
+    "frame_clouds", "join_labels", "lift_centre", "load_card", "load_default", "load_pairs", "object_cloud",
+    "pair_rates", "pair_set", "perceive", "perceive_video", "preprocess", "read_box_labels", "read_boxes",
+    "rectangle_gap", "savgol_velocity", "stitch", "tracked_frames",
 ]
 
 __getattr__, __dir__ = lazy_exports(globals(), _EXPORTS)

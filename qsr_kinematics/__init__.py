@@ -20,6 +20,7 @@ _EXPORTS = {
     ".spec": ("ModelSpec", "ObservationGroup", "StateZero", "TransitionZero", "Variable", "independent_hmms",
               "qsrnet"),
     ".tracks": ("TrackBatch", "read_tracks", "tracks_to_batch", "validate_tracks", "write_tracks"),
+    ".transforms": ("smooth_rates",),
 }
 
 __all__ = [
@@ -27,7 +28,7 @@ __all__ = [
     "engine_for", "Model", "load_model", "save_model", "OnlineFilter", "OnlineResult", "Gaussian", "Params",
     "evaluate", "fit", "predict", "sample_tracks", "thresholds_predict", "random_params", "sample", "ModelSpec",
     "ObservationGroup", "StateZero", "TransitionZero", "Variable", "independent_hmms", "qsrnet", "TrackBatch",
-    "read_tracks", "tracks_to_batch", "validate_tracks", "write_tracks",
+    "read_tracks", "tracks_to_batch", "validate_tracks", "write_tracks", "smooth_rates",
 ]
 
 __getattr__, __dir__ = lazy_exports(globals(), _EXPORTS)

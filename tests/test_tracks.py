@@ -54,3 +54,53 @@ def test_bad_files(tmp_path):
         read_tracks(tmp_path / "x.txt")
     with pytest.raises(QSRKError, match="expected a .csv or .parquet"):
         write_tracks(table(), tmp_path / "out.json")
+
+
+def test_read_tracks_needs_only_keys_and_t(tmp_path):
+    df = table()[["sequence", "t", "subject", "object", "m1", "rcc"]]
+    write_tracks(df, tmp_path / "t.csv")
+    assert list(read_tracks(tmp_path / "t.csv").columns) == list(df.columns)
+    df.assign(m2=["x", 1, 1, 1, 1]).to_csv(tmp_path / "bad.csv", index=False)  # a metric present is checked
+    with pytest.raises(QSRKError, match="column 'm2', row 1: expected a number, got 'x'"):
+        read_tracks(tmp_path / "bad.csv")
+    with pytest.raises(QSRKError, match=r"missing column 'm3' \(this use needs the metric columns \['m1', 'm3'\]"):
+        validate_tracks(df, ["m1", "m3"])
+
+
+def test_a_table_with_only_the_spec_metrics_goes_through_fit_filter_evaluate(tmp_path, capsys):
+    import json
+
+    from qsr_kinematics.cli import main
+
+    spec = {"name": "two_metrics",
+            "variables": [{"name": "R", "labels": ["DC", "PO"], "parents": ["R"], "label_column": "rcc"},
+                          {"name": "D", "labels": ["near", "far"], "parents": ["D"], "label_column": "qdc"}],
+            "observations": [{"name": "g", "metrics": ["m1", "m2"], "given": ["R", "D"], "covariance": "diag"}]}
+    (tmp_path / "spec.json").write_text(json.dumps(spec))
+    rng = np.random.default_rng(0)
+    rows = []
+    for s in range(6):
+        contact = np.arange(30) % 15 < 6
+        far = np.arange(30) % 10 < 5
+        for k in range(30):
+            rows.append({"sequence": f"s{s}", "t": 0.1 * k, "subject": "hand", "object": "cup",
+                         "m1": (0.0 if contact[k] else 1.0) + 0.05 * rng.normal(),
+                         "m2": (3.0 if far[k] else 0.5) + 0.1 * rng.normal(),
+                         "rcc": "PO" if contact[k] else "DC", "qdc": "far" if far[k] else "near"})
+    pd.DataFrame(rows).to_csv(tmp_path / "tracks.csv", index=False)
+    for argv in (["fit", "--spec", str(tmp_path / "spec.json"), "--tracks", str(tmp_path / "tracks.csv"), "--out",
+                  str(tmp_path / "m.npz")],
+                 ["filter", "--model", str(tmp_path / "m.npz"), "--tracks", str(tmp_path / "tracks.csv"), "--out",
+                  str(tmp_path / "pred.csv")]):
+        assert main(argv) == 0, capsys.readouterr().err
+    capsys.readouterr()
+    assert main(["evaluate", "--pred", str(tmp_path / "pred.csv"), "--truth", str(tmp_path / "tracks.csv"),
+                 "--json"]) == 0
+    acc = json.loads(capsys.readouterr().out)
+    assert acc["rcc"] > 95 and acc["qdc"] > 95 and acc["coverage"] == 100
+    # a spec observing a column the table lacks: the error names it
+    spec["observations"][0]["metrics"] = ["m1", "m4"]
+    (tmp_path / "spec4.json").write_text(json.dumps(spec))
+    assert main(["fit", "--spec", str(tmp_path / "spec4.json"), "--tracks", str(tmp_path / "tracks.csv"), "--out",
+                 str(tmp_path / "m4.npz")]) == 2
+    assert "missing column 'm4'" in capsys.readouterr().err
