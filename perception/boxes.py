@@ -327,8 +327,8 @@ def box_tracks(boxes: pd.DataFrame, pairs: PairSet | Iterable[tuple[str, str]] |
                             f"{sorted(known)}")
     sequences = list(dict.fromkeys(b["sequence"]))
     depth = depth_files(depth_dir, sequences) if camera is not None else None
-    tables = [_sequence_tracks(b[b["sequence"] == s], pairs, camera, None if depth is None else depth[s],
-                               rates, signed_gap) for s in sequences]
+    tables = [_sequence_tracks(g, pairs, camera, None if depth is None else depth[s], rates, signed_gap)
+              for s, g in b.groupby("sequence", sort=False)]
     tables = [t for t in tables if len(t)]
     if not tables:
         raise QSRKError(f"pairs: none of the pairs {list(pairs.pairs) if pairs else []} has a box in {source}")
@@ -348,8 +348,7 @@ def _sequence_tracks(b: pd.DataFrame, pairs: PairSet | None, camera: CameraModel
     pos = np.searchsorted(frames, b["frame"].to_numpy())
     coords = b[["x1", "y1", "x2", "y2"]].to_numpy(dtype=float)
     box = {}
-    for name in objects:
-        sel = (b["object"] == name).to_numpy()
+    for name, sel in b.groupby("object", sort=False).indices.items():
         box[name] = np.full((len(frames), 4), np.nan)
         box[name][pos[sel]] = coords[sel]
     centres = {n: box_centres(a) for n, a in box.items()}                     # pixels [T, 2]

@@ -84,30 +84,44 @@ def _causal_average(y: np.ndarray, start: np.ndarray, window: int) -> np.ndarray
         return np.where(n > 0, (csum[k + 1] - csum[lo]) / np.maximum(n, 1), np.nan)
 
 
-def _causal_savgol(t: np.ndarray, y: np.ndarray, start: np.ndarray, window: int, order: int) -> np.ndarray:
-    """The causal least-squares polynomial value at each row (see smooth_rates), for t, y [N] sorted by track.
+SAVGOL_CHUNK = 65_536  # rows per batch of least-squares fits: bounds the [rows, window, order + 1] arrays
 
-    Row k's window is the index matrix idx[k] = k - window + 1 .. k, masked to its track and to non-NaN values;
-    times relative to t_k and scaled by the window's span keep the normal equations well conditioned. Rows are
-    solved in batches by their degree min(order, n - 1); the fit's value at t_k is the constant coefficient."""
-    k = np.arange(len(y))
-    idx = k[:, None] + np.arange(-window + 1, 1)[None, :]                       # [N, window]
-    inside = idx >= start[:, None]
-    idx = np.where(inside, idx, k[:, None])
-    w = (inside & ~np.isnan(y[idx])).astype(float)                              # [N, window] weights 0 / 1
-    tau = t[idx] - t[:, None]
+
+def _causal_savgol(t: np.ndarray, y: np.ndarray, start: np.ndarray, window: int, order: int) -> np.ndarray:
+    """The causal least-squares polynomial value at each row (see smooth_rates), for t, y [N] sorted by track."""
+    out = np.full(len(y), np.nan)
+    for lo in range(0, len(y), SAVGOL_CHUNK):
+        rows = np.arange(lo, min(lo + SAVGOL_CHUNK, len(y)))
+        out[rows] = _savgol_rows(t, y, start, window, order, rows)
+    return out
+
+
+def _savgol_rows(t: np.ndarray, y: np.ndarray, start: np.ndarray, window: int, order: int,
+                 rows: np.ndarray) -> np.ndarray:
+    """The fits of `rows` [R]: row k's window is the index matrix idx[k] = k - window + 1 .. k, masked to its track
+    and to non-NaN values; times relative to t_k and scaled by the window's span keep the normal equations well
+    conditioned (a singular window falls back to pinv rather than raise). Rows are solved in batches by their
+    degree min(order, n - 1); the fit's value at t_k is the constant coefficient."""
+    idx = rows[:, None] + np.arange(-window + 1, 1)[None, :]                    # [R, window]
+    inside = idx >= start[rows, None]
+    idx = np.where(inside, idx, rows[:, None])
+    w = (inside & ~np.isnan(y[idx])).astype(float)                              # [R, window] weights 0 / 1
+    tau = t[idx] - t[rows, None]
     scale = np.maximum(np.max(np.abs(tau) * w, axis=1, keepdims=True), 1e-12)
     tau = tau / scale
     yy = np.where(w > 0, y[idx], 0.0)
-    n = w.sum(axis=1).astype(int)
-    out = np.full(len(y), np.nan)
-    degree = np.minimum(order, n - 1)
+    degree = np.minimum(order, w.sum(axis=1).astype(int) - 1)
+    out = np.full(len(rows), np.nan)
     for d in range(order + 1):
-        rows = np.flatnonzero(degree == d)
-        if not rows.size:
+        sel = np.flatnonzero(degree == d)
+        if not sel.size:
             continue
-        A = tau[rows, :, None] ** np.arange(d + 1)                               # [R, window, d + 1]
-        Aw = A * w[rows, :, None]
-        coef = np.linalg.solve(np.einsum("rwi,rwj->rij", Aw, A), np.einsum("rwi,rw->ri", Aw, yy[rows])[..., None])
-        out[rows] = coef[:, 0, 0]
+        A = tau[sel, :, None] ** np.arange(d + 1)                                # [S, window, d + 1]
+        Aw = A * w[sel, :, None]
+        normal, rhs = np.einsum("swi,swj->sij", Aw, A), np.einsum("swi,sw->si", Aw, yy[sel])[..., None]
+        try:
+            coef = np.linalg.solve(normal, rhs)
+        except np.linalg.LinAlgError:  # a (numerically) singular window: the least-norm fit instead of an error
+            coef = np.linalg.pinv(normal) @ rhs
+        out[sel] = coef[:, 0, 0]
     return out

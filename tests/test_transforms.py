@@ -95,3 +95,12 @@ def test_cli_smooth_rates(tmp_path, capsys):
                  "--window", "3"])
     err = capsys.readouterr().err
     assert code == 2 and "which is the input IN" in err and (tmp_path / "in.csv").read_bytes() == before
+
+
+def test_savgol_batches_give_the_same_answer(monkeypatch):
+    import qsr_kinematics.transforms as transforms
+
+    df = table(3)
+    whole = smooth_rates(df, 4, "savgol")
+    monkeypatch.setattr(transforms, "SAVGOL_CHUNK", 5)  # batches that split tracks and windows
+    pd.testing.assert_frame_equal(smooth_rates(df, 4, "savgol"), whole)
