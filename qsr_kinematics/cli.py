@@ -90,6 +90,23 @@ def _cmd_predict(args) -> int:
     return 0
 
 
+def _cmd_baseline(args) -> int:
+    from .outputs import Output, check_outputs
+
+    check_outputs([Output("--out", args.out, "table")], {"--tracks": args.tracks, "--spec": args.spec})
+    from .pipeline import baseline_predict
+    from .spec import load_spec
+    from .tracks import read_tracks_loose, write_tracks
+
+    spec = load_spec(args.spec)
+    out = baseline_predict(spec, read_tracks_loose(args.tracks), skip_undeclared=args.skip_undeclared,
+                           source=args.tracks)
+    write_tracks(out, args.out)  # atomic; the table needs only the key columns and those the rules read
+    columns = [c for c in out.columns if c not in ("sequence", "t", "subject", "object")]
+    print(f"baseline {spec.name}: {len(out)} rows, columns {', '.join(columns)} -> {args.out}")
+    return 0
+
+
 def _cmd_evaluate(args) -> int:
     from .pipeline import evaluation
     from .tracks import read_tracks_loose
@@ -175,7 +192,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--method", choices=["supervised", "em", "gradient", "bayes"], default="supervised",
                    help="supervised: counting (needs every label column); em: MAP-EM, semi-supervised where "
                    "label columns are present; gradient: optax; bayes: NUTS over the CPTs (small data)")
-    p.add_argument("--init", choices=["thresholds", "labels", "random"], help="starting point (default thresholds)")
+    p.add_argument("--init", choices=["thresholds", "kmeans", "labels", "random"],
+                   help="starting point (default thresholds: the spec's baseline rules, k-means for variables "
+                   "without one; kmeans: k-means on the metrics of each variable's observation groups)")
     p.add_argument("--restarts", type=int, help="fits from different starts; the best is kept (default 1)")
     p.add_argument("--max-iters", type=int, help="iterations at most (default 100)")
     p.add_argument("--tol", type=float, help="stop when the objective gains less than this per step (1e-5)")
@@ -200,6 +219,14 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--tracks", required=True, help="track table (.csv or .parquet)")
         p.add_argument("--out", required=True, help="output table (.csv or .parquet)")
         p.set_defaults(func=_cmd_predict)
+    p = sub.add_parser("baseline", help="per-row labels of the spec's deterministic baselines (its variables' "
+                       "baseline rules; no model)")
+    p.add_argument("--spec", required=True, help="qsrnet, independent, or a spec JSON file")
+    p.add_argument("--tracks", required=True, help="track table (.csv or .parquet) with the columns the rules read")
+    p.add_argument("--out", required=True, help="output table (.csv or .parquet), scored by `qsrk evaluate`")
+    p.add_argument("--skip-undeclared", action="store_true",
+                   help="leave out variables without a baseline (default: refuse, naming them)")
+    p.set_defaults(func=_cmd_baseline)
     p = sub.add_parser("evaluate", help="per-calculus accuracy: per pair, then averaged over pairs (percent)")
     p.add_argument("--pred", required=True, help="prediction table (from filter/smooth/viterbi)")
     p.add_argument("--truth", required=True, help="labelled track table")

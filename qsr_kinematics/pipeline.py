@@ -1,7 +1,8 @@
 """Table-level workflows: fit a spec to a track table, predict relations per row, evaluate, sample tables.
 
 The JAX side (inference, learning, sampling, model parameters) is imported by the functions that use it, so
-`evaluate` and `thresholds_predict` (e.g. `qsrk evaluate`) run without loading JAX or numpyro.
+`evaluate`, `baseline_predict` and `thresholds_predict` (e.g. `qsrk evaluate`, `qsrk baseline`) run without
+loading JAX or numpyro.
 """
 
 from __future__ import annotations
@@ -12,7 +13,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 import pandas as pd
 
-from .calculi import QDC_LABELS, QTC27, RCC5, Thresholds, threshold_labels
+from .baseline import baseline_labels, thresholds_spec
+from .calculi import QDC_LABELS, QTC27, RCC5, Thresholds
 from .errors import QSRKError
 from .spec import ModelSpec
 from .tracks import KEY_COLUMNS, TrackBatch, tracks_to_batch, validate_tracks
@@ -72,14 +74,32 @@ def predict(model: Model, tracks: pd.DataFrame, mode: str = "filter", source: st
     return out
 
 
-def thresholds_predict(tracks: pd.DataFrame, thresholds: Thresholds | None = None) -> pd.DataFrame:
-    """The deterministic baseline as a prediction table (rcc, qtc, qdc from m1..m5)."""
-    validate_tracks(tracks)
+def baseline_predict(spec: ModelSpec, tracks: pd.DataFrame, skip_undeclared: bool = False,
+                     source: str = "tracks") -> pd.DataFrame:
+    """The spec's deterministic baselines as a prediction table: key columns and the label column of each
+    variable with a baseline ("" where its rule is undefined, e.g. a NaN metric); see baseline.py.
+
+    A variable without a baseline raises QSRKError naming it, or, with skip_undeclared, is left out (the
+    table then has no column for it). The table needs only the columns the rules read."""
+    undeclared = [v.name for v in spec.variables if v.baseline is None]
+    if undeclared and not skip_undeclared:
+        raise QSRKError(f"spec {spec.name!r}: variable(s) {undeclared} declare no baseline (field 'baseline' of "
+                        "docs/spec.md); expected one for every variable, or skip them (--skip-undeclared)")
+    if len(undeclared) == len(spec.variables):
+        raise QSRKError(f"spec {spec.name!r}: expected at least one variable with a baseline, got none")
+    labels = baseline_labels(spec, tracks, source=source)
     out = tracks.loc[:, ["sequence", "t", "subject", "object"]].copy()
-    labels = threshold_labels(tracks[["m1", "m2", "m3", "m4", "m5"]].to_numpy(dtype=float), thresholds)
-    for col, lab in labels.items():
-        out[col] = lab
+    for var, col in zip(spec.variables, label_columns(spec), strict=True):
+        if var.name in labels:
+            out[col] = labels[var.name]
     return out
+
+
+def thresholds_predict(tracks: pd.DataFrame, thresholds: Thresholds | None = None) -> pd.DataFrame:
+    """The deterministic baseline as a prediction table (rcc, qtc, qdc from m1..m5 by the calculi's fixed
+    thresholds: baseline.thresholds_spec, evaluated by baseline_predict)."""
+    validate_tracks(tracks)
+    return baseline_predict(thresholds_spec(thresholds), tracks)
 
 
 ROW_KEY = ["sequence", "t", "subject", "object"]

@@ -15,6 +15,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
+from .baseline import Baseline, baseline_from_dict, preset_baselines, validate_baseline
 from .calculi import METRICS, QDC_LABELS, QTC27, RCC5
 from .errors import QSRKError
 
@@ -26,12 +27,14 @@ SPEC_FORMAT = 1
 
 @dataclass(frozen=True)
 class Variable:
-    """A hidden variable: its labels, its parents in the previous time slice, its ground-truth column."""
+    """A hidden variable: its labels, its parents in the previous time slice, its ground-truth column, and how
+    its deterministic baseline is computed (None: it has none; see baseline.py and docs/spec.md)."""
 
     name: str
     labels: tuple[str, ...]
     parents: tuple[str, ...]
     label_column: str | None = None
+    baseline: Baseline | None = None
 
 
 @dataclass(frozen=True)
@@ -111,6 +114,11 @@ class ModelSpec:
     # -- JSON -------------------------------------------------------------------------------------------------
     def to_dict(self) -> dict:
         d = asdict(self)
+        for v, var in zip(d["variables"], self.variables, strict=True):
+            if var.baseline is None:  # absent, not null: specs without baselines keep their JSON
+                del v["baseline"]
+            else:
+                v["baseline"] = var.baseline.to_dict()
         d["format"] = SPEC_FORMAT
         return d
 
@@ -158,9 +166,11 @@ def spec_from_dict(d: Mapping) -> ModelSpec:
     variables = []
     for i, v in enumerate(d["variables"]):
         where = f"spec.variables[{i}]"
-        _require_keys(v, where, ["name", "labels", "parents"], ["label_column"])
+        _require_keys(v, where, ["name", "labels", "parents"], ["label_column", "baseline"])
+        baseline = v.get("baseline")
         variables.append(Variable(v["name"], _str_tuple(v["labels"], f"{where}.labels"),
-                                  _str_tuple(v["parents"], f"{where}.parents"), v.get("label_column")))
+                                  _str_tuple(v["parents"], f"{where}.parents"), v.get("label_column"),
+                                  None if baseline is None else baseline_from_dict(baseline, f"{where}.baseline")))
     groups = []
     for i, g in enumerate(d["observations"]):
         where = f"spec.observations[{i}]"
@@ -209,6 +219,8 @@ def validate_spec(spec: ModelSpec) -> None:
                 raise QSRKError(f"{where}.parents: parent {p!r} is not a declared variable; declared: {names}")
         if len(set(v.parents)) != len(v.parents):
             raise QSRKError(f"{where}.parents: a parent is listed twice in {list(v.parents)}")
+        if v.baseline is not None:
+            validate_baseline(v.baseline, f"{where}.baseline", v.labels)
     columns = [v.label_column for v in spec.variables if v.label_column]
     for c in set(columns):
         if columns.count(c) > 1:
@@ -376,13 +388,17 @@ def _check_zeros_leave_a_path(spec: ModelSpec) -> None:
 
 def qsrnet(metrics: Sequence[str] = METRICS, rcc_labels: Sequence[str] = RCC5, qtc_labels: Sequence[str] = QTC27,
            qdc_labels: Sequence[str] = QDC_LABELS, covariance: str = "full") -> ModelSpec:
-    """The paper's kinematic DBN: R' | R, Q;  Q' | Q;  D' | D, Q;  m | R, Q, D (one Gaussian over m1..m5)."""
+    """The paper's kinematic DBN: R' | R, Q;  Q' | Q;  D' | D, Q;  m | R, Q, D (one Gaussian over m1..m5).
+
+    Baselines (EM's "thresholds" start; baseline.preset_baselines): RCC-5 builtin rcc5, QTC the signs of m5, m4,
+    m3 with a fitted dead zone, QDC from m2; a variable whose labels are not the calculus' gets none."""
+    rcc, qtc, qdc = preset_baselines(rcc_labels, qtc_labels, qdc_labels)
     return ModelSpec(
         name="qsrnet",
         variables=(
-            Variable("R", tuple(rcc_labels), ("R", "Q"), "rcc"),
-            Variable("Q", tuple(qtc_labels), ("Q",), "qtc"),
-            Variable("D", tuple(qdc_labels), ("D", "Q"), "qdc"),
+            Variable("R", tuple(rcc_labels), ("R", "Q"), "rcc", rcc),
+            Variable("Q", tuple(qtc_labels), ("Q",), "qtc", qtc),
+            Variable("D", tuple(qdc_labels), ("D", "Q"), "qdc", qdc),
         ),
         observations=(ObservationGroup("metrics", tuple(metrics), ("R", "Q", "D"), covariance),),
         initial="joint",
@@ -395,14 +411,16 @@ def independent_hmms(metrics: Sequence[str] = METRICS, rcc_labels: Sequence[str]
     """The paper's comparison model: three independent HMMs R, Q, D, each with its own Gaussian over m1..m5.
 
     Run by the same engine as one product model: its posterior factorises exactly into the three HMMs'
-    posteriors and its log-likelihood is the sum of theirs (each HMM scores the metrics once).
+    posteriors and its log-likelihood is the sum of theirs (each HMM scores the metrics once). Baselines as
+    in qsrnet.
     """
+    rcc, qtc, qdc = preset_baselines(rcc_labels, qtc_labels, qdc_labels)
     return ModelSpec(
         name="independent",
         variables=(
-            Variable("R", tuple(rcc_labels), ("R",), "rcc"),
-            Variable("Q", tuple(qtc_labels), ("Q",), "qtc"),
-            Variable("D", tuple(qdc_labels), ("D",), "qdc"),
+            Variable("R", tuple(rcc_labels), ("R",), "rcc", rcc),
+            Variable("Q", tuple(qtc_labels), ("Q",), "qtc", qtc),
+            Variable("D", tuple(qdc_labels), ("D",), "qdc", qdc),
         ),
         observations=(
             ObservationGroup("metrics_R", tuple(metrics), ("R",), covariance),

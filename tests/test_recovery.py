@@ -126,7 +126,7 @@ def test_sampled_dynamics_keep_relations_physical():
 
 
 def test_init_decides_the_container_once_per_containment_episode():
-    from qsr_kinematics.learning.fit import _one_container_per_episode
+    from qsr_kinematics.baseline import one_container_per_episode as _one_container_per_episode
 
     rcc = np.array([["DC", "PP", "PPi", "PP", "PO", "PPi", "PP"],
                     ["PP", "PPi", "DC", "PPi", "PPi", "EQ", "PP"]], dtype=object)

@@ -3,12 +3,14 @@
 methods: "supervised" (Dirichlet-smoothed counting, learning.fit_supervised), "em" (MAP-EM, semi-supervised
 whenever some label columns are present), "gradient" (optax on the marginal or conditional log-likelihood),
 "bayes" (NUTS over the CPTs with the engine's marginal likelihood; small data only).
-init: "thresholds" (fit_supervised on rule-based labels of m1..m5: QDC from m2, QTC from the rates with a dead
-zone fitted to them (calculi.dead_zone_from_rates), RCC-5 from m1, m2 and the rates (calculi.rcc_from_centre_
-distance: EQ, PP, PPi and PO told apart, not only DC / PO; PP or PPi decided once per containment episode);
-true labels override them where present), "labels"
-(fit_supervised on the data's own labels), "random" (random_params), or a Params. Restart r > 0 starts from random_params(seed + r);
-the fit with the best log-posterior (objective) is kept.
+init: "thresholds" (fit_supervised on the labels of the spec's baseline rules, baseline.baseline_labels: for
+the presets QDC from m2, QTC from the rates with a dead zone fitted to them, RCC-5 from m1, m2 and the rates
+with PP or PPi decided once per containment episode; a variable without a rule, or whose rule reads a column
+the spec does not observe, starts from k-means as below), "kmeans" (fit_supervised on per-variable k-means
+clusters of the metrics its observation groups depend on, learning.kmeans; no rules needed), "labels"
+(fit_supervised on the data's own labels), "random" (random_params), or a Params. With "thresholds" and
+"kmeans", true labels override the pseudo-labels where present. Restart r > 0 starts from
+random_params(seed + r); the fit with the best log-posterior (objective) is kept.
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from ..calculi import Thresholds, dead_zone_from_rates, rcc_from_centre_distance, threshold_labels
+from ..baseline import baseline_labels
 from ..errors import QSRKError
 from ..model_io import Model, validate_model
 from ..params import Params, cov_shape, full_covariance, group_config_shape, validate_params
@@ -28,11 +30,12 @@ from ..sampling import random_params
 from ..spec import ModelSpec
 from ..tracks import TrackBatch, tracks_to_batch
 from .em import RESCALE_ADVICE, Chunk, EMOptions, array_source, fit_em, prepare_source
+from .kmeans import kmeans_pseudo_labels
 from .priors import PriorOptions
 from .supervised import SupervisedOptions, fit_supervised
 
 METHODS = ("supervised", "em", "gradient", "bayes")
-INITS = ("thresholds", "labels", "random")
+INITS = ("thresholds", "kmeans", "labels", "random")
 
 
 def as_source(spec: ModelSpec, data, batch_size: int = 256, source_name: str = "tracks"):
@@ -75,48 +78,17 @@ def _first_chunk(source: Callable[[], Iterable[Chunk]]) -> Chunk:
 
 
 def threshold_pseudo_labels(spec: ModelSpec, metrics: np.ndarray, seed: int = 0) -> np.ndarray:
-    """labels [B, T, V] from rules on m1..m5 for variables whose label column is rcc, qtc or qdc (unknown or
-    missing labels: -1; see the module docstring); other variables get random labels (seeded)."""
-    cols = spec.metric_columns
-    need = ("m1", "m2", "m3", "m4", "m5")
-    if not all(m in cols for m in need):
-        raise QSRKError(f"init: 'thresholds' needs metric columns {list(need)}; the spec has {list(cols)}")
-    m = np.asarray(metrics, dtype=float)
-    b, t_len = m.shape[:2]
-    flat = m.reshape(-1, m.shape[-1])[:, [cols.index(x) for x in need]]
-    # the calculus' fixed dead zone calls much of the still objects' rate noise motion; fit it to the data
-    th = threshold_labels(flat, Thresholds(qtc_dead_zone=dead_zone_from_rates(flat[:, 2:5])))
-    # m1 alone calls every contact PO; the centre distance and the rates also tell EQ, PP and PPi apart
-    th["rcc"] = rcc_from_centre_distance(flat[:, 0], flat[:, 1], flat[:, 3], flat[:, 4])
-    th["rcc"] = _one_container_per_episode(th["rcc"].reshape(b, t_len), flat[:, 3].reshape(b, t_len),
-                                           flat[:, 4].reshape(b, t_len)).reshape(-1)
-    rng = np.random.default_rng(seed)
-    out = np.full((b, t_len, len(spec.variables)), -1, np.int32)
-    for v, var in enumerate(spec.variables):
-        if var.label_column in th:
-            lookup = {name: i for i, name in enumerate(var.labels)}
-            out[..., v] = np.array([lookup.get(s, -1) for s in th[var.label_column]], np.int32).reshape(b, t_len)
-        else:
-            out[..., v] = rng.integers(0, len(var.labels), size=(b, t_len))
-    return out
-
-
-def _one_container_per_episode(rcc: np.ndarray, m4: np.ndarray, m5: np.ndarray) -> np.ndarray:
-    """RCC labels [B, T] (object array) with each run of consecutive PP / PPi steps of a track relabelled as a
-    whole: PP when the subject's speed summed over the run, sum |m5|, is at least the object's, sum |m4|.
-
-    Containment lasts, and one object is the container throughout; step by step the two speeds are equal
-    (both noise) whenever neither object moves, so a per-step choice would flip at random within an episode.
-    """
-    inside = (rcc == "PP") | (rcc == "PPi")
-    if not inside.any():
-        return rcc
-    starts = inside & ~np.pad(inside, ((0, 0), (1, 0)))[:, :-1]  # a run starts at t = 0 or after a gap
-    run = np.cumsum(starts.reshape(-1)).reshape(rcc.shape) - 1
-    lead = np.nan_to_num(np.abs(m5)) - np.nan_to_num(np.abs(m4))
-    score = np.bincount(run[inside], weights=lead[inside], minlength=int(starts.sum()))
-    out = rcc.copy()
-    out[inside] = np.where(score[run[inside]] >= 0, "PP", "PPi")
+    """labels [B, T, V] int32 (-1: unknown) from metrics [B, T, M] (spec.metric_columns): each variable's
+    baseline rule (baseline.baseline_labels) where it reads only observed metrics, k-means labels
+    (learning.kmeans, seeded) for the other variables."""
+    observed = set(spec.metric_columns)
+    ruled = [v.name for v in spec.variables if v.baseline is not None and set(v.baseline.columns) <= observed]
+    out = kmeans_pseudo_labels(spec, metrics, [v.name for v in spec.variables if v.name not in ruled], seed)
+    b, t_len = out.shape[:2]
+    for name, lab in baseline_labels(spec, metrics, ruled).items():
+        v = spec.index(name)
+        lookup = {s: i for i, s in enumerate(spec.variables[v].labels)}
+        out[..., v] = np.array([lookup.get(s, -1) for s in lab.reshape(-1)], np.int32).reshape(b, t_len)
     return out
 
 
@@ -135,8 +107,9 @@ def initial_params(spec: ModelSpec, chunk: Chunk, init, seed: int = 0) -> Params
                             f"(expected {[v.label_column for v in spec.variables]})")
         labels = chunk.labels
     else:
-        labels = threshold_pseudo_labels(spec, chunk.metrics, seed)
-        if _labels_present(chunk.labels):  # true labels, where present, override the thresholds
+        labels = (threshold_pseudo_labels(spec, chunk.metrics, seed) if init == "thresholds"
+                  else kmeans_pseudo_labels(spec, chunk.metrics, seed=seed))
+        if _labels_present(chunk.labels):  # true labels, where present, override the pseudo-labels
             labels = np.where(chunk.labels >= 0, chunk.labels, labels)
     try:
         params, _ = fit_supervised(spec, labels, chunk.metrics, chunk.lengths)
