@@ -9,13 +9,14 @@ from .lazy import lazy_exports
 
 # module -> the public names it defines
 _EXPORTS = {
+    ".baseline": ("baseline_labels",),
     ".calculi": ("QDC_LABELS", "QTC27", "RCC5", "Thresholds", "threshold_labels"),
     ".errors": ("QSRKError",),
     ".inference": ("Engine", "FilterResult", "OnlineFilter", "OnlineResult", "engine_for"),
     ".model_io": ("Model", "load_model", "save_model"),
     ".params": ("Gaussian", "Params"),
     ".learning": ("fit",),
-    ".pipeline": ("evaluate", "predict", "sample_tracks", "thresholds_predict"),
+    ".pipeline": ("baseline_predict", "evaluate", "predict", "sample_tracks", "thresholds_predict"),
     ".sampling": ("random_params", "sample"),
     ".spec": ("ModelSpec", "ObservationGroup", "StateZero", "TransitionZero", "Variable", "independent_hmms",
               "qsrnet"),
@@ -25,7 +26,7 @@ _EXPORTS = {
 __all__ = [
     "QDC_LABELS", "QTC27", "RCC5", "Thresholds", "threshold_labels", "QSRKError", "Engine", "FilterResult",
     "engine_for", "Model", "load_model", "save_model", "OnlineFilter", "OnlineResult", "Gaussian", "Params",
-    "evaluate", "fit", "predict", "sample_tracks", "thresholds_predict", "random_params", "sample", "ModelSpec",
+    "baseline_labels", "baseline_predict", "evaluate", "fit", "predict", "sample_tracks", "thresholds_predict", "random_params", "sample", "ModelSpec",
     "ObservationGroup", "StateZero", "TransitionZero", "Variable", "independent_hmms", "qsrnet", "TrackBatch",
     "read_tracks", "tracks_to_batch", "validate_tracks", "write_tracks",
 ]

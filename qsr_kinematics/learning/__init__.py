@@ -1,6 +1,7 @@
 """Learning the parameters of a spec: one entry point, `fit(spec, data, method=...)`.
 
     fit.py             the entry point: methods, initialisations, restarts, the fitted-model check
+    kmeans.py          the data-driven start: per-variable k-means on the metrics of its observation groups
     supervised.py      counting with Dirichlet pseudo-counts and Gaussian moments (labelled data)
     em.py              MAP-EM (semi-supervised where labels are present), streamed over chunks
     expected_counts.py the E-step: forward filter + hand-written backward pass
@@ -16,6 +17,7 @@ from ..lazy import lazy_exports
 
 _EXPORTS = {
     ".fit": ("fit", "describe_model", "initial_params", "threshold_pseudo_labels"),
+    ".kmeans": ("kmeans_pseudo_labels",),
     ".supervised": ("SupervisedOptions", "count_statistics", "fit_supervised"),
     ".priors": ("PriorOptions",),
     ".em": ("EMOptions", "array_source", "estep", "fit_em", "mstep"),
