@@ -232,18 +232,44 @@ def baseline_labels(spec: ModelSpec, data, variables: Sequence[str] | None = Non
     return out
 
 
+def effective_baseline(spec: ModelSpec, var) -> Baseline | None:
+    """A variable's declared baseline, or the one its noisy-threshold observation groups imply: the rule of
+    its one threshold group, or one rule per symbol when its threshold groups decide every component (the
+    same rule is the model's observation and the baseline: rules.py)."""
+    if var.baseline is not None:
+        return var.baseline
+    rules = [g.rule for g in spec.observations if g.kind == "threshold" and g.given == (var.name,)]
+    whole = [r for r in rules if r.component is None]
+    if len(whole) == 1:
+        return ThresholdBaseline(whole[0])
+    by_component = {r.component: r for r in rules if r.component is not None}
+    n = len(var.labels[0].split(","))
+    if rules and len(by_component) == n == len(rules) and set(by_component) == set(range(n)):
+        return ComponentsBaseline(tuple(by_component[c] for c in range(n)))
+    return None
+
+
+def _with_effective(spec: ModelSpec, var):
+    """The variable with its effective baseline in place of the declared one."""
+    import dataclasses
+
+    base = effective_baseline(spec, var)
+    return var if base is var.baseline else dataclasses.replace(var, baseline=base)
+
+
 def _chosen(spec: ModelSpec, variables: Sequence[str] | None):
     if variables is None:
-        return [v for v in spec.variables if v.baseline is not None]
+        return [_with_effective(spec, v) for v in spec.variables if effective_baseline(spec, v) is not None]
     unknown = [n for n in variables if n not in spec.variable_names]
     if unknown:
         raise QSRKError(f"variables: {unknown} are not variables of spec {spec.name!r}; expected some of "
                         f"{list(spec.variable_names)}")
-    missing = [n for n in variables if spec.variable(n).baseline is None]
+    missing = [n for n in variables if effective_baseline(spec, spec.variable(n)) is None]
     if missing:
-        raise QSRKError(f"spec {spec.name!r}: variable(s) {missing} declare no baseline (field 'baseline'); "
-                        "expected a baseline rule for each (docs/spec.md)")
-    return [spec.variable(n) for n in variables]
+        raise QSRKError(f"spec {spec.name!r}: variable(s) {missing} declare no baseline (field 'baseline') and "
+                        "have no threshold observation groups to imply one; expected a baseline rule for each "
+                        "(docs/spec.md)")
+    return [_with_effective(spec, spec.variable(n)) for n in variables]
 
 
 def _table_columns(spec: ModelSpec, df: pd.DataFrame, chosen, source: str):

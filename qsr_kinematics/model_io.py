@@ -11,7 +11,7 @@ import numpy as np
 
 from .errors import QSRKError
 from .outputs import atomic_output
-from .params import Gaussian, Params, validate_params
+from .params import GROUP_TYPES, Params, validate_params
 from .spec import ModelSpec
 
 MODEL_FORMAT = 1
@@ -43,9 +43,9 @@ def save_model(model: Model, path: str | os.PathLike) -> None:
         arrays[f"initial.{i}"] = np.asarray(a)
     for v, a in enumerate(model.params.transitions):
         arrays[f"transitions.{v}"] = np.asarray(a)
-    for g, gp in enumerate(model.params.observations):
-        arrays[f"observations.{g}.mean"] = np.asarray(gp.mean)
-        arrays[f"observations.{g}.cov"] = np.asarray(gp.cov)
+    for g, gp in enumerate(model.params.observations):  # one array per field of the group's kind
+        for name, a in zip(GROUP_TYPES[model.spec.observations[g].kind]._fields, gp, strict=True):
+            arrays[f"observations.{g}.{name}"] = np.asarray(a)
     with atomic_output(path) as tmp:
         np.savez(tmp, **arrays)
 
@@ -99,8 +99,9 @@ def load_model(path: str | os.PathLike) -> Model:
         params = Params(
             tuple(data[f"initial.{i}"] for i in range(n_init)),
             tuple(data[f"transitions.{v}"] for v in range(len(spec.variables))),
-            tuple(Gaussian(data[f"observations.{g}.mean"], data[f"observations.{g}.cov"])
-                  for g in range(len(spec.observations))),
+            tuple(GROUP_TYPES[group.kind](*(data[f"observations.{g}.{name}"]
+                                            for name in GROUP_TYPES[group.kind]._fields))
+                  for g, group in enumerate(spec.observations)),
         )
     except KeyError as exc:
         raise QSRKError(f"{path}: model file lacks the array {exc}") from exc

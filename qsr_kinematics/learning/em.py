@@ -28,6 +28,7 @@ from ..errors import QSRKError
 from ..inference import Engine, check_inputs, emissions, engine_for
 from ..params import Params, full_covariance, group_config_shape
 from ..spec import ModelSpec
+from .densities import fit_group, floors_for
 from .expected_counts import chunk_statistics
 from .priors import (
     GroupHyper,
@@ -61,7 +62,9 @@ class Stats(NamedTuple):
 
     initial: per initial table, expected counts; transitions: per variable [*parents, n_v];
     groups: per group, {pattern: (N [S], S1 [S, d], S2 [S, d, d])} of centred, zero-filled metrics;
-    log_likelihood: sum_b log p(m_b); sequences, steps: how much data.
+    log_likelihood: sum_b log p(m_b); sequences, steps: how much data;
+    rows: per group, for the non-conjugate kinds (densities.py) the observed rows x [N, d] and their
+    configurations' posterior weights [N, S]; None for Gaussian groups.
     """
 
     initial: tuple
@@ -70,6 +73,7 @@ class Stats(NamedTuple):
     log_likelihood: float
     sequences: int
     steps: int
+    rows: tuple = ()
 
 
 @dataclass(frozen=True)
@@ -159,6 +163,7 @@ def estep(spec: ModelSpec, params: Params, source: Callable[[], Iterable[Chunk]]
     ll_total, seqs, steps = 0.0, 0, 0
     centres = tuple(jnp.asarray(c, jnp.float32) for c in centres)
     seen = [set() for _ in spec.observations]  # patterns met so far: a new chunk recompiles only for new ones
+    rows = [[] for _ in spec.observations]
     for chunk in source():
         n_real = len(chunk.lengths)
         chunk, weights = _pad_batch(chunk, ndev)
@@ -167,7 +172,9 @@ def estep(spec: ModelSpec, params: Params, source: Callable[[], Iterable[Chunk]]
         host[np.arange(host.shape[1])[None, :] >= np.asarray(lengths)[:, None]] = np.nan  # padding has no pattern
         for g, idx in enumerate(engine.group_metric_index):
             seen[g].update(emissions.present_patterns(host[..., idx]))
-        patterns = tuple(tuple(sorted(s)) for s in seen)
+        # non-conjugate groups keep rows and weights instead of pattern sums (no patterns: no features)
+        patterns = tuple(tuple(sorted(s)) if group.kind == "gaussian" else ()
+                         for s, group in zip(seen, spec.observations, strict=True))
         if labels is not None and not (np.asarray(chunk.labels) >= 0).any():
             labels = None  # nothing clamped: skip the clamping potentials
         w = jnp.asarray(weights)
@@ -177,7 +184,13 @@ def estep(spec: ModelSpec, params: Params, source: Callable[[], Iterable[Chunk]]
         out = fn(params, m, lengths, labels, w, centres, patterns=patterns, robust=False)
         if bool(out[-1]):
             out = fn(params, m, lengths, labels, w, centres, patterns=patterns, robust=True)
-        init_c, trans_c, groups, ll = _as_host(out[:-1])
+        init_c, trans_c, groups, ll, posteriors = _as_host(out[:-1])
+        valid = (np.arange(host.shape[1])[None, :] < np.asarray(lengths)[:, None])[:n_real]
+        chunk_rows = iter(posteriors)
+        for g, group in enumerate(spec.observations):
+            if group.kind != "gaussian":
+                w = np.swapaxes(next(chunk_rows), 0, 1)[:n_real][valid]  # [N, S]
+                rows[g].append((host[:n_real, :, engine.group_metric_index[g]][valid], w))
         if not np.isfinite(ll):
             raise QSRKError("E-step: the log-likelihood of a chunk is not finite (data impossible under the "
                             "model: e.g. labels that contradict structural zeros)")
@@ -191,7 +204,9 @@ def estep(spec: ModelSpec, params: Params, source: Callable[[], Iterable[Chunk]]
         steps += int(np.asarray(chunk.lengths[:n_real]).sum())
     if total is None:
         raise QSRKError("E-step: the data source yielded no sequences")
-    return Stats(total[0], total[1], tuple(total[2]), ll_total, seqs, steps)
+    stacked = tuple((np.concatenate([x for x, _ in r]), np.concatenate([w for _, w in r])) if r else None
+                    for r in rows)
+    return Stats(total[0], total[1], tuple(total[2]), ll_total, seqs, steps, stacked)
 
 
 def _merge(acc: dict, new: dict) -> dict:
@@ -245,6 +260,10 @@ def mstep(spec: ModelSpec, params: Params, stats: Stats, hyper: tuple[GroupHyper
         d = len(group.metrics)
         cfg = group_config_shape(spec, g)
         gp = params.observations[g]
+        if group.kind != "gaussian":  # the generalised M-step: weighted ML from the current parameters
+            x, w = stats.rows[g]
+            observations.append(fit_group(spec, g, gp, x, w, floors_for(x))[0])
+            continue
         mean_c = np.asarray(gp.mean, np.float64).reshape(-1, d) - centres[g]
         cov_full = np.asarray(full_covariance(group.covariance, jnp.asarray(gp.cov), cfg, d),
                               np.float64).reshape(-1, d, d)

@@ -73,12 +73,29 @@ def _split_groups(engine: Engine, sums, patterns) -> tuple:
         s = jnp.transpose(s, [in_carry.index(v) for v in given] + [len(given)])
         d = len(engine.group_metric_index[g])
         present = [p for p in patterns[g] if p != 0]
+        if not present:  # nothing observed, or a non-conjugate group (its rows travel separately)
+            groups.append({})
+            continue
         s = s.reshape(-1, len(present), emissions.num_features(d))
         i, j = emissions._pairs(d)
         upper = s[:, :, 1 + d:]
         s2 = jnp.zeros(s.shape[:2] + (d, d), s.dtype).at[:, :, i, j].set(upper).at[:, :, j, i].set(upper)
         groups.append({p: (s[:, k, 0], s[:, k, 1:1 + d], s2[:, k]) for k, p in enumerate(present)})
     return tuple(groups)
+
+
+def _config_marginals(engine: Engine, gamma, groups) -> tuple:
+    """gamma [*carry] -> per listed group its configurations' posterior [B, S] (spec order of the given)."""
+    tokens = engine.carry_tokens
+    out = []
+    for g in groups:
+        given = engine.group_given_index[g]
+        summed = tuple(i for i, x in enumerate(tokens) if x != "a" and x not in given)
+        gam = jnp.sum(gamma, axis=summed) if summed else gamma
+        kept = [x for x in tokens if x == "a" or x in given]
+        gam = jnp.transpose(gam, [kept.index("a")] + [kept.index(v) for v in given])
+        out.append(gam.reshape(gam.shape[0], -1))
+    return tuple(out)
 
 
 def _initial_counts(engine: Engine, params: Params, gamma0):
@@ -95,7 +112,9 @@ def chunk_statistics(engine: Engine, params: Params, metrics, lengths, labels, w
     """Weighted expected statistics of one chunk: metrics [B, T, M] (checked), lengths [B], labels [B, T, V]
     or None, weights [B]; patterns: per group, the missingness patterns whose sums are kept. Returns (initial
     counts, transition counts [*parents, n_v] per variable, per group {pattern: (N, S1, S2)},
-    sum_b w_b log p(m_b), underflowed). With robust, the forward pass runs in log space."""
+    sum_b w_b log p(m_b), underflowed, per non-conjugate group the posterior of its configurations [T, B, S]
+    (weighted; for the generalised M-step, learning/densities.py)). With robust, the forward pass runs in log
+    space."""
     spec = engine.spec
     tables = engine.tables(params)
     x = jnp.swapaxes(metrics, 0, 1)
@@ -114,6 +133,7 @@ def chunk_statistics(engine: Engine, params: Params, metrics, lengths, labels, w
         return engine.predict(tables._replace(factors=f), alpha)
 
     feats = group_features(engine, metrics, centres, patterns)
+    weighted = tuple(g for g, group in enumerate(spec.observations) if group.kind != "gaussian")
     per_seq, sum_states = engine.per_sequence, engine.sum_states
     ones = jnp.ones(le.shape[1:], le.dtype)  # beta after a sequence's last step
 
@@ -137,18 +157,21 @@ def chunk_statistics(engine: Engine, params: Params, metrics, lengths, labels, w
         d_f, d_alpha = vjp(ct)  # d_alpha = w_b beta_t, with alpha_t . beta_t = 1
         keep = valid_next & (weights > 0)
         beta_t = jnp.where(per_seq(keep), d_alpha / per_seq(jnp.where(keep, weights, 1.0)), 1.0)
-        return (beta_t, alpha_t, jax.tree.map(jnp.add, acc_f, d_f), acc_g), None
+        return (beta_t, alpha_t, jax.tree.map(jnp.add, acc_f, d_f), acc_g), \
+            _config_marginals(engine, gamma_next, weighted)
 
     zeros_f = jax.tree.map(jnp.zeros_like, factors)
     zeros_g = tuple(jnp.zeros(s.shape, s.dtype) for s in
                     jax.eval_shape(lambda: _group_sums(engine, ones, tuple(f[0] for f in feats))))
     xs = (alphas[:-1], le[1:], logcs[1:], valid[1:]) + tuple(f[1:] for f in feats)
-    (beta0, alpha0, acc_f, acc_g), _ = jax.lax.scan(step, (ones, alphas[-1], zeros_f, zeros_g), xs,
-                                                    reverse=True)
+    (beta0, alpha0, acc_f, acc_g), later = jax.lax.scan(step, (ones, alphas[-1], zeros_f, zeros_g), xs,
+                                                        reverse=True)
     gamma0, _ = posterior(alpha0, beta0, valid[0])
+    config_posteriors = tuple(jnp.concatenate([first[None], rest]) for first, rest in
+                              zip(_config_marginals(engine, gamma0, weighted), later, strict=True))
     acc_g = jax.tree.map(jnp.add, acc_g, _group_sums(engine, gamma0, tuple(f[0] for f in feats)))
     (d_trans,) = factors_vjp(acc_f)
     trans_counts = tuple(t * d for t, d in zip(params.transitions, d_trans, strict=True))
     ll = jnp.sum(weights * jnp.sum(logcs, axis=0))
     return (_initial_counts(engine, params, gamma0), trans_counts, _split_groups(engine, acc_g, patterns), ll,
-            under)
+            config_posteriors, under)

@@ -81,8 +81,11 @@ def threshold_pseudo_labels(spec: ModelSpec, metrics: np.ndarray, seed: int = 0)
     """labels [B, T, V] int32 (-1: unknown) from metrics [B, T, M] (spec.metric_columns): each variable's
     baseline rule (baseline.baseline_labels) where it reads only observed metrics, k-means labels
     (learning.kmeans, seeded) for the other variables."""
+    from ..baseline import effective_baseline
+
     observed = set(spec.metric_columns)
-    ruled = [v.name for v in spec.variables if v.baseline is not None and set(v.baseline.columns) <= observed]
+    rules = {v.name: effective_baseline(spec, v) for v in spec.variables}
+    ruled = [n for n, r in rules.items() if r is not None and set(r.columns) <= observed]
     out = kmeans_pseudo_labels(spec, metrics, [v.name for v in spec.variables if v.name not in ruled], seed)
     b, t_len = out.shape[:2]
     for name, lab in baseline_labels(spec, metrics, ruled).items():
@@ -276,7 +279,11 @@ def _expected_counts(spec, params, source, prepared, shard):
 
 
 def _group_counts(stats) -> list:
-    return [sum(n for n, _, _ in per.values()) if per else np.zeros(1) for per in stats.groups]
+    """Per group, the expected samples per configuration (Gaussian: from the pattern sums; other kinds: the
+    posterior weights of their rows)."""
+    rows = stats.rows or (None,) * len(stats.groups)
+    return [r[1].sum(0) if r is not None else sum(n for n, _, _ in per.values()) if per else np.zeros(1)
+            for per, r in zip(stats.groups, rows, strict=True)]
 
 
 def _info(spec, method, hist, trans_counts, group_counts) -> dict:

@@ -232,6 +232,8 @@ def log_prior(spec: ModelSpec, params: Params, hyper: tuple[GroupHyper, ...], pr
         total = total + _log_dirichlet_rows(jnp.asarray(t), m, a)
     kappa = prior.mean_strength
     for g, (group, gp) in enumerate(zip(spec.observations, params.observations, strict=True)):
+        if group.kind != "gaussian":  # no prior beyond the floors of learning/densities.py
+            continue
         h = hyper[g]
         d = len(group.metrics)
         cfg = group_config_shape(spec, g)
@@ -256,8 +258,15 @@ def log_prior(spec: ModelSpec, params: Params, hyper: tuple[GroupHyper, ...], pr
 
 
 def as_params(spec: ModelSpec, initial, transitions, observations) -> Params:
-    """float32 Params from float64 pieces."""
+    """float32 Params from float64 pieces: observations per group a (mean, cov) pair (a Gaussian) or a
+    group's parameters of another kind, kept as they are."""
     f32 = np.float32
+
+    def group(g, gp):
+        if spec.observations[g].kind != "gaussian":
+            return gp
+        m, c = gp
+        return Gaussian(np.asarray(m, f32).reshape(group_config_shape(spec, g) + (m.shape[-1],)), np.asarray(c, f32))
+
     return Params(tuple(np.asarray(x, f32) for x in initial), tuple(np.asarray(x, f32) for x in transitions),
-                  tuple(Gaussian(np.asarray(m, f32).reshape(group_config_shape(spec, g) + (m.shape[-1],)),
-                                 np.asarray(c, f32)) for g, (m, c) in enumerate(observations)))
+                  tuple(group(g, gp) for g, gp in enumerate(observations)))

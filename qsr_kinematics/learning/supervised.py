@@ -24,6 +24,7 @@ from ..params import (
     transition_shape,
 )
 from ..spec import ModelSpec
+from .densities import fit_group, floors_for, initial_group, non_conjugate
 from .priors import PriorOptions, map_initial, map_transitions
 
 
@@ -106,10 +107,28 @@ def fit_supervised(spec: ModelSpec, labels: np.ndarray, metrics: np.ndarray, len
             raise QSRKError(f"fit: observation group {group.name!r} has {len(xs)} complete labelled rows; "
                             "need at least 2 (are all its metrics NaN?)")
         gp, n = _gaussian_moments(spec, g, xs, ls, opt)
+        if non_conjugate(group):  # Student-t, mixture, threshold: weighted ML from the moments' Gaussian
+            gp = _fit_non_conjugate(spec, g, gp, x, lab, valid & (lab >= 0).all(-1))
         observations.append(gp)
         group_counts.append(n)
     info = {"initial_counts": init_counts, "transition_counts": trans_counts, "group_counts": group_counts}
     return Params(initial, tuple(transitions), tuple(observations)), info
+
+
+def _fit_non_conjugate(spec: ModelSpec, g: int, gaussian: Gaussian, x: np.ndarray, lab: np.ndarray,
+                       labelled: np.ndarray):
+    """Group g of a non-Gaussian kind fitted to its labelled rows (any missingness): one-hot weights over the
+    configurations, densities.initial_group then densities.fit_group."""
+    cfg_shape = group_config_shape(spec, g)
+    rows = labelled & ~np.isnan(x).all(-1)
+    xs, ls = x[rows], lab[rows]
+    flat = np.ravel_multi_index(tuple(ls.T), cfg_shape) if cfg_shape else np.zeros(len(xs), dtype=int)
+    weights = np.zeros((len(xs), int(np.prod(cfg_shape))), np.float32)
+    weights[np.arange(len(xs)), flat] = 1.0
+    floors = floors_for(xs)
+    start = initial_group(spec, g, gaussian, xs, weights, floors)
+    fitted, _ = fit_group(spec, g, start, xs, weights, floors)
+    return fitted
 
 
 def _gaussian_moments(spec: ModelSpec, g: int, xs: np.ndarray, ls: np.ndarray, opt: SupervisedOptions):

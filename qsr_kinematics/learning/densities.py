@@ -1,0 +1,211 @@
+"""Fitting the observation groups that have no conjugate update (Student-t, mixture, noisy threshold).
+
+One estimator serves supervised fitting and EM's generalised M-step: given rows x [N, d] (NaN = missing) and
+per-row configuration weights w [N, S] (one-hot labels, or EM's posterior marginals), maximise
+    L(theta) = sum_n sum_s w_ns log p(x_n,observed | s; theta) / sum w
+with optax's L-BFGS over unconstrained parameters (`to_unconstrained` / `to_group`, shared with gradient
+fitting), starting from the current parameters; the result is kept only if it does not lower L (so EM stays
+monotone). Floors keep the fit away from degenerate optima: variances >= floor x the metric's variance,
+sigma >= floor x its standard deviation (noise-free metrics drive sigma to that floor: the thresholds' limit),
+tails >= the same, dof in [0.5, 1000], mixture weights >= 1e-6; there is no further prior on these kinds.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from ..inference import kinds
+from ..params import GROUP_TYPES, Gaussian, Mixture, StudentT, Threshold, component_shape, group_config_shape
+
+RELATIVE_FLOOR = 1e-4   # variance floor, relative to the metric's variance (sigma, tails: its square root)
+JITTER = 1e-6
+
+
+class Floors(NamedTuple):
+    """Per metric of a group, the smallest variance [d] and standard deviation [d] a fit may reach."""
+
+    variance: np.ndarray
+    std: np.ndarray
+
+
+def floors_for(x: np.ndarray, relative: float = RELATIVE_FLOOR) -> Floors:
+    """Floors relative to the spread of the observed values x [N, d] (1 where a metric has no spread)."""
+    var = np.nanvar(np.asarray(x, np.float64), axis=0)
+    var = np.where(np.isfinite(var) & (var > 0), var, 1.0)
+    return Floors(relative * var, np.sqrt(relative) * np.sqrt(var))
+
+
+def _inv_softplus(y):
+    y = jnp.maximum(y, 1e-30)
+    return y + jnp.log(-jnp.expm1(-y))
+
+
+def _cov_to_u(kind: str, cov, floor):
+    if kind in ("full", "tied"):
+        chol = jnp.linalg.cholesky(cov - jnp.diag(floor))
+        return {"off": jnp.tril(chol, -1), "log_diag": jnp.log(jnp.diagonal(chol, axis1=-2, axis2=-1))}
+    f = floor if kind == "diag" else jnp.mean(floor)
+    return jnp.log(jnp.maximum(cov - f, 1e-30))
+
+
+def _u_to_cov(kind: str, u, floor):
+    if kind in ("full", "tied"):
+        chol = jnp.tril(u["off"], -1) + jnp.exp(u["log_diag"])[..., None] * jnp.eye(u["off"].shape[-1])
+        return chol @ jnp.swapaxes(chol, -1, -2) + jnp.diag(floor)
+    return jnp.exp(u) + (floor if kind == "diag" else jnp.mean(floor))
+
+
+def to_unconstrained(group, gp, floors: Floors) -> dict:
+    """A group's parameters (any kind but gaussian) as an unconstrained pytree (inverse of `to_group`)."""
+    if group.kind == "threshold":
+        b = jnp.asarray(gp.boundaries)
+        u = {"log_sigma": jnp.log(jnp.maximum(jnp.asarray(gp.sigma) - floors.std[0], 1e-30)),
+             "log_tails": jnp.log(jnp.maximum(jnp.asarray(gp.tails) - floors.std[0], 1e-30))}
+        if group.fit_boundaries:
+            u["first"] = b[:1]
+            u["gaps"] = _inv_softplus(jnp.diff(b))
+        return u
+    u = {"mean": jnp.asarray(gp.mean), "cov": _cov_to_u(group.covariance, jnp.asarray(gp.cov),
+                                                         jnp.asarray(floors.variance))}
+    if group.kind == "student_t" and group.dof is None:
+        u["dof"] = _inv_softplus(jnp.clip(jnp.asarray(gp.dof), 0.5 + 1e-4, 1000.0) - 0.5)
+    if group.kind == "mixture":
+        u["logits"] = jnp.log(jnp.asarray(gp.weights))
+    return u
+
+
+def to_group(group, u: dict, floors: Floors, fixed):
+    """The constrained parameters of `to_unconstrained`'s pytree; `fixed`: the current parameters, for what
+    the spec holds fixed (threshold boundaries, Student-t dof)."""
+    if group.kind == "threshold":
+        floor = floors.std[0]
+        if group.fit_boundaries:
+            b = jnp.concatenate([u["first"], u["first"] + jnp.cumsum(jax.nn.softplus(u["gaps"]))])
+        else:
+            b = jnp.asarray(fixed.boundaries)
+        return Threshold(b, jnp.exp(u["log_sigma"]) + floor, jnp.exp(u["log_tails"]) + floor)
+    cov = _u_to_cov(group.covariance, u["cov"], jnp.asarray(floors.variance))
+    if group.kind == "student_t":
+        dof = jnp.asarray(fixed.dof) if group.dof is not None else \
+            jnp.minimum(0.5 + jax.nn.softplus(u["dof"]), 1000.0)
+        return StudentT(u["mean"], cov, dof)
+    w = jax.nn.softmax(u["logits"], axis=-1)
+    w = (w + 1e-6) / (1.0 + 1e-6 * w.shape[-1])
+    return Mixture(w, u["mean"], cov)
+
+
+def group_log_density(spec, g: int, gp, x):
+    """log p(x_n,observed | s) [N, S] for rows x [N, d], configurations in the spec's order."""
+    table = kinds.group_table(spec, g, gp, list(range(len(spec.observations[g].given))))
+    return kinds.group_loglik(spec, g, table, x[:, None, :], kinds.label_intervals(spec, g))[:, 0, :]
+
+
+@functools.lru_cache(maxsize=32)
+def _solver(spec_json: str, g: int, steps: int):
+    from ..spec import ModelSpec
+
+    spec = ModelSpec.from_json(spec_json)
+    group = spec.observations[g]
+    opt = optax.lbfgs()
+
+    def objective(u, fixed, floors, x, w):
+        ll = group_log_density(spec, g, to_group(group, u, floors, fixed), x)
+        return -jnp.sum(w * jnp.where(w > 0, ll, 0.0)) / jnp.maximum(jnp.sum(w), 1e-30)
+
+    @jax.jit
+    def run(u0, fixed, floors, x, w):
+        fun = functools.partial(objective, fixed=fixed, floors=floors, x=x, w=w)
+        value_and_grad = optax.value_and_grad_from_state(fun)
+
+        def step(_, carry):
+            u, state = carry
+            value, grad = value_and_grad(u, state=state)
+            updates, state = opt.update(grad, state, u, value=value, grad=grad, value_fn=fun)
+            return optax.apply_updates(u, updates), state
+
+        u, _ = jax.lax.fori_loop(0, steps, step, (u0, opt.init(u0)))
+        return u, fun(u0), fun(u)
+
+    return run
+
+
+def fit_group(spec, g: int, current, x: np.ndarray, weights: np.ndarray, floors: Floors, steps: int = 100):
+    """The maximiser of the weighted log-likelihood (module docstring) for group g from `current`:
+    x [N, d], weights [N, S] (configurations in the spec's order). Returns (params, gained: bool)."""
+    group = spec.observations[g]
+    keep = (weights.sum(-1) > 0) & ~np.all(np.isnan(x), axis=-1)
+    x, weights = np.asarray(x[keep], np.float32), np.asarray(weights[keep], np.float32)
+    if len(x) == 0:
+        return current, False
+    floors = Floors(*(jnp.asarray(a, jnp.float32) for a in floors))
+    current = type(current)(*(jnp.asarray(a, jnp.float32) for a in current))
+    u0 = to_unconstrained(group, current, floors)
+    run = _solver(spec.to_json(indent=None), g, steps)
+    u, before, after = run(u0, current, floors, jnp.asarray(x), jnp.asarray(weights))
+    fitted = to_group(group, u, floors, current)
+    finite = all(bool(jnp.all(jnp.isfinite(a))) for a in fitted)
+    if not finite or not float(after) <= float(before):
+        return current, False
+    return type(current)(*(np.asarray(a, np.float32) for a in fitted)), True
+
+
+# ---- starting points from one Gaussian per configuration ----------------------------------------------------
+def initial_group(spec, g: int, gaussian: Gaussian, x: np.ndarray, weights: np.ndarray, floors: Floors, seed=0):
+    """A kind's starting point: Student-t from the Gaussian (dof 5 or the spec's); a mixture with components
+    spread along each configuration's largest principal axis; thresholds from the rule with sigma the RMS
+    distance of rows outside their label's interval (the floor if none) and tails the mean excess of the
+    rows on the open intervals."""
+    group = spec.observations[g]
+    f32 = np.float32
+    if group.kind == "threshold":
+        b = np.asarray(group.rule.boundaries, np.float64)
+        interval = kinds.label_intervals(spec, g)
+        m = np.asarray(x[:, 0], np.float64)
+        ok = ~np.isnan(m)
+        lab = weights.argmax(-1)
+        iv = interval[lab]
+        edges = np.concatenate([[-np.inf], b, [np.inf]])
+        lo, hi = edges[iv], edges[iv + 1]
+        outside = np.where(m < lo, lo - m, np.where(m >= hi, m - hi, 0.0))
+        floor = float(floors.std[0])
+        sigma = np.sqrt(np.mean(outside[ok] ** 2)) if ok.any() else floor
+        width = float(np.mean(np.diff(b))) if len(b) > 1 else max(abs(float(b[0])), 1.0)
+        tails = []
+        for side, excess in ((0, b[0] - m), (len(b), m - b[-1])):
+            sel = ok & (iv == side) & (excess > 0)
+            tails.append(float(np.mean(excess[sel])) if sel.any() else width)
+        return Threshold(b.astype(f32), f32(max(sigma, 2 * floor)), np.maximum(np.array(tails), 2 * floor).astype(f32))
+    mean = np.asarray(gaussian.mean, np.float64)
+    cov = np.asarray(gaussian.cov, np.float64)
+    cfg = group_config_shape(spec, g)
+    if group.kind == "student_t":
+        dof = np.full(cfg, group.dof if group.dof is not None else 5.0)
+        return StudentT(mean.astype(f32), cov.astype(f32), dof.astype(f32))
+    k, d = group.components, mean.shape[-1]
+    from ..params import full_covariance
+
+    full = np.asarray(full_covariance(group.covariance, cov, cfg, d))
+    w_eig, v_eig = np.linalg.eigh(full)
+    axis = v_eig[..., :, -1] * np.sqrt(np.maximum(w_eig[..., -1:], 0.0))  # [*cfg, d]
+    offsets = np.linspace(-1.0, 1.0, k) if k > 1 else np.zeros(1)
+    means = mean[..., None, :] + offsets[:, None] * axis[..., None, :]
+    shape = component_shape(spec, g)
+    if group.covariance == "tied":
+        comp_cov = cov * 0.5
+    else:
+        comp_cov = np.broadcast_to(np.expand_dims(cov, len(cfg)), shape + cov.shape[len(cfg):]) * 0.5
+    floor = {"full": np.diag(floors.variance), "tied": np.diag(floors.variance), "diag": floors.variance,
+             "spherical": np.mean(floors.variance)}[group.covariance]
+    comp_cov = comp_cov + floor
+    return Mixture(np.full(cfg + (k,), 1.0 / k, f32), means.astype(f32), np.ascontiguousarray(comp_cov).astype(f32))
+
+
+def non_conjugate(group) -> bool:
+    """Groups this module fits (every kind but the Gaussian, whose update is conjugate)."""
+    return group.kind != "gaussian" and group.kind in GROUP_TYPES
