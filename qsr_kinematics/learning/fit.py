@@ -9,6 +9,14 @@ distance: EQ, PP, PPi and PO told apart, not only DC / PO; PP or PPi decided onc
 true labels override them where present), "labels"
 (fit_supervised on the data's own labels), "random" (random_params), or a Params. Restart r > 0 starts from random_params(seed + r);
 the fit with the best log-posterior (objective) is kept.
+
+Units: every method fits standardised metrics, z = (x - loc) / scale per column (learning.standardise: median
+and robust scale of the observed values), and the fitted params are moved back, so the Model, its means and
+covariances are in the user's units and the same table in other units gives the same labels; loc and scale are
+kept in model.info["metric_scaling"]. So the supervised covariance floor, the priors' scales and the random
+starts are relative to each column's scale. A full or tied group whose metrics are (nearly) linearly dependent is
+refused before any estimator runs (standardise.check_metric_rank). The log-posteriors in the history and info
+are those of the standardised metrics (they differ from the user units' by sum log scale per observed value).
 """
 
 from __future__ import annotations
@@ -29,6 +37,18 @@ from ..spec import ModelSpec
 from ..tracks import TrackBatch, tracks_to_batch
 from .em import RESCALE_ADVICE, Chunk, EMOptions, array_source, fit_em, prepare_source
 from .priors import PriorOptions
+from .standardise import (
+    RANK_TOLERANCE,
+    ColumnScaling,
+    check_metric_rank,
+    column_scaling,
+    metric_dependence,
+    observation_mean_std,
+    params_to_standard,
+    params_to_user,
+    standardise_metrics,
+    standardised_source,
+)
 from .supervised import SupervisedOptions, fit_supervised
 
 METHODS = ("supervised", "em", "gradient", "bayes")
@@ -120,15 +140,20 @@ def _one_container_per_episode(rcc: np.ndarray, m4: np.ndarray, m5: np.ndarray) 
     return out
 
 
-def initial_params(spec: ModelSpec, chunk: Chunk, init, seed: int = 0) -> Params:
-    """The starting point of a fit from the first chunk of data (see the module docstring)."""
+def initial_params(spec: ModelSpec, chunk: Chunk, init, seed: int = 0, scaling: ColumnScaling | None = None
+                   ) -> Params:
+    """The starting point of a fit from the first chunk of data (see the module docstring); chunk.metrics in the
+    user's units. With `scaling` the start is in standardised units (what the estimators run on): a given Params
+    is moved there, "thresholds" rules still read the user's units, the counting fit reads standardised
+    metrics, and "random" draws random_params directly in standardised units."""
     if isinstance(init, Params):
         validate_params(spec, init, "init")
-        return init
+        return init if scaling is None else params_to_standard(spec, init, scaling)
     if init not in INITS:
         raise QSRKError(f"init: expected one of {list(INITS)} or Params, got {init!r}")
     if init == "random":
         return random_params(spec, seed)
+    metrics = chunk.metrics if scaling is None else standardise_metrics(scaling, chunk.metrics)
     if init == "labels":
         if not _labels_present(chunk.labels):
             raise QSRKError("init: 'labels' needs label columns in the data "
@@ -139,7 +164,7 @@ def initial_params(spec: ModelSpec, chunk: Chunk, init, seed: int = 0) -> Params
         if _labels_present(chunk.labels):  # true labels, where present, override the thresholds
             labels = np.where(chunk.labels >= 0, chunk.labels, labels)
     try:
-        params, _ = fit_supervised(spec, labels, chunk.metrics, chunk.lengths)
+        params, _ = fit_supervised(spec, labels, metrics, chunk.lengths)
     except QSRKError as exc:
         raise QSRKError(f"init {init!r}: {exc}") from exc
     return params
@@ -159,22 +184,28 @@ def _fit(spec: ModelSpec, data, method: str = "supervised", init="thresholds", r
     if restarts < 1:
         raise QSRKError(f"restarts: expected >= 1, got {restarts}")
     prior = prior or PriorOptions()
-    source, chunk = as_source(spec, data, batch_size, source_name)
+    raw_source, chunk = as_source(spec, data, batch_size, source_name)
     if method == "supervised":
         if chunk is None:
-            chunk = _concat_chunks(source)
+            chunk = _concat_chunks(raw_source)
         if not _labels_present(chunk.labels):
             raise QSRKError(f"{source_name}: supervised fitting needs label columns "
                             f"{[v.label_column for v in spec.variables]}")
-        params, info = fit_supervised(spec, chunk.labels, chunk.metrics, chunk.lengths, supervised)
+    # the estimators run on standardised metrics; the params come back to the user's units at the end
+    scaling = column_scaling(spec, raw_source, source_name)
+    check_metric_rank(spec, raw_source, scaling, source_name)
+    source = standardised_source(raw_source, scaling)
+    if method == "supervised":
+        params, info = fit_supervised(spec, chunk.labels, standardise_metrics(scaling, chunk.metrics),
+                                      chunk.lengths, supervised)
         hist = {"method": "supervised", "sequences": int(len(chunk.lengths)), "steps": int(chunk.lengths.sum())}
-        info = _info(spec, "supervised", hist, info["transition_counts"], info["group_counts"])
-        return check_fitted(spec, params, info, source_name), hist
+        info = _info(spec, "supervised", hist, info["transition_counts"], info["group_counts"], scaling)
+        return check_fitted(spec, params_to_user(spec, params, scaling), info, source_name), hist
     prepared = prepare_source(spec, source, source_name)
-    first = _first_chunk(source)
+    first = _first_chunk(raw_source)
     runs = []
     for r in range(restarts):
-        start = initial_params(spec, first, init if r == 0 else "random", seed + r)
+        start = initial_params(spec, first, init if r == 0 else "random", seed + r, scaling)
         desc = f"{method} {r + 1}/{restarts}" if restarts > 1 else method
         if method == "em":
             params, hist = fit_em(spec, source, start, EMOptions(max_iters, tol, batch_size, prior, shard,
@@ -191,11 +222,11 @@ def _fit(spec: ModelSpec, data, method: str = "supervised", init="thresholds", r
             from .bayes import BayesOptions, fit_bayes
 
             if chunk is None:
-                chunk = _concat_chunks(source)
-            params, hist = fit_bayes(spec, chunk, start, BayesOptions(num_samples=bayes_samples,
-                                                                      num_warmup=bayes_warmup, seed=seed + r,
-                                                                      prior=prior, progress=progress,
-                                                                      em_iters=max_iters, tol=tol), prepared)
+                chunk = _concat_chunks(raw_source)
+            standard_chunk = chunk._replace(metrics=standardise_metrics(scaling, chunk.metrics))
+            params, hist = fit_bayes(spec, standard_chunk, start, BayesOptions(
+                num_samples=bayes_samples, num_warmup=bayes_warmup, seed=seed + r, prior=prior, progress=progress,
+                em_iters=max_iters, tol=tol), prepared)
             score = hist["log_posterior"][-1]
         runs.append((score, params, hist))
     scores = np.array([s for s, _, _ in runs], dtype=float)
@@ -211,8 +242,8 @@ def _fit(spec: ModelSpec, data, method: str = "supervised", init="thresholds", r
     stats = _expected_counts(spec, params, source, prepared, shard)
     history.setdefault("sequences", stats.sequences)  # gradient and bayes histories may not count them
     history.setdefault("steps", stats.steps)
-    info = _info(spec, method, history, stats.transitions, _group_counts(stats))
-    return check_fitted(spec, params, info, source_name), history
+    info = _info(spec, method, history, stats.transitions, _group_counts(stats), scaling)
+    return check_fitted(spec, params_to_user(spec, params, scaling), info, source_name), history
 
 
 ITERATIVE_OPTIONS = ("init", "restarts", "max_iters", "tol", "seed", "progress", "prior", "batch_size", "shard",
@@ -258,22 +289,23 @@ def check_fitted(spec: ModelSpec, params: Params, info: dict, source: str = "tra
 
 
 def _dependence(spec: ModelSpec, params: Params) -> str:
-    """', metrics ... of group g are (nearly) linearly dependent (c1 m1 + c2 m2 ... = 0)' for the first group
-    whose covariance is not positive definite, or '' (the cause is elsewhere, e.g. an overflow)."""
+    """'; in group g the metrics are (nearly) linearly dependent (m3 - m4 - m5 ~ 0) ...' for the first group with
+    a fitted covariance that is (nearly) singular (standardise.metric_dependence, the formatting the pre-fit
+    rank check uses), or '' (the cause is elsewhere, e.g. an overflow)."""
     for g, group in enumerate(spec.observations):
-        cov = np.asarray(params.observations[g].cov, np.float64)
+        gp = params.observations[g]
+        cov = np.asarray(getattr(gp, "cov", np.zeros(0)), np.float64)
         if cov.shape != cov_shape(spec, g) or not np.all(np.isfinite(cov)):
             continue
         d = len(group.metrics)
         full = np.asarray(full_covariance(group.covariance, cov, group_config_shape(spec, g), d)).reshape(-1, d, d)
-        w, v = np.linalg.eigh(full)
-        worst = int(np.argmin(w[:, 0]))
-        if w[worst, 0] > 0:
+        means = np.broadcast_to(np.asarray(gp.mean, np.float64).reshape(-1, d), (len(full), d))
+        found = [metric_dependence(group.metrics, c, m) for c, m in zip(full, means, strict=True)]
+        smallest, text = min(found, key=lambda f: f[0])
+        if smallest >= RANK_TOLERANCE and np.all(np.linalg.eigvalsh(full) > 0):
             continue
-        vec = v[worst, :, 0] / np.abs(v[worst, :, 0]).max()
-        terms = " ".join(f"{c:+.2f} {m}" for c, m in zip(vec, group.metrics, strict=True) if abs(c) > 0.05)
-        return (f"; in group {group.name!r} the metrics are (nearly) linearly dependent ({terms} ~ 0) or some "
-                "have next to no spread")
+        return f"; in group {group.name!r} the metrics are (nearly) linearly dependent ({text}) or some have next " \
+               "to no spread"
     return ""
 
 
@@ -302,15 +334,26 @@ def _expected_counts(spec, params, source, prepared, shard):
     return estep(spec, params, source, prepared.centres, shard)
 
 
+def _per_config(spec: ModelSpec, g: int, counts) -> list[float]:
+    """Group g's (expected) samples per configuration [prod(given sizes)] as a JSON list."""
+    flat = np.asarray(counts, np.float64).reshape(-1)
+    return np.broadcast_to(flat, (int(np.prod(group_config_shape(spec, g))),)).round(6).tolist()
+
+
 def _group_counts(stats) -> list:
     return [sum(n for n, _, _ in per.values()) if per else np.zeros(1) for per in stats.groups]
 
 
-def _info(spec, method, hist, trans_counts, group_counts) -> dict:
+def _info(spec, method, hist, trans_counts, group_counts, scaling: ColumnScaling) -> dict:
+    """model.info: sample counts (group_config_counts: per group the (expected) samples of each configuration,
+    flattened in row-major order of its given variables), the fit's figures, and the metric_scaling."""
     info = {"method": method, "sequences": int(hist.get("sequences", 0)), "steps": int(hist.get("steps", 0)),
             "transition_counts": {spec.variables[v].name: float(np.sum(c)) for v, c in enumerate(trans_counts)},
             "group_counts": {g.name: float(np.sum(c)) for g, c in zip(spec.observations, group_counts,
-                                                                       strict=True)}}
+                                                                       strict=True)},
+            "group_config_counts": {g.name: _per_config(spec, i, c)
+                                    for i, (g, c) in enumerate(zip(spec.observations, group_counts, strict=True))},
+            "metric_scaling": scaling.to_info()}
     for key in ("iterations", "converged", "best_restart", "num_samples", "num_warmup"):
         if key in hist:
             info[key] = hist[key]
@@ -320,8 +363,10 @@ def _info(spec, method, hist, trans_counts, group_counts) -> dict:
     return info
 
 
-def describe_model(model: Model, top: int = 5) -> str:
-    """A text summary: spec, fit information (sample counts), and per variable the `top` most likely changes
+def describe_model(model: Model, top: int = 5, all_configurations: bool = False) -> str:
+    """A text summary: spec, fit information (sample counts, metric scaling), per observation group each
+    configuration's mean and standard deviation of every metric in the user's units (the `top` configurations
+    with the most (expected) samples, or all of them), and per variable the `top` most likely changes
     P(v' = b | parents), i.e. entries where v' differs from v's own previous value (all entries if v is not
     its own parent)."""
     spec, params, info = model.spec, model.params, model.info
@@ -339,6 +384,13 @@ def describe_model(model: Model, top: int = 5) -> str:
             lines.append(f"  transitions of {name}: {n:.1f} (expected) samples")
         for name, n in info.get("group_counts", {}).items():
             lines.append(f"  observations of {name}: {n:.1f} (expected) samples")
+        scaling = info.get("metric_scaling")
+        if isinstance(scaling, dict) and scaling:
+            lines.append("  fitted in standardised units (x - loc) / scale: " + ", ".join(
+                f"{c} loc {s.get('loc', float('nan')):.6g} scale {s.get('scale', float('nan')):.6g}"
+                for c, s in scaling.items() if isinstance(s, dict)))
+    for g in range(len(spec.observations)):
+        lines.extend(_describe_group(spec, g, params.observations[g], info, top, all_configurations))
     for vi, var in enumerate(spec.variables):
         table = np.asarray(params.transitions[vi], np.float64)
         parents = list(var.parents)
@@ -354,3 +406,34 @@ def describe_model(model: Model, top: int = 5) -> str:
             cond = ", ".join(f'{u} = "{spec.variable(u).labels[i]}"' for u, i in zip(parents, cfg, strict=True))
             lines.append(f'  P({var.name}\' = "{var.labels[nxt]}" | {cond or "-"}) = {p:.3f}')
     return "\n".join(lines)
+
+
+def _describe_group(spec: ModelSpec, g: int, group_params, info: dict, top: int, all_configurations: bool):
+    """Lines of describe_model for observation group g: per configuration its (expected) samples and
+    'm1 = mean (sd std)' per metric (user units), the configurations with the most samples first."""
+    group = spec.observations[g]
+    summary = observation_mean_std(spec, g, group_params)
+    head = f"observations of {group.name} ({', '.join(group.metrics)} | {', '.join(group.given) or '-'}; " \
+           f"{group.covariance} covariance)"
+    if summary is None:
+        return [f"{head}: {type(group_params).__name__} parameters (no mean / std summary)"]
+    mean, std = summary
+    d = len(group.metrics)
+    cfg_shape = group_config_shape(spec, g)
+    n_cfg = int(np.prod(cfg_shape))
+    mean, std = mean.reshape(n_cfg, d), std.reshape(n_cfg, d)
+    counts = info.get("group_config_counts", {}).get(group.name) if info else None
+    counts = np.asarray(counts, np.float64) if counts is not None and len(counts) == n_cfg else None
+    order = np.arange(n_cfg) if counts is None else np.argsort(-counts, kind="stable")
+    shown = order if all_configurations else order[:top]
+    by = "" if counts is None else ", most (expected) samples first"
+    left = n_cfg - len(shown)
+    more = f"; {left} left out (--all lists every one)" if left else ""
+    lines = [f"{head}: mean (sd: standard deviation) per configuration{by}, {len(shown)} of {n_cfg}{more}"]
+    for c in shown:
+        idx = np.unravel_index(c, cfg_shape) if cfg_shape else ()
+        cond = ", ".join(f'{x} = "{spec.variable(x).labels[i]}"' for x, i in zip(group.given, idx, strict=True))
+        samples = "" if counts is None else f" ({counts[c]:.1f} samples)"
+        values = ", ".join(f"{m} = {mean[c, j]:.6g} (sd {std[c, j]:.6g})" for j, m in enumerate(group.metrics))
+        lines.append(f"  {cond or '-'}{samples}: {values}")
+    return lines
