@@ -18,10 +18,36 @@ COMMAND_MODULES: tuple[str, ...] = ("qsr_kinematics.qsrlib.cli", "experiments.si
 
 BAYES_ONLY = ("samples", "warmup")
 ITERATIVE_ONLY = ("init", "restarts", "max_iters", "tol")
+# The estimator's settings (docs/learning.md, "Estimator settings"): flag -> (SupervisedOptions field,
+# PriorOptions field or None where em/gradient/bayes have no such quantity, the smallest value allowed).
+ESTIMATOR_SETTINGS = {"pseudo_count": ("pseudo_count", "pseudo_count", "> 0"),
+                      "mean_shrinkage": ("mean_strength", "mean_strength", "> 0"),
+                      "cov_shrinkage": ("cov_strength", "cov_strength", "> 0"),
+                      "cov_floor": ("covariance_floor", None, ">= 0")}
 
 
 def _flag(name: str) -> str:
     return "--" + name.replace("_", "-")
+
+
+def _estimator_settings(args) -> dict:
+    """{options field: value} of the estimator-setting flags given, for the method's options (SupervisedOptions
+    for supervised, PriorOptions otherwise); QSRKError for a bad value or a flag the method has no use for."""
+    import math
+
+    out = {}
+    for name, (sup_field, prior_field, bound) in ESTIMATOR_SETTINGS.items():
+        value = getattr(args, name)
+        if value is None:
+            continue
+        field = sup_field if args.method == "supervised" else prior_field
+        if field is None:
+            raise QSRKError(f"fit: {_flag(name)} applies to --method supervised, got --method {args.method} "
+                            "(its covariance prior keeps covariances positive definite; see docs/learning.md)")
+        if not math.isfinite(value) or (value <= 0 if bound == "> 0" else value < 0):
+            raise QSRKError(f"fit: {_flag(name)}: expected a finite number {bound}, got {value}")
+        out[field] = value
+    return out
 
 
 def _cmd_fit(args) -> int:
@@ -31,7 +57,8 @@ def _cmd_fit(args) -> int:
     for name in BAYES_ONLY if args.method != "bayes" else ():
         if getattr(args, name) is not None:
             raise QSRKError(f"fit: {_flag(name)} applies to --method bayes, got --method {args.method}")
-    from .learning import fit
+    settings = _estimator_settings(args)
+    from .learning import PriorOptions, SupervisedOptions, fit
     from .model_io import save_model
     from .spec import load_spec
 
@@ -40,7 +67,7 @@ def _cmd_fit(args) -> int:
         for name in ITERATIVE_ONLY:
             if getattr(args, name) is not None:
                 raise QSRKError(f"fit: {_flag(name)} applies to --method em|gradient|bayes")
-        model = fit(spec, args.tracks, source=args.tracks)
+        model = fit(spec, args.tracks, source=args.tracks, supervised=SupervisedOptions(**settings))
     else:
         for name in ("max_iters", "restarts", "samples", "warmup"):
             value = getattr(args, name)
@@ -50,7 +77,8 @@ def _cmd_fit(args) -> int:
         kwargs = {"init": args.init or "thresholds", "restarts": args.restarts or 1,
                   "max_iters": 100 if args.max_iters is None else args.max_iters,
                   "tol": 1e-5 if args.tol is None else args.tol, "seed": args.seed,
-                  "progress": not args.no_progress, "batch_size": args.batch_size}
+                  "progress": not args.no_progress, "batch_size": args.batch_size,
+                  "prior": PriorOptions(**settings)}
         if args.method == "gradient":
             kwargs["objective"] = args.objective
         if args.method == "bayes":
@@ -71,7 +99,9 @@ def _cmd_show(args) -> int:
     from .learning import describe_model
     from .model_io import load_model
 
-    print(describe_model(load_model(args.model), top=args.top))
+    if args.top < 0:
+        raise QSRKError(f"show: --top: expected an integer >= 0, got {args.top}")
+    print(describe_model(load_model(args.model), top=args.top, all_configurations=args.all))
     return 0
 
 
@@ -186,11 +216,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--batch-size", type=int, default=256, help="sequences per E-step call / streamed chunk")
     p.add_argument("--objective", choices=["generative", "discriminative"], default="generative",
                    help="gradient: log p(m) or log p(labels | m)")
+    p.add_argument("--pseudo-count", type=float, help="Dirichlet pseudo-count per CPT entry (all methods; "
+                   "default 1)")
+    p.add_argument("--mean-shrinkage", type=float, help="pseudo-samples of each configuration's prior mean: the "
+                   "additive back-off (supervised, default 1) or the data's mean (em/gradient/bayes, default 0.01)")
+    p.add_argument("--cov-shrinkage", type=float, help="pseudo-samples of the prior covariance: the pooled "
+                   "within-configuration covariance (supervised, default d + 2) or the inverse-Wishart / "
+                   "inverse-gamma prior's extra degrees of freedom (em/gradient/bayes, default 1)")
+    p.add_argument("--cov-floor", type=float, help="supervised: added to every variance, as a fraction of the "
+                   "metric's squared robust scale (default 1e-4, i.e. 1 %% of its scale as a standard deviation)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_fit)
-    p = sub.add_parser("show", help="a model's spec, sample counts and most likely transitions per variable")
+    p = sub.add_parser("show", help="a model's spec, sample counts, each observation group's means and standard "
+                       "deviations per configuration, and the most likely transitions per variable")
     p.add_argument("model", help="model file (.npz)")
-    p.add_argument("--top", type=int, default=5, help="transitions listed per variable")
+    p.add_argument("--top", type=int, default=5, help="transitions listed per variable, and configurations per "
+                   "observation group (those with the most (expected) samples; default 5)")
+    p.add_argument("--all", action="store_true", help="list every configuration of each observation group")
     p.set_defaults(func=_cmd_show)
     for name, what in (("filter", "filtered marginals p(z_t | m_1:t) and their MAP labels"),
                        ("smooth", "smoothed marginals p(z_t | m_1:T) and their MAP labels"),

@@ -142,8 +142,9 @@ def _one_container_per_episode(rcc: np.ndarray, m4: np.ndarray, m5: np.ndarray) 
 
 def initial_params(spec: ModelSpec, chunk: Chunk, init, seed: int = 0, scaling: ColumnScaling | None = None
                    ) -> Params:
-    """The starting point of a fit from the first chunk of data (see the module docstring); chunk.metrics in the
-    user's units. With `scaling` the start is in standardised units (what the estimators run on): a given Params
+    """The starting point of a fit from the first chunk of data, in user or standardised units.
+
+    chunk.metrics are in the user's units (see the module docstring for `init`). With `scaling` the start is in standardised units (what the estimators run on): a given Params
     is moved there, "thresholds" rules still read the user's units, the counting fit reads standardised
     metrics, and "random" draws random_params directly in standardised units."""
     if isinstance(init, Params):
@@ -364,11 +365,12 @@ def _info(spec, method, hist, trans_counts, group_counts, scaling: ColumnScaling
 
 
 def describe_model(model: Model, top: int = 5, all_configurations: bool = False) -> str:
-    """A text summary: spec, fit information (sample counts, metric scaling), per observation group each
-    configuration's mean and standard deviation of every metric in the user's units (the `top` configurations
-    with the most (expected) samples, or all of them), and per variable the `top` most likely changes
-    P(v' = b | parents), i.e. entries where v' differs from v's own previous value (all entries if v is not
-    its own parent)."""
+    """A text summary: spec, fit information, each group's means and sds, each variable's top transitions.
+
+    Fit information: sample counts and the metric scaling. Per observation group, each configuration's mean and
+    standard deviation of every metric in the user's units (the `top` configurations with the most (expected)
+    samples, or all of them). Per variable the `top` most likely changes P(v' = b | parents), i.e. entries where
+    v' differs from v's own previous value (all entries if v is not its own parent)."""
     spec, params, info = model.spec, model.params, model.info
     lines = [f"model {spec.name}: {spec.num_states} joint states, initial {spec.initial}"]
     for v in spec.variables:

@@ -33,7 +33,8 @@ class SupervisedOptions:
     backoff_strength: float = 0.0   # b: pseudo-counts of the back-off row (priors.map_transitions)
     mean_strength: float = 1.0      # k: pseudo-samples of the back-off mean
     cov_strength: float | None = None  # k_c, default d + 2 pseudo-samples of the pooled covariance
-    covariance_floor: float = 1e-4  # added to every variance (metric units squared)
+    covariance_floor: float = 1e-4  # added to every variance, in the metrics' units squared (fit passes
+    #                                 standardised metrics: a fraction of each column's squared robust scale)
 
 
 def _labels_for(spec: ModelSpec, labels: np.ndarray) -> np.ndarray:
