@@ -183,22 +183,31 @@ def test_fit_on_collinear_metrics_fails_and_says_what_to_do(data, tmp_path, caps
         df["m3"] = df["m4"] + df["m5"]
 
     train = _corrupt(data, tmp_path, collinear)
+    # refused before fitting (learning.standardise.check_metric_rank), naming the dependence and the remedies
     line = assert_refused(capsys, ["fit", "--spec", "qsrnet", "--tracks", train, "--out", tmp_path / "m.npz"],
-                          "the fit gives a model that cannot be used", keep=[train], absent=[tmp_path / "m.npz"])
-    assert "linearly dependent" in line and "m3" in line and "drop a metric" in line and "'diag'" in line
+                          "linearly dependent", keep=[train], absent=[tmp_path / "m.npz"])
+    assert "m3 - m4 - m5 ~ 0" in line and "drop one of those metrics" in line and "'diag'" in line
 
 
-def test_em_with_a_non_finite_log_posterior_fails(data, tmp_path, capsys):
-    def mixed_units(df):  # distances in millimetres and pixels next to rates in metres per second
+def test_em_on_mixed_units_fits_the_same_model_rescaled(data, tmp_path, capsys):
+    """Distances in millimetres and pixels next to rates in metres per second broke EM (a -inf log-posterior)
+    before fitting standardised the metrics; now the fit is the metre fit with m1 x 1000 and m2 x 640."""
+    def mixed_units(df):
         df["m1"] *= 1000
         df["m2"] *= 640
 
-    train = _corrupt(data, tmp_path, mixed_units)
     spec = tiny_spec_file(tmp_path / "tiny.json", "full")
-    line = assert_refused(capsys, ["fit", "--spec", spec, "--tracks", train, "--out", tmp_path / "m.npz",
-                                   "--method", "em", "--max-iters", 3, "--no-progress"],
-                          "EM: the log-posterior is -inf", keep=[train], absent=[tmp_path / "m.npz"])
-    assert "rescale the metrics" in line
+    metres = tmp_path / "metres.csv"
+    shutil.copy(data / "train.csv", metres)
+    train = _corrupt(data, tmp_path, mixed_units)
+    for tracks, out in ((metres, "metres.npz"), (train, "mixed.npz")):
+        code, _, err = run(capsys, "fit", "--spec", spec, "--tracks", tracks, "--out", tmp_path / out,
+                           "--method", "em", "--max-iters", 3, "--no-progress")
+        assert code == 0, err
+    m, x = (load_model(tmp_path / f).params.observations[0].mean for f in ("metres.npz", "mixed.npz"))
+    factor = np.array([1000.0, 640.0, 1.0, 1.0, 1.0])
+    np.testing.assert_allclose(np.asarray(x, np.float64), np.asarray(m, np.float64) * factor, rtol=1e-3,
+                               atol=1e-4 * np.abs(np.asarray(x)).max())
 
 
 def test_header_only_tables_are_refused(data, tmp_path, capsys):
