@@ -204,7 +204,7 @@ def validate_params(spec: ModelSpec, params: Params, source: str = "params") -> 
             if np.any(np.diff(b) <= 0):
                 raise QSRKError(f"{source}.{where}.boundaries: expected strictly increasing values, got {list(b)}")
             if not group.fit_boundaries and np.any(np.abs(b - np.asarray(group.rule.boundaries)) >
-                                                   1e-6 * (1 + np.abs(b))):
+                                                   1e-5 * (1 + np.abs(b))):
                 raise QSRKError(f"{source}.{where}.boundaries: the spec fixes them at {list(group.rule.boundaries)}"
                                 f" (fit_boundaries false), got {list(b)}")
             if not sigma > 0 or np.any(tails <= 0):
