@@ -62,7 +62,7 @@ def _u_to_cov(kind: str, u, floor):
 
 
 def to_unconstrained(group, gp, floors: Floors) -> dict:
-    """A group's parameters (any kind but gaussian) as an unconstrained pytree (inverse of `to_group`)."""
+    """A group's parameters (any kind) as an unconstrained pytree (inverse of `to_group`)."""
     if group.kind == "threshold":
         b = jnp.asarray(gp.boundaries)
         u = {"log_sigma": jnp.log(jnp.maximum(jnp.asarray(gp.sigma) - floors.std[0], 1e-30)),
@@ -82,7 +82,9 @@ def to_unconstrained(group, gp, floors: Floors) -> dict:
 
 def to_group(group, u: dict, floors: Floors, fixed):
     """The constrained parameters of `to_unconstrained`'s pytree; `fixed`: the current parameters, for what
-    the spec holds fixed (threshold boundaries, Student-t dof)."""
+    the spec holds fixed (threshold boundaries, Student-t dof); None: the spec's own values of those."""
+    if fixed is None:
+        fixed = _spec_fixed(group)
     if group.kind == "threshold":
         floor = floors.std[0]
         if group.fit_boundaries:
@@ -91,13 +93,22 @@ def to_group(group, u: dict, floors: Floors, fixed):
             b = jnp.asarray(fixed.boundaries)
         return Threshold(b, jnp.exp(u["log_sigma"]) + floor, jnp.exp(u["log_tails"]) + floor)
     cov = _u_to_cov(group.covariance, u["cov"], jnp.asarray(floors.variance))
+    if group.kind == "gaussian":
+        return Gaussian(u["mean"], cov)
     if group.kind == "student_t":
-        dof = jnp.asarray(fixed.dof) if group.dof is not None else \
+        dof = jnp.broadcast_to(jnp.asarray(fixed.dof), u["mean"].shape[:-1]) if group.dof is not None else \
             jnp.minimum(0.5 + jax.nn.softplus(u["dof"]), 1000.0)
         return StudentT(u["mean"], cov, dof)
     w = jax.nn.softmax(u["logits"], axis=-1)
     w = (w + 1e-6) / (1.0 + 1e-6 * w.shape[-1])
     return Mixture(w, u["mean"], cov)
+
+
+def _spec_fixed(group):
+    """What the spec fixes of a group, as a stand-in for its `fixed` parameters."""
+    if group.kind == "threshold":
+        return Threshold(jnp.asarray(group.rule.boundaries, jnp.float32), None, None)
+    return StudentT(None, None, None if group.dof is None else jnp.float32(group.dof))
 
 
 def group_log_density(spec, g: int, gp, x):

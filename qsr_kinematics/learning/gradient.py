@@ -3,7 +3,8 @@
 Unconstrained form: CPT and initial logits (softmax over allowed entries; transition zeros and the initial
 states the state zeros forbid stay exactly 0),
 means as they are, covariances by Cholesky factor with log-diagonal (full, tied) or log-variances (diag,
-spherical): Sigma = L L^T + 1e-6 I.
+spherical): Sigma = L L^T + 1e-6 I; the other observation kinds as learning.densities writes them (log sigma,
+log tails, softplus dof, mixture logits), the same transforms as the densities' own M-step.
 Objectives (maximised, full batch over all chunks, divided by the number of steps for the optimiser):
   generative      log p(m | theta) + log p(theta)
   discriminative  log p(m, labels | theta) - log p(m | theta) + log p(theta)   (labels clamp via the engine)
@@ -25,12 +26,13 @@ from tqdm.auto import tqdm
 from ..errors import QSRKError
 from ..inference import Engine, check_inputs, engine_for, log_likelihood
 from ..params import (
-    Gaussian,
     Params,
     initial_zero_masks,
     transition_zero_masks,
 )
 from ..spec import ModelSpec
+from .densities import Floors, to_group
+from .densities import to_unconstrained as to_unconstrained_group
 from .em import Chunk, Prepared, prepare_source
 from .priors import PriorOptions, log_prior
 
@@ -55,21 +57,22 @@ class GradientOptions:
             raise QSRKError("gradient: expected max_iters >= 0 and learning_rate > 0")
 
 
+def _floors(group) -> Floors:
+    """The jitter of the module docstring as the densities' floors (metrics are standardised when fitted)."""
+    d = len(group.metrics)
+    return Floors(jnp.full(d, JITTER, jnp.float32), jnp.full(d, JITTER**0.5, jnp.float32))
+
+
 def to_unconstrained(spec: ModelSpec, params: Params) -> dict:
-    """Params -> a pytree of unconstrained arrays (see the module docstring)."""
+    """Params -> a pytree of unconstrained arrays (see the module docstring; every observation kind through
+    learning.densities, the same transforms as the densities' own fit)."""
     masks = transition_zero_masks(spec)
     u = {"initial": [jnp.log(jnp.maximum(jnp.asarray(p), 1e-30)) for p in params.initial],
          "transitions": [jnp.where(m > 0, jnp.log(jnp.maximum(jnp.asarray(t), 1e-30)), 0.0)
                          for t, m in zip(params.transitions, masks, strict=True)],
-         "means": [jnp.asarray(g.mean) for g in params.observations], "covs": []}
+         "observations": []}
     for group, g in zip(spec.observations, params.observations, strict=True):
-        cov = jnp.asarray(g.cov)
-        if group.covariance in ("full", "tied"):
-            chol = jnp.linalg.cholesky(cov - JITTER * jnp.eye(cov.shape[-1]))
-            u["covs"].append({"off": jnp.tril(chol, -1),
-                              "logdiag": jnp.log(jnp.diagonal(chol, axis1=-2, axis2=-1))})
-        else:
-            u["covs"].append(jnp.log(cov - JITTER))
+        u["observations"].append(to_unconstrained_group(group, g, _floors(group)))
     return u
 
 
@@ -79,16 +82,9 @@ def to_params(spec: ModelSpec, u: dict) -> Params:
                     for x, m in zip(u["initial"], initial_zero_masks(spec), strict=True))
     transitions = tuple(jax.nn.softmax(jnp.where(m > 0, x, -jnp.inf), axis=-1)
                         for x, m in zip(u["transitions"], masks, strict=True))
-    obs = []
-    for group, mean, c in zip(spec.observations, u["means"], u["covs"], strict=True):
-        if group.covariance in ("full", "tied"):
-            d = c["logdiag"].shape[-1]
-            chol = jnp.tril(c["off"], -1) + jnp.exp(c["logdiag"])[..., None] * jnp.eye(d)
-            cov = chol @ jnp.swapaxes(chol, -1, -2) + JITTER * jnp.eye(d)
-        else:
-            cov = jnp.exp(c) + JITTER
-        obs.append(Gaussian(mean, cov))
-    return Params(initial, transitions, tuple(obs))
+    obs = tuple(to_group(group, ug, _floors(group), None)
+                for group, ug in zip(spec.observations, u["observations"], strict=True))
+    return Params(initial, transitions, obs)
 
 
 def _chunk_objective(engine: Engine, spec, u, metrics, lengths, labels, objective):

@@ -29,7 +29,16 @@ from typing import NamedTuple
 import numpy as np
 
 from ..errors import QSRKError
-from ..params import Gaussian, Mixture, Params, StudentT, Threshold, component_shape, full_covariance, group_config_shape
+from ..params import (
+    Gaussian,
+    Mixture,
+    Params,
+    StudentT,
+    Threshold,
+    component_shape,
+    full_covariance,
+    group_config_shape,
+)
 from ..spec import ModelSpec
 
 MAD_TO_STD = 1.482602218505602      # 1 / Phi^-1(3/4): MAD -> standard deviation for Gaussian data
