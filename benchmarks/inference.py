@@ -88,6 +88,14 @@ def main(argv=None):
     res["smooth_joint_s"] = timed(lambda: engine.smooth_joint(params, metrics), args.repeats)
     res["log_likelihood_s"] = timed(lambda: engine.log_likelihood(params, metrics), args.repeats)
     ll_ours = np.asarray(engine.log_likelihood(params, metrics))
+    # the calculi preset (noisy thresholds + a Student-t contact group) on the same metrics, same run
+    calculi = qsrnet(observations="calculi")
+    calculi_params = random_params(calculi, seed=0)
+    calculi_engine = engine_for(calculi)
+    res["calculi_filter_s"] = timed(lambda: calculi_engine.filter(calculi_params, metrics), args.repeats)
+    res["calculi_filter_cost_vs_gaussian"] = res["calculi_filter_s"] / res["filter_s"]
+    print(f"filter: qsrnet {res['filter_s'] * 1e3:.1f} ms, qsrnet-calculi {res['calculi_filter_s'] * 1e3:.1f} ms "
+          f"-> {res['calculi_filter_cost_vs_gaussian']:.2f}x the Gaussian preset's cost")
 
     online = OnlineFilter(Model(spec, params), 20)
     step_metrics = np.resize(metrics[:, 0], (20, metrics.shape[-1]))  # 20 pairs even for a smaller batch

@@ -47,14 +47,14 @@ def predict(model: Model, tracks: pd.DataFrame, mode: str = "filter", source: st
 
     spec = model.spec
     validate_tracks(tracks, spec.metric_columns, None, source)
-    batch = tracks_to_batch(tracks, spec.metric_columns, {}, source)
+    batch, clamp = observed_batch(spec, tracks, source)
     engine = engine_for(spec)
     valid = batch.rows >= 0
     rows = batch.rows[valid]
     out = tracks.loc[:, ["sequence", "t", "subject", "object"]].copy()
     cols = label_columns(spec)
     if mode == "viterbi":
-        path = np.asarray(engine.viterbi(model.params, batch.metrics, batch.lengths).states)
+        path = np.asarray(engine.viterbi(model.params, batch.metrics, batch.lengths, clamp).states)
         path = np.asarray(engine.unravel(path))
         for v, var in enumerate(spec.variables):
             lab = np.empty(len(tracks), dtype=object)
@@ -62,7 +62,7 @@ def predict(model: Model, tracks: pd.DataFrame, mode: str = "filter", source: st
             out[cols[v]] = lab
         return out
     run = engine.filter if mode == "filter" else engine.smooth
-    marginals = run(model.params, batch.metrics, batch.lengths).marginals
+    marginals = run(model.params, batch.metrics, batch.lengths, clamp).marginals
     for v, var in enumerate(spec.variables):
         marg = marginals[var.name]
         p = np.zeros((len(tracks), len(var.labels)), dtype=np.float32)
@@ -93,6 +93,32 @@ def baseline_predict(spec: ModelSpec, tracks: pd.DataFrame, skip_undeclared: boo
         if var.name in labels:
             out[col] = labels[var.name]
     return out
+
+
+def observed_batch(spec: ModelSpec, tracks: pd.DataFrame, source: str = "tracks"):
+    """(TrackBatch of the spec's metrics, labels [B, T, V] clamping the observed variables or None).
+
+    An observed variable (spec.Variable.observed) is data: its column must be in the table with a label on
+    every row; the other variables stay free (-1)."""
+    observed = [(v, var) for v, var in enumerate(spec.variables) if var.observed]
+    if not observed:
+        return tracks_to_batch(tracks, spec.metric_columns, {}, source), None
+    for _, var in observed:
+        if var.label_column not in tracks.columns:
+            raise QSRKError(f"{source}: missing column {var.label_column!r} of the observed variable {var.name} "
+                            f"(values {list(var.labels)})")
+    batch = tracks_to_batch(tracks, spec.metric_columns, {var.label_column: var.labels for _, var in observed},
+                            source)
+    valid = batch.rows >= 0
+    labels = np.full(batch.metrics.shape[:2] + (len(spec.variables),), -1, np.int32)
+    for i, (v, var) in enumerate(observed):
+        empty = valid & (batch.labels[..., i] < 0)
+        if empty.any():
+            row = int(batch.rows[empty][0])
+            raise QSRKError(f"{source}: column {var.label_column!r}, row {row + 1}: the observed variable "
+                            f"{var.name} needs a value on every row, got an empty cell")
+        labels[..., v] = batch.labels[..., i]
+    return batch, labels
 
 
 def thresholds_predict(tracks: pd.DataFrame, thresholds: Thresholds | None = None) -> pd.DataFrame:

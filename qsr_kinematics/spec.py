@@ -33,13 +33,19 @@ SPEC_FORMAT = 1
 @dataclass(frozen=True)
 class Variable:
     """A hidden variable: its labels, its parents in the previous time slice, its ground-truth column, and how
-    its deterministic baseline is computed (None: it has none; see baseline.py and docs/spec.md)."""
+    its deterministic baseline is computed (None: it has none; see baseline.py and docs/spec.md).
+
+    observed: the variable is a discrete column of the data, never hidden (e.g. whether a pair's metrics are
+    seen or carried forward through an occlusion): every table a model reads must give its label_column, and
+    inference clamps it at every step, so observation groups given it have parameters per value of it.
+    """
 
     name: str
     labels: tuple[str, ...]
     parents: tuple[str, ...]
     label_column: str | None = None
     baseline: Baseline | None = None
+    observed: bool = False
 
 
 @dataclass(frozen=True)
@@ -174,6 +180,8 @@ class ModelSpec:
         d = asdict(self)
         d["observations"] = [g.to_dict() for g in self.observations]
         for v, var in zip(d["variables"], self.variables, strict=True):
+            if not var.observed:
+                del v["observed"]
             if var.baseline is None:  # absent, not null: specs without baselines keep their JSON
                 del v["baseline"]
             else:
@@ -225,11 +233,15 @@ def spec_from_dict(d: Mapping) -> ModelSpec:
     variables = []
     for i, v in enumerate(d["variables"]):
         where = f"spec.variables[{i}]"
-        _require_keys(v, where, ["name", "labels", "parents"], ["label_column", "baseline"])
+        _require_keys(v, where, ["name", "labels", "parents"], ["label_column", "baseline", "observed"])
         baseline = v.get("baseline")
+        observed = v.get("observed", False)
+        if not isinstance(observed, bool):
+            raise QSRKError(f"{where}.observed: expected true or false, got {observed!r}")
         variables.append(Variable(v["name"], _str_tuple(v["labels"], f"{where}.labels"),
                                   _str_tuple(v["parents"], f"{where}.parents"), v.get("label_column"),
-                                  None if baseline is None else baseline_from_dict(baseline, f"{where}.baseline")))
+                                  None if baseline is None else baseline_from_dict(baseline, f"{where}.baseline"),
+                                  observed))
     groups = [_group_from_dict(g, f"spec.observations[{i}]", variables) for i, g in enumerate(d["observations"])]
     tzeros = []
     for i, z in enumerate(d.get("transition_zeros", ())):
@@ -328,6 +340,9 @@ def validate_spec(spec: ModelSpec) -> None:
                 raise QSRKError(f"{where}.parents: parent {p!r} is not a declared variable; declared: {names}")
         if len(set(v.parents)) != len(v.parents):
             raise QSRKError(f"{where}.parents: a parent is listed twice in {list(v.parents)}")
+        if v.observed and not v.label_column:
+            raise QSRKError(f"{where}.label_column: an observed variable reads its values from a column; expected "
+                            "a column name, got none")
         if v.baseline is not None:
             validate_baseline(v.baseline, f"{where}.baseline", v.labels)
     columns = [v.label_column for v in spec.variables if v.label_column]
@@ -513,23 +528,39 @@ def _check_zeros_leave_a_path(spec: ModelSpec) -> None:
                         "allowed state to have an allowed successor")
 
 
-def qsrnet(metrics: Sequence[str] = METRICS, rcc_labels: Sequence[str] = RCC5, qtc_labels: Sequence[str] = QTC27,
-           qdc_labels: Sequence[str] = QDC_LABELS, covariance: str = "full") -> ModelSpec:
-    """The paper's kinematic DBN: R' | R, Q;  Q' | Q;  D' | D, Q;  m | R, Q, D (one Gaussian over m1..m5).
+OBSERVATION_PRESETS = ("gaussian", "calculi")
 
+
+def qsrnet(metrics: Sequence[str] = METRICS, rcc_labels: Sequence[str] = RCC5, qtc_labels: Sequence[str] = QTC27,
+           qdc_labels: Sequence[str] = QDC_LABELS, covariance: str = "full", observations: str = "gaussian",
+           contact_kind: str = "student_t") -> ModelSpec:
+    """The paper's kinematic DBN: R' | R, Q;  Q' | Q;  D' | D, Q.
+
+    observations "gaussian" (the paper's): m | R, Q, D, one Gaussian over m1..m5 per joint state.
+    observations "calculi": observation models that know the calculi (docs/spec.md): D a noisy threshold of
+    m2 at QDC's boundaries; each QTC symbol a noisy threshold of its rate (q1 <- m5, q2 <- m4, q3 <- m3) with
+    the 0.05 m/s dead zone; R a `contact_kind` (Student-t or Gaussian) density of (m1, m2, m4, m5) given
+    (R, D): contact (m1), how deep one centre lies in the other (m2, whose spread depends on D) and who moves
+    (m4, m5 tell PP from PPi). The contact group rescores m2, m4, m5, so the groups are a product of experts
+    over those metrics, not a generative model of them (filtering, smoothing and fitting are unaffected;
+    `sample` refuses such a spec).
     Baselines (EM's "thresholds" start; baseline.preset_baselines): RCC-5 builtin rcc5, QTC the signs of m5, m4,
     m3 with a fitted dead zone, QDC from m2; a variable whose labels are not the calculus' gets none."""
+    if observations not in OBSERVATION_PRESETS:
+        raise QSRKError(f"observations: expected one of {list(OBSERVATION_PRESETS)}, got {observations!r}")
     rcc, qtc, qdc = preset_baselines(rcc_labels, qtc_labels, qdc_labels)
-    return ModelSpec(
-        name="qsrnet",
-        variables=(
-            Variable("R", tuple(rcc_labels), ("R", "Q"), "rcc", rcc),
-            Variable("Q", tuple(qtc_labels), ("Q",), "qtc", qtc),
-            Variable("D", tuple(qdc_labels), ("D", "Q"), "qdc", qdc),
-        ),
-        observations=(ObservationGroup("metrics", tuple(metrics), ("R", "Q", "D"), covariance),),
-        initial="joint",
-    )
+    variables = (Variable("R", tuple(rcc_labels), ("R", "Q"), "rcc", rcc),
+                 Variable("Q", tuple(qtc_labels), ("Q",), "qtc", qtc),
+                 Variable("D", tuple(qdc_labels), ("D", "Q"), "qdc", qdc))
+    if observations == "gaussian":
+        return ModelSpec("qsrnet", variables, (ObservationGroup("metrics", tuple(metrics), ("R", "Q", "D"),
+                                                                covariance),), initial="joint")
+    contact = tuple(m for m in ("m1", "m2", "m4", "m5") if m in metrics)
+    groups = [ObservationGroup("contact", contact, ("R", "D"), covariance, contact_kind)]
+    groups += [threshold_group(variables[1], rate, component=c) for c, rate in enumerate(("m5", "m4", "m3"))]
+    groups.append(threshold_group(variables[2], "m2", QDC_BOUNDARIES[: len(qdc_labels) - 1]
+                                  if tuple(qdc_labels) == QDC_LABELS else None))
+    return ModelSpec("qsrnet-calculi", variables, tuple(groups), initial="joint")
 
 
 def independent_hmms(metrics: Sequence[str] = METRICS, rcc_labels: Sequence[str] = RCC5,
@@ -558,11 +589,12 @@ def independent_hmms(metrics: Sequence[str] = METRICS, rcc_labels: Sequence[str]
     )
 
 
-PRESETS = {"qsrnet": qsrnet, "independent": independent_hmms}
+PRESETS = {"qsrnet": qsrnet, "independent": independent_hmms,
+           "qsrnet-calculi": lambda: qsrnet(observations="calculi")}
 
 
 def load_spec(name_or_path: str) -> ModelSpec:
-    """A preset name (qsrnet, independent) or a path to a spec JSON file."""
+    """A preset name (qsrnet, qsrnet-calculi, independent) or a path to a spec JSON file."""
     if name_or_path in PRESETS:
         return PRESETS[name_or_path]()
     import pathlib

@@ -13,6 +13,7 @@ from specs import KIND_SPECS
 from qsr_kinematics.inference import engine_for
 from qsr_kinematics.inference.kinds import threshold_loglik
 from qsr_kinematics.sampling import random_params, sample
+from qsr_kinematics.spec import ModelSpec
 
 
 def _data(spec, seed, b=3, t=8):
@@ -121,3 +122,67 @@ def test_gradients_of_every_kind_are_finite_under_jit_and_vmap():
     per_seq = jax.vmap(lambda xi, n: engine.log_likelihood(params, xi[None], n[None])[0])(x, jnp.asarray(lengths))
     np.testing.assert_allclose(np.asarray(per_seq), np.asarray(engine.log_likelihood(params, x, lengths)),
                                rtol=1e-5)
+
+
+def test_em_from_ten_percent_labels_recovers_threshold_noise_and_accuracy():
+    """Data sampled from a model with threshold emissions: EM from 10 % labelled steps recovers sigma within
+    10 % and the Viterbi accuracy within 1 point of the true model (the issue's learning target)."""
+    from qsr_kinematics.learning import fit
+
+    spec = KIND_SPECS[0]
+    truth = random_params(spec, 3)
+    labels, x, _ = sample(spec, truth, 40, 100, seed=1)
+    partial = np.where(np.random.default_rng(0).random(labels.shape) < 0.1, labels, -1)
+    model = fit(spec, (x, np.full(40, 100), partial), method="em", max_iters=15, progress=False)
+    for g in (2, 3):  # the two threshold groups
+        np.testing.assert_allclose(float(model.params.observations[g].sigma), float(truth.observations[g].sigma),
+                                   rtol=0.10)
+    test_labels, test_x, _ = sample(spec, truth, 40, 100, seed=7)
+    engine = engine_for(spec)
+
+    def accuracy(params):
+        path = np.asarray(engine.unravel(engine.viterbi(params, test_x).states))
+        return (path == test_labels).mean()
+
+    assert accuracy(model.params) >= accuracy(truth) - 0.01
+
+
+def test_supervised_fit_recovers_each_kind_and_survives_a_model_file(tmp_path):
+    from qsr_kinematics.learning import fit
+    from qsr_kinematics.model_io import load_model, save_model
+
+    spec = KIND_SPECS[1]  # Student-t with dof fixed at 4, diag mixture, thresholds
+    truth = random_params(spec, 4)
+    labels, x, _ = sample(spec, truth, 60, 100, seed=2)
+    model = fit(spec, (x, np.full(60, 100), labels))
+    t_fit, t_true = model.params.observations[0], truth.observations[0]
+    np.testing.assert_array_equal(np.asarray(t_fit.dof), 4.0)  # the spec fixes it
+    np.testing.assert_allclose(np.asarray(t_fit.mean), np.asarray(t_true.mean), atol=0.02)
+    for g in (2, 3):
+        fitted, true = model.params.observations[g], truth.observations[g]
+        np.testing.assert_allclose(float(fitted.sigma), float(true.sigma), rtol=0.1)
+        np.testing.assert_allclose(np.asarray(fitted.tails), np.asarray(true.tails), rtol=0.15)
+        np.testing.assert_array_equal(np.asarray(fitted.boundaries), np.asarray(true.boundaries))
+    save_model(model, tmp_path / "kinds.npz")
+    back = load_model(tmp_path / "kinds.npz")
+    for a, b in zip(jax.tree.leaves(model.params), jax.tree.leaves(back.params), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_threshold_fit_is_unit_free():
+    """The same table in two units: the fitted thresholds (boundaries fitted too) scale exactly, the labels
+    are the same."""
+    from qsr_kinematics.learning import fit
+
+    spec = KIND_SPECS[2]  # fit_boundaries on the m3 group; its rule is in the data's units
+    truth = random_params(spec, 5)
+    labels, x, _ = sample(spec, truth, 20, 80, seed=3)
+    a = fit(spec, (x, np.full(20, 80), labels)).params.observations[2]
+    scaled_spec = ModelSpec.from_dict({**spec.to_dict(), "observations": [
+        {**g.to_dict(), "boundaries": [100 * b for b in g.rule.boundaries]} if g.name == "Q_m3" else g.to_dict()
+        for g in spec.observations]})
+    x100 = x.copy()
+    x100[..., spec.metric_columns.index("m3")] *= 100
+    b = fit(scaled_spec, (x100, np.full(20, 80), labels)).params.observations[2]
+    for field in ("boundaries", "sigma", "tails"):
+        np.testing.assert_allclose(100 * np.asarray(getattr(a, field)), np.asarray(getattr(b, field)), rtol=1e-3)

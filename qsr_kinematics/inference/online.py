@@ -86,9 +86,10 @@ def online_reset(engine: Engine, tables: Tables | Params, state: OnlineState, pa
                        jnp.where(pairs, 0, state.steps))
 
 
-def online_step(engine: Engine, tables: Tables | Params, state: OnlineState, metrics, active=None):
+def online_step(engine: Engine, tables: Tables | Params, state: OnlineState, metrics, active=None, labels=None):
     """Advance every active pair by one step: metrics [pairs, M] (spec column order, NaN = missing),
-    active [pairs] bool (default all). Returns (new state, OnlineStep)."""
+    active [pairs] bool (default all), labels [pairs, V] int (-1 free) clamping variables at this step (e.g.
+    the spec's observed variables). Returns (new state, OnlineStep)."""
     pairs = state.steps.shape[0]
     m = len(engine.metric_columns)
     if tuple(np.shape(metrics)) != (pairs, m):
@@ -98,14 +99,20 @@ def online_step(engine: Engine, tables: Tables | Params, state: OnlineState, met
         active = jnp.ones(pairs, bool)
     elif tuple(np.shape(active)) != (pairs,):
         raise QSRKError(f"active: expected a bool mask of shape [{pairs}], got {list(np.shape(active))}")
-    return _step(engine, _tables(engine, tables), state, jnp.asarray(metrics, jnp.float32), jnp.asarray(active, bool))
+    if labels is not None:
+        if tuple(np.shape(labels)) != (pairs, len(engine.sizes)):
+            raise QSRKError(f"labels: expected shape [{pairs}, {len(engine.sizes)}] (pairs, variables "
+                            f"{list(engine.variable_names)}), got {list(np.shape(labels))}")
+        labels = jnp.asarray(labels, jnp.int32)
+    return _step(engine, _tables(engine, tables), state, jnp.asarray(metrics, jnp.float32), jnp.asarray(active, bool),
+                 labels)
 
 
 @functools.partial(jax.jit, static_argnames=("engine",))
-def _step(engine: Engine, tables: Tables, state: OnlineState, x, active):
+def _step(engine: Engine, tables: Tables, state: OnlineState, x, active, labels=None):
     """The fast linear-space step, or, if it may have lost mass that matters (see messages.forward_linear),
     the same step in log space; both from the exact log prior in the state."""
-    le = engine.emissions(tables, x[None])[0]  # [*carry]
+    le = engine.evidence(tables, x[None], None if labels is None else labels[None])[0]  # [*carry]
     fast, lost = _linear_step(engine, tables, state.log_prior, le)
     use_log = jnp.any(lost & active)
     marg, logc, log_prior = jax.lax.cond(use_log,
@@ -177,6 +184,28 @@ class OnlineFilter:
         self._columns = [v.label_column or v.name for v in spec.variables]
         self._labels = [np.asarray(tuple(v.labels) + ("",), dtype=object) for v in spec.variables]
 
+    def _clamp(self, observed):
+        """{column: [pairs] labels} -> labels [pairs, V] (None when the spec observes no variable)."""
+        spec = self.model.spec
+        wanted = [v for v in spec.variables if v.observed]
+        if not wanted:
+            if observed:
+                raise QSRKError(f"observed: the spec {spec.name!r} has no observed variables, got {sorted(observed)}")
+            return None
+        observed = observed or {}
+        labels = np.full((self.num_pairs, len(spec.variables)), -1, np.int32)
+        for var in wanted:
+            if var.label_column not in observed:
+                raise QSRKError(f"observed: expected {var.label_column!r} (the observed variable {var.name}, values "
+                                f"{list(var.labels)}), got {sorted(observed)}")
+            values = list(observed[var.label_column])
+            bad = [x for x in values if x not in var.labels]
+            if len(values) != self.num_pairs or bad:
+                raise QSRKError(f"observed[{var.label_column!r}]: expected {self.num_pairs} labels of "
+                                f"{list(var.labels)}, got {len(values)} with {bad[:3]} unknown")
+            labels[:, spec.index(var.name)] = [var.labels.index(x) for x in values]
+        return labels
+
     def reset(self, pairs=None) -> None:
         """Forget the past of the given pairs ([pairs] bool or a list of indices; default all)."""
         if pairs is None:
@@ -191,12 +220,14 @@ class OnlineFilter:
                 mask[idx] = True
         self.state = online_reset(self.engine, self.tables, self.state, mask)
 
-    def step(self, metrics, active=None) -> OnlineResult:
-        """Advance the active pairs by one step. metrics [pairs, M] in the spec's metric column order."""
+    def step(self, metrics, active=None, observed=None) -> OnlineResult:
+        """Advance the active pairs by one step. metrics [pairs, M] in the spec's metric column order;
+        observed: {label column: [pairs] label names} for the spec's observed variables (required when it
+        has any; e.g. {"visibility": ["seen", "carried", ...]})."""
         x = np.asarray(metrics, dtype=np.float32)
         if np.isinf(x).any():
             raise QSRKError("metrics: contains inf; use NaN for a missing metric")
-        self.state, out = online_step(self.engine, self.tables, self.state, x, active)
+        self.state, out = online_step(self.engine, self.tables, self.state, x, active, self._clamp(observed))
         marg, idx, logc, used = jax.device_get((out.marginals, out.labels, out.log_likelihood, out.log_space))
         names = self.engine.variable_names
         return OnlineResult(

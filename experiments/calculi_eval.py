@@ -1,0 +1,56 @@
+"""The calculi observation models against the paper's one-Gaussian DBN and the thresholds, on SimKitchen.
+
+Protocol of the demo's part 2: exact metrics from the geometry, both presets fitted by counting on 2/3 of the
+set-A videos, filtered online on the held-out set-A videos and on set B (new object shapes).
+
+    python -m experiments.calculi_eval [--videos 12] [--seed 0] [--out out/calculi_eval]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import pandas as pd
+
+from qsr_kinematics.learning import fit
+from qsr_kinematics.pipeline import evaluate, predict, thresholds_predict
+from qsr_kinematics.spec import qsrnet
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="experiments.calculi_eval", description=__doc__.splitlines()[0])
+    ap.add_argument("--videos", type=int, default=12, help="SimKitchen videos per object set (default 12)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", default="out/calculi_eval")
+    ap.add_argument("--no-progress", action="store_true")
+    args = ap.parse_args(argv)
+    from experiments.simkitchen import generate_dataset
+
+    t0 = time.perf_counter()
+    tables = {}
+    for object_set in ("A", "B"):
+        summary = generate_dataset(Path(args.out) / f"simkitchen_{object_set}", videos=args.videos, seed=args.seed,
+                                   object_set=object_set, width=160, height=120, progress=not args.no_progress)
+        tables[object_set] = pd.read_parquet(summary["tracks"])
+    names = sorted(tables["A"]["sequence"].unique())
+    n_train = max(1, (2 * len(names)) // 3)
+    train = tables["A"][tables["A"]["sequence"].isin(names[:n_train])]
+    tests = {f"held-out set A ({len(names) - n_train} videos)": tables["A"][tables["A"]["sequence"].isin(
+        names[n_train:])], f"set B ({args.videos} videos)": tables["B"]}
+    models = {"qsrnet (one Gaussian)": fit(qsrnet(), train),
+              "qsrnet-calculi": fit(qsrnet(observations="calculi"), train)}
+    for label, test in tests.items():
+        print(f"\nSimKitchen exact metrics, {label}\n{'estimator':<24} {'RCC':>8} {'QTC':>8} {'QDC':>8}")
+        rows = {name: evaluate(predict(m, test, "filter"), test) for name, m in models.items()}
+        rows["thresholds baseline"] = evaluate(thresholds_predict(test), test)
+        for name, acc in rows.items():
+            print(f"{name:<24} {acc['rcc']:7.2f}% {acc['qtc']:7.2f}% {acc['qdc']:7.2f}%")
+    print(f"\n({time.perf_counter() - t0:.0f} s)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
