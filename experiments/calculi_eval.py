@@ -32,6 +32,10 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     tables = {}
     for object_set in ("A", "B"):
+        cached = Path(args.out) / f"simkitchen_{object_set}" / "tracks.parquet"
+        if cached.exists() and len(pd.read_parquet(cached)["sequence"].unique()) == args.videos:
+            tables[object_set] = pd.read_parquet(cached)  # the same videos: generation is deterministic per seed
+            continue
         summary = generate_dataset(Path(args.out) / f"simkitchen_{object_set}", videos=args.videos, seed=args.seed,
                                    object_set=object_set, width=160, height=120, progress=not args.no_progress)
         tables[object_set] = pd.read_parquet(summary["tracks"])

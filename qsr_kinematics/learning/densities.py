@@ -6,8 +6,8 @@ per-row configuration weights w [N, S] (one-hot labels, or EM's posterior margin
 with optax's L-BFGS over unconstrained parameters (`to_unconstrained` / `to_group`, shared with gradient
 fitting), starting from the current parameters; the result is kept only if it does not lower L (so EM stays
 monotone). Floors keep the fit away from degenerate optima: variances >= floor x the metric's variance,
-sigma >= floor x its standard deviation (noise-free metrics drive sigma to that floor: the thresholds' limit),
-tails >= the same, dof in [0.5, 1000], mixture weights >= 1e-6; there is no further prior on these kinds.
+sigma >= 1e-5 x its standard deviation (noise-free metrics drive sigma to that floor: the thresholds' limit,
+which a larger floor would blur at every crossing of a boundary), tails >= the same, dof in [0.5, 1000], mixture weights >= 1e-6; there is no further prior on these kinds.
 """
 
 from __future__ import annotations
@@ -23,7 +23,8 @@ import optax
 from ..inference import kinds
 from ..params import GROUP_TYPES, Gaussian, Mixture, StudentT, Threshold, component_shape, group_config_shape
 
-RELATIVE_FLOOR = 1e-4   # variance floor, relative to the metric's variance (sigma, tails: its square root)
+RELATIVE_FLOOR = 1e-4   # variance floor, relative to the metric's variance
+THRESHOLD_FLOOR = 1e-5  # sigma and tails floor, relative to the metric's standard deviation
 JITTER = 1e-6
 
 
@@ -38,7 +39,7 @@ def floors_for(x: np.ndarray, relative: float = RELATIVE_FLOOR) -> Floors:
     """Floors relative to the spread of the observed values x [N, d] (1 where a metric has no spread)."""
     var = np.nanvar(np.asarray(x, np.float64), axis=0)
     var = np.where(np.isfinite(var) & (var > 0), var, 1.0)
-    return Floors(relative * var, np.sqrt(relative) * np.sqrt(var))
+    return Floors(relative * var, THRESHOLD_FLOOR * np.sqrt(var))
 
 
 def _inv_softplus(y):

@@ -362,7 +362,8 @@ def describe_model(model: Model, top: int = 5, all_configurations: bool = False)
         lines.append(f"  variable {v.name} ({len(v.labels)} labels, column {v.label_column}) | parents "
                      f"{', '.join(v.parents) or '-'}")
     for g in spec.observations:
-        lines.append(f"  group {g.name}: {', '.join(g.metrics)} | {', '.join(g.given) or '-'} ({g.covariance})")
+        what = {"gaussian": g.covariance, "threshold": "noisy threshold"}.get(g.kind, f"{g.kind}, {g.covariance}")
+        lines.append(f"  group {g.name}: {', '.join(g.metrics)} | {', '.join(g.given) or '-'} ({what})")
     if info:
         lines.append(f"fit: method {info.get('method', '?')}, {info.get('sequences', '?')} tracks, "
                      f"{info.get('steps', '?')} steps" + (f", {info['iterations']} iterations"
@@ -399,9 +400,17 @@ def _describe_group(spec: ModelSpec, g: int, group_params, info: dict, top: int,
     """Lines of describe_model for observation group g: per configuration its (expected) samples and
     'm1 = mean (sd std)' per metric (user units), the configurations with the most samples first."""
     group = spec.observations[g]
+    if group.kind == "threshold":  # the rule, its noise and tails: the whole model of the group
+        b, sigma, tails = (np.asarray(a, np.float64) for a in group_params)
+        ivs = ", ".join("/".join(iv) for iv in group.rule.intervals)
+        comp = f" symbol {group.rule.component}" if group.rule.component is not None else ""
+        return [f"observations of {group.name} ({group.metrics[0]} | {group.given[0]}{comp}; noisy threshold): "
+                f"intervals {ivs} cut at {', '.join(f'{x:.6g}' for x in b)}; sigma {float(sigma):.6g}, mean "
+                f"excess of the open intervals {tails[0]:.6g} (below) and {tails[1]:.6g} (above)"]
     summary = observation_mean_std(spec, g, group_params)
+    kind = "" if group.kind == "gaussian" else f"{group.kind}, "
     head = f"observations of {group.name} ({', '.join(group.metrics)} | {', '.join(group.given) or '-'}; " \
-           f"{group.covariance} covariance)"
+           f"{kind}{group.covariance} covariance)"
     if summary is None:
         return [f"{head}: {type(group_params).__name__} parameters (no mean / std summary)"]
     mean, std = summary
