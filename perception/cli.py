@@ -43,6 +43,14 @@ def register(subparsers) -> None:
     p.add_argument("--erode", type=int, default=1, help="mask erosion in pixels (default 1)")
     p.add_argument("--voxel", type=float, default=None, help="voxel size in metres (default: no downsampling)")
     p.add_argument("--min-points", type=int, default=5, help="fewer points = object unseen (default 5)")
+    p.add_argument("--carry-occluded", action="store_true",
+                   help="object permanence: measure a vanished object at its last cloud while nothing that moves "
+                        "touches it (default off: its pairs' metrics are NaN)")
+    p.add_argument("--carry-speed", type=float, default=None,
+                   help="with --carry-occluded: centre speed in m/s above which an object is moving (default 0.1)")
+    p.add_argument("--carry-contact", type=float, default=None,
+                   help="with --carry-occluded: min point distance in metres at or below which clouds touch "
+                        "(default 0.05)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run_perceive)
 
@@ -105,13 +113,22 @@ def run_perceive(args) -> int:
 
     from .clouds import CloudOptions
     from .metrics import RateOptions
+    from .occlusion import CarryOptions, check_carry_options
     from .perceive import PerceptionOptions, perceive
 
+    carry = None
+    if args.carry_occluded:
+        given = {k: v for k, v in (("moving_speed", args.carry_speed), ("contact_distance", args.carry_contact))
+                 if v is not None}
+        carry = check_carry_options(CarryOptions()._replace(**given))
+    elif args.carry_speed is not None or args.carry_contact is not None:
+        raise QSRKError("--carry-speed / --carry-contact: they tune --carry-occluded, which is not given")
     segmenter = _segmenter(args)
     pairs = _pairs(args, segmenter, args.videos)
     options = PerceptionOptions(
         clouds=CloudOptions(erode_px=args.erode, outliers=args.outliers, voxel=args.voxel),
-        rates=RateOptions(args.rate_method, args.rate_window, args.savgol_order), min_points=args.min_points)
+        rates=RateOptions(args.rate_method, args.rate_window, args.savgol_order), min_points=args.min_points,
+        carry=carry)
     t0 = time.perf_counter()
     df = perceive(args.videos, pairs, segmenter, options, progress=not args.no_progress)
     seconds = time.perf_counter() - t0
@@ -121,6 +138,8 @@ def run_perceive(args) -> int:
                       "pairs": len(pairs.pairs), "seconds": round(seconds, 2),
                       "frames_per_second": round(frames / seconds, 2) if seconds > 0 else None,
                       "m1_missing_share": round(float(df["m1"].isna().mean()), 4),
+                      "unseen_share": round(float(((df["since_seen_subject"] != 0)
+                                                   | (df["since_seen_object"] != 0)).mean()), 4),
                       "segmenter": str(segmenter.model_path) if segmenter is not None else "masks/ folders"}))
     return 0
 

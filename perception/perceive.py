@@ -4,7 +4,10 @@ Per frame and camera: instance masks (the ONNX segmenter, or a masks/ folder of 
 elsewhere) -> one identity per declared object (`tracking.Tracker`) -> cleaned world-frame point clouds
 (`clouds.frame_clouds`), stitched over the cameras -> m1 of every pair and each object's centroid. After the
 last frame: m2..m5 from the centroid tracks (`metrics.pair_rates`, causal). An object with fewer than
-min_points points in a frame is unseen there: its pairs' metrics are NaN (nothing is invented).
+min_points points in a frame is unseen there: its pairs' metrics are NaN (nothing is invented), unless the
+carry-forward option (`PerceptionOptions.carry`, perception.occlusion) measures it at its last cloud while nothing
+that moves touches it. Columns since_seen_subject / since_seen_object: frames since each object of the pair was
+last seen (0 = seen in this frame, NaN = not seen yet), with or without carrying.
 
 A video folder is one camera (rgb/, depth/, camera.json; see perception.video) or several synchronised calibrated
 cameras as subfolders (cam0/, cam1/, ... each laid out as one camera; frames matched by index, times from the
@@ -28,6 +31,7 @@ from .camera import stitch
 from .clouds import CloudOptions, check_cloud_options, frame_clouds
 from .decoders import Detection
 from .metrics import CloudIndex, RateOptions, check_rate_options, pair_rates, savgol_velocity
+from .occlusion import CarryOptions, carry_step, check_carry_options, initial_state, steps_since_seen
 from .pairs import PAPER_PAIRS, PairSet, pair_set
 from .tracking import Tracker, TrackerOptions
 from .video import VideoFolder
@@ -36,10 +40,13 @@ LABEL_COLUMNS = ("rcc", "qtc", "qdc")
 
 
 class PerceptionOptions(NamedTuple):
+    """carry: carry vanished objects' last clouds forward (perception.occlusion), None = off (the default)."""
+
     clouds: CloudOptions = CloudOptions()
     rates: RateOptions = RateOptions()
     tracker: TrackerOptions = TrackerOptions()
     min_points: int = 5
+    carry: CarryOptions | None = None
 
 
 def detections_from_ids(ids: np.ndarray, names: dict[int, str]) -> list[Detection]:
@@ -120,16 +127,27 @@ def tracked_frames(views: list[VideoFolder], objects: dict[str, str], segmenter=
         yield out
 
 
-def frame_metrics(views: list[VideoFolder], frame: list[TrackedFrame], pairs: PairSet,
-                  options: PerceptionOptions) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-    """One frame's m1 per pair [P] (NaN where an object is unseen) and the centroid [3] of each seen object:
-    clouds per camera, stitched in the world frame, objects with fewer than min_points points dropped."""
+def seen_clouds(views: list[VideoFolder], frame: list[TrackedFrame], pairs: PairSet,
+                options: PerceptionOptions) -> dict[str, np.ndarray]:
+    """One frame's world-frame cloud [N, 3] of each seen object: clouds per camera, stitched, objects with fewer
+    than min_points points dropped (unseen)."""
     per_view = [frame_clouds(v.camera, f.masks, f.depth_m, options.clouds) for v, f in zip(views, frame, strict=True)]
     clouds = {n: stitch([c[n] for c in per_view if n in c]) for n in pairs.names}
-    clouds = {n: c for n, c in clouds.items() if len(c) >= options.min_points}
+    return {n: c for n, c in clouds.items() if len(c) >= options.min_points}
+
+
+def cloud_metrics(clouds: dict[str, np.ndarray], pairs: PairSet) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """m1 per pair [P] (NaN where an object has no cloud) and the centroid [3] of each object with a cloud."""
     index = CloudIndex(clouds)
     m1 = np.array([index.min_distance(s, o) for s, o in pairs.pairs])
     return m1, {n: index.centroid(n) for n in clouds}
+
+
+def frame_metrics(views: list[VideoFolder], frame: list[TrackedFrame], pairs: PairSet,
+                  options: PerceptionOptions) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """One frame's m1 per pair [P] (NaN where an object is unseen) and the centroid [3] of each seen object
+    (`seen_clouds`, then `cloud_metrics`; no carrying)."""
+    return cloud_metrics(seen_clouds(views, frame, pairs, options), pairs)
 
 
 def perceive_video(path, pairs: PairSet, segmenter=None, options: PerceptionOptions | None = None,
@@ -142,6 +160,8 @@ def perceive_video(path, pairs: PairSet, segmenter=None, options: PerceptionOpti
     options = options or PerceptionOptions()
     check_cloud_options(options.clouds)
     check_rate_options(options.rates)
+    if options.carry is not None:
+        check_carry_options(options.carry)
     path = Path(path)
     views = views if views is not None else camera_views(path)
     T = len(views[0])
@@ -150,9 +170,16 @@ def perceive_video(path, pairs: PairSet, segmenter=None, options: PerceptionOpti
     P = len(pairs.pairs)
     m1 = np.full((T, P), np.nan)
     centres = {n: np.full((T, 3), np.nan) for n in names}
+    seen = {n: np.zeros(T, bool) for n in names}
+    state = initial_state()
     for k, frame in enumerate(tracked_frames(views, pairs.objects, segmenter, options.tracker)):
-        m1[k], seen = frame_metrics(views, frame, pairs, options)
-        for n, c in seen.items():
+        clouds = seen_clouds(views, frame, pairs, options)
+        for n in clouds:
+            seen[n][k] = True
+        if options.carry is not None:
+            clouds, _, state = carry_step(state, clouds, float(times[k]), options.carry)
+        m1[k], measured = cloud_metrics(clouds, pairs)
+        for n, c in measured.items():
             centres[n][k] = c
         if progress is not None:
             progress(1)
@@ -161,6 +188,7 @@ def perceive_video(path, pairs: PairSet, segmenter=None, options: PerceptionOpti
         vel = {n: savgol_velocity(times, centres[n], options.rates.window, options.rates.order) for n in names}
     rates = np.stack([pair_rates(times, centres[s], centres[o], options.rates,
                                  None if vel is None else (vel[s], vel[o])) for s, o in pairs.pairs], axis=1)
+    since = {n: steps_since_seen(seen[n]) for n in names}
     df = pd.DataFrame({
         "sequence": path.name,
         "frame": np.repeat(np.arange(T), P).astype(np.int64),
@@ -169,6 +197,8 @@ def perceive_video(path, pairs: PairSet, segmenter=None, options: PerceptionOpti
         "object": np.tile([o for _, o in pairs.pairs], T),
         "m1": m1.reshape(-1),
         **{f"m{i + 2}": rates[:, :, i].reshape(-1) for i in range(4)},
+        "since_seen_subject": np.stack([since[s] for s, _ in pairs.pairs], axis=1).reshape(-1),
+        "since_seen_object": np.stack([since[o] for _, o in pairs.pairs], axis=1).reshape(-1),
     })
     found = _labels(path)
     if found is not None:

@@ -1,0 +1,139 @@
+"""Object permanence for perceived tracks: carry a vanished object's last cloud forward while nothing that moves
+touches it, and count the frames since each object was seen (docs/perception.md, "Occlusion").
+
+A bottle inside a closed refrigerator stays where it was; a bottle that vanishes while the hand holds it may be
+travelling with the hand, and a hand that vanishes behind the body while reaching keeps moving, so neither is
+carried. Per declared object n and frame k, causally (frames <= k only):
+- n seen at k (its cloud has >= min_points points): its own cloud. It is remembered, with whether it is disturbed
+  now: n itself is moving, or a moving object touches it (some other object m is moving and
+  min distance(n, m) <= contact_distance); "moving" is speed(k) > moving_speed, or unknown.
+- n unseen at k: its remembered cloud is carried when n was not disturbed at its last seen frame, carrying has not
+  been stopped since, and no moving object touches the remembered cloud at k. Otherwise n has no cloud (its pairs'
+  metrics are NaN, as without carrying) and stays released until it is seen again: once a mover has touched it,
+  it may have been taken away. Never seen yet: nothing to carry.
+speed_m(k) = |c_m(k) - c_m(k-1)| / (t_k - t_{k-1}), on the centres of the clouds used at k and k - 1 (seen or
+carried: a carried object's speed is 0). Unknown (m had no cloud at k - 1: it has just reappeared, perhaps
+reaching in) counts as moving, the cautious side: a wrong stop costs a NaN, a wrong carry invents a position.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from typing import NamedTuple
+
+import numpy as np
+
+from qsr_kinematics.errors import QSRKError
+
+from .metrics import CloudIndex
+
+
+class CarryOptions(NamedTuple):
+    """When a vanished object's last cloud is carried forward (see the module docstring).
+
+    moving_speed: m/s; an object whose centre moves faster than this between consecutive frames is moving.
+    contact_distance: metres; two clouds at most this far apart (min point distance) touch.
+    Defaults from perceived SimKitchen clouds (shipped segmenter; 2 calibration videos, seed 2, set A, 240
+    frames, not the evaluation videos; docs/perception.md): at 0.1 m/s, 1.2 % of the frames of objects at rest
+    count as moving (perceived centre jitter, mostly partial occlusion) and 97 % of frames where an object moves
+    faster than 0.1 m/s do. Perceived clouds of touching solids are 1.3 cm apart at the median (erosion and depth
+    noise take their facing border pixels), so the calculi's 0.01 m finds no contact at all; 0.05 m finds 99 % of
+    them, and the hand's contacts, the ones that matter, measured 5-7.5 cm.
+    A wrong "moving" or "touching" only costs a NaN (the object is not carried, as without the option); a missed
+    one invents a position, so both lean to the cautious side.
+    """
+
+    moving_speed: float = 0.1
+    contact_distance: float = 0.05
+
+
+def check_carry_options(opt: CarryOptions) -> CarryOptions:
+    for field in ("moving_speed", "contact_distance"):
+        value = getattr(opt, field)
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0:
+            raise QSRKError(f"carry {field}: expected a finite number >= 0, got {value!r}")
+    return opt
+
+
+class Memory(NamedTuple):
+    """What is remembered of one object: its last seen cloud [N, 3], whether it was disturbed at that frame (it
+    moved, or a moving object touched it), and whether carrying it has stopped (until it is seen again)."""
+
+    cloud: np.ndarray
+    disturbed: bool
+    released: bool
+
+
+class CarryState(NamedTuple):
+    """Between frames: the memory per object ever seen, the centres [3] of the clouds used at the previous frame
+    (seen or carried), and that frame's time (None before the first frame)."""
+
+    memory: dict[str, Memory]
+    centres: dict[str, np.ndarray]
+    t: float | None
+
+
+def initial_state() -> CarryState:
+    return CarryState({}, {}, None)
+
+
+def centre_speeds(state: CarryState, centres: Mapping[str, np.ndarray], t: float) -> dict[str, float]:
+    """Speed (m/s) per object of `centres` between the previous frame and time t: |c(k) - c(k-1)| / dt, NaN
+    when it had no cloud at the previous frame."""
+    out = {}
+    for name, c in centres.items():
+        prev = state.centres.get(name)
+        if prev is None or state.t is None:
+            out[name] = float("nan")
+        else:
+            out[name] = float(np.linalg.norm(c - prev)) / (t - state.t)
+    return out
+
+
+def carry_step(state: CarryState, clouds: Mapping[str, np.ndarray], t: float,
+               options: CarryOptions) -> tuple[dict[str, np.ndarray], set[str], CarryState]:
+    """One frame of carry-forward: the frame's seen clouds ({name: [N, 3]}, only objects seen at t) -> the clouds
+    to measure (the seen ones plus the carried ones), the names carried, and the next state.
+
+    Pure: `state` is not modified. t: the frame's time in seconds, after state.t."""
+    if state.t is not None and not t > state.t:
+        raise QSRKError(f"carry t: expected a time after the previous frame's {state.t}, got {t}")
+    seen = dict(clouds)
+    index = CloudIndex(seen)
+    speeds = centre_speeds(state, {n: index.centroid(n) for n in seen}, t)
+    # NaN speed (no previous cloud) counts as moving: `not speed <= limit` is True for NaN
+    movers = [n for n, v in speeds.items() if not v <= options.moving_speed]
+
+    def touched_by_mover(name: str, idx: CloudIndex) -> bool:
+        return any(m != name and idx.min_distance(name, m) <= options.contact_distance for m in movers)
+
+    memory = {n: Memory(c, n in movers or touched_by_mover(n, index), False) for n, c in seen.items()}
+    out = dict(seen)
+    carried = set()
+    for name, mem in state.memory.items():
+        if name in seen:
+            continue
+        if mem.released or mem.disturbed:
+            memory[name] = mem._replace(released=True)
+            continue
+        with_it = CloudIndex({**seen, name: mem.cloud})
+        if touched_by_mover(name, with_it):
+            memory[name] = mem._replace(released=True)
+            continue
+        memory[name] = mem
+        out[name] = mem.cloud
+        carried.add(name)
+    centres = {n: (index.centroid(n) if n in seen else out[n].mean(axis=0)) for n in out}
+    return out, carried, CarryState(memory, centres, float(t))
+
+
+def steps_since_seen(seen: np.ndarray) -> np.ndarray:
+    """Frames since an object was last seen [T] float, from seen (bool [T]): 0 where seen, k after k unseen
+    frames, NaN before its first sighting (never seen yet)."""
+    seen = np.asarray(seen, dtype=bool)
+    steps = np.arange(len(seen))
+    last = np.maximum.accumulate(np.where(seen, steps, -1)) if len(seen) else np.zeros(0, int)
+    out = (steps - last).astype(float)
+    out[last < 0] = np.nan
+    return out
