@@ -1,0 +1,250 @@
+"""Occlusion carry-forward (perception.occlusion) and the since_seen columns, on hand-made scenes."""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+import pandas as pd
+import pytest
+
+from perception.clouds import CloudOptions
+from perception.metrics import pair_rates
+from perception.occlusion import (
+    CarryOptions,
+    carry_step,
+    check_carry_options,
+    initial_state,
+    steps_since_seen,
+)
+from perception.pairs import pair_set
+from perception.perceive import PerceptionOptions, camera_views, frame_metrics, perceive_video, tracked_frames
+from qsr_kinematics.errors import QSRKError
+
+DT = 0.25
+OPT = CarryOptions(moving_speed=0.1, contact_distance=0.05)
+
+
+def cube(centre, half=0.05, n=4) -> np.ndarray:
+    """Points [n^3, 3] on a grid filling a cube of half-width `half` around centre."""
+    g = np.linspace(-half, half, n)
+    return np.stack(np.meshgrid(g, g, g, indexing="ij"), -1).reshape(-1, 3) + np.asarray(centre, float)
+
+
+def run(frames: list[dict[str, np.ndarray]], options: CarryOptions = OPT):
+    """carry_step over frames -> (clouds per frame, carried names per frame)."""
+    state, outs, carried = initial_state(), [], []
+    for k, clouds in enumerate(frames):
+        out, c, state = carry_step(state, clouds, k * DT, options)
+        outs.append(out)
+        carried.append(c)
+    return outs, carried
+
+
+BOX = cube([0.0, 0.0, 0.0])
+
+
+def test_vanished_untouched_object_is_carried_at_its_last_cloud():
+    hand = cube([1.0, 0.0, 0.0])                      # at rest, far away
+    frames = [{"box": BOX, "hand": hand}] * 2 + [{"hand": hand}] * 3
+    outs, carried = run(frames)
+    assert carried == [set(), set(), {"box"}, {"box"}, {"box"}]
+    for out in outs[2:]:
+        assert out["box"] is BOX                      # the last seen cloud itself, so its centre too
+    seen = np.array(["box" in f for f in frames])
+    np.testing.assert_array_equal(steps_since_seen(seen), [0, 0, 1, 2, 3])
+
+
+def test_object_touched_by_a_mover_when_it_vanishes_is_not_carried():
+    # the hand moves 0.2 m per frame (0.8 m/s) and touches the box (0.02 m apart) in the box's last seen frame
+    hands = [cube([0.52, 0, 0]), cube([0.32, 0, 0]), cube([0.12, 0, 0]), cube([0.32, 0, 0])]
+    frames = [{"box": BOX, "hand": hands[k]} for k in range(3)] + [{"hand": hands[3]}]
+    outs, carried = run(frames)
+    assert "box" not in outs[3] and carried[3] == set()
+
+
+def test_touch_by_a_resting_object_does_not_stop_carrying():
+    # the table touches the box but does not move: the box (in a closed fridge, on a table) stays where it was
+    table = cube([0.12, 0, 0])
+    frames = [{"box": BOX, "table": table}] * 2 + [{"table": table}] * 2
+    _, carried = run(frames)
+    assert carried[2:] == [{"box"}, {"box"}]
+
+
+def test_carrying_stops_when_a_mover_touches_the_carried_cloud_and_stays_stopped():
+    far, near = cube([1.0, 0, 0]), cube([0.12, 0, 0])
+    hands = [far, far, far, cube([0.5, 0, 0]), near, far, far]
+    frames = [{"box": BOX, "hand": hands[0]}, {"box": BOX, "hand": hands[1]}] + [{"hand": h} for h in hands[2:]]
+    outs, carried = run(frames)
+    assert carried == [set(), set(), {"box"}, {"box"}, set(), set(), set()]
+    assert all("box" not in out for out in outs[4:])   # once touched by a mover it may have been taken away
+    # seen again: measured again, and carried again after a calm frame
+    outs, carried = run(frames + [{"box": BOX, "hand": far}, {"box": BOX, "hand": far}, {"hand": far}])
+    assert carried[-1] == {"box"}
+
+
+def test_an_object_moving_when_it_vanishes_is_not_carried():
+    frames = [{"box": cube([0.0, 0, 0])}, {"box": cube([0.2, 0, 0])}, {}]     # 0.8 m/s, then gone
+    outs, _ = run(frames)
+    assert outs[2] == {}
+
+
+def test_an_object_whose_speed_is_unknown_counts_as_moving():
+    # the hand reappears next to the carried box: no previous centre, so it may be reaching in
+    frames = [{"box": BOX}, {"box": BOX}, {}, {"hand": cube([0.12, 0, 0])}]
+    outs, carried = run(frames)
+    assert carried[2] == {"box"} and "box" not in outs[3]
+
+
+def test_never_seen_stays_missing_and_state_is_not_modified():
+    state = initial_state()
+    out, carried, nxt = carry_step(state, {"box": BOX}, 0.0, OPT)
+    assert state == initial_state() and set(nxt.memory) == {"box"} and out == {"box": BOX}
+    # seen in one frame only: its speed is unknown, so it may be moving and is not carried
+    assert carry_step(nxt, {}, 0.25, OPT)[0] == {}
+    out, carried, nxt = carry_step(nxt, {"box": BOX}, 0.25, OPT)
+    out, carried, _ = carry_step(nxt, {}, 0.5, OPT)
+    assert "cup" not in out and carried == {"box"}
+    assert np.isnan(steps_since_seen(np.array([False, False, True, False]))[:2]).all()
+    np.testing.assert_array_equal(steps_since_seen(np.array([False, False, True, False]))[2:], [0, 1])
+    with pytest.raises(QSRKError, match="carry t: expected a time after the previous frame's 0.25, got 0.25"):
+        carry_step(nxt, {}, 0.25, OPT)
+    with pytest.raises(QSRKError, match="carry moving_speed: expected a finite number >= 0, got -1"):
+        check_carry_options(CarryOptions(moving_speed=-1))
+    with pytest.raises(QSRKError, match="carry contact_distance: expected a finite number >= 0, got nan"):
+        check_carry_options(CarryOptions(contact_distance=float("nan")))
+
+
+# -- end to end: a hand-made video folder (masks/ read, no segmenter) ----------------------------------------
+
+W, H, PATCH = 64, 48, 8
+HAND_U = [50, 50, 50, 50, 50, 34, 18, 34]         # left edge per frame; at 18 it is next to the box (10..17)
+BOX_SEEN = [True, True, True, False, False, False, False, False]
+
+
+@pytest.fixture(scope="module")
+def handmade_video(tmp_path_factory):
+    """8 frames at 4 Hz, camera at the world origin looking along +z, everything 2 m deep (1 px = 4 cm):
+    a box seen in frames 0-2 then hidden, a hand at rest that moves in at frame 5, touches where the box was at
+    frame 6 and leaves; a cup declared but never seen."""
+    root = tmp_path_factory.mktemp("occl") / "handmade"
+    for sub in ("rgb", "depth", "masks"):
+        (root / sub).mkdir(parents=True)
+    (root / "camera.json").write_text(json.dumps({"fx": 50.0, "fy": 50.0, "cx": 31.5, "cy": 23.5, "fps": 4.0,
+                                                  "depth_scale": 1000, "camera_to_world": np.eye(4).tolist()}))
+    (root / "objects.json").write_text(json.dumps({"instances": [{"id": 1, "name": "box"}, {"id": 2, "name": "hand"},
+                                                                 {"id": 3, "name": "cup"}]}))
+    for k in range(len(HAND_U)):
+        ids = np.zeros((H, W), np.uint8)
+        if BOX_SEEN[k]:
+            ids[20:20 + PATCH, 10:10 + PATCH] = 1
+        ids[20:20 + PATCH, HAND_U[k]:HAND_U[k] + PATCH] = 2
+        depth = np.where(ids > 0, 2000, 0).astype(np.uint16)
+        cv2.imwrite(str(root / "rgb" / f"{k:06d}.png"), np.zeros((H, W, 3), np.uint8))
+        cv2.imwrite(str(root / "depth" / f"{k:06d}.png"), depth)
+        cv2.imwrite(str(root / "masks" / f"{k:06d}.png"), ids)
+    return root
+
+
+PAIRS = [("hand", "box"), ("cup", "box")]
+CLOUDS = CloudOptions(erode_px=0, outliers="none")   # keep the patches' exact geometry
+
+
+def table(video, carry):
+    return perceive_video(video, pair_set(PAIRS), options=PerceptionOptions(clouds=CLOUDS, carry=carry))
+
+
+def test_carry_forward_end_to_end(handmade_video):
+    off, on = table(handmade_video, None), table(handmade_video, OPT)
+    hb = on[on["subject"] == "hand"].set_index("frame")
+    assert hb["since_seen_object"].tolist() == [0, 0, 0, 1, 2, 3, 4, 5]
+    assert hb["since_seen_subject"].tolist() == [0] * 8
+    # frames 3-5 carried: the box where it was last seen; the hand at rest, so nothing changes until it moves
+    m = hb[["m1", "m2", "m3", "m4", "m5"]]
+    np.testing.assert_allclose(m.loc[[3, 4], ["m1", "m2"]].to_numpy(), m.loc[[2, 2], ["m1", "m2"]].to_numpy())
+    np.testing.assert_allclose(m.loc[[3, 4], ["m3", "m4", "m5"]].to_numpy(), 0.0, atol=1e-12)
+    assert m.loc[5, "m2"] == pytest.approx(m.loc[4, "m2"] - 16 * 0.04)          # the hand moved 16 px
+    assert m.loc[5, "m3"] == pytest.approx(-16 * 0.04 / DT)                      # rates on the carried centre
+    assert m.loc[5, "m4"] == pytest.approx(0.0, abs=1e-12)                       # the box held still
+    # frame 6: the moving hand touches the carried box -> NaN from then on, like today (m5, the hand's motion
+    # with the box held at k - 1, needs only the box's previous centre: the core's convention, as without carrying)
+    assert m.loc[[6, 7], ["m1", "m2", "m3", "m4"]].isna().all().all() and np.isnan(m.loc[7, "m5"])
+    assert m.loc[6, "m5"] == pytest.approx(-16 * 0.04 / DT)
+    # without the option: NaN as soon as the box is hidden (but m5 there, as above); seen frames identical
+    hb_off = off[off["subject"] == "hand"].set_index("frame")
+    assert hb_off.loc[3:, ["m1", "m2", "m3", "m4"]].isna().all().all() and hb_off.loc[4:, "m5"].isna().all()
+    assert hb_off.loc[3, "m5"] == 0.0
+    pd.testing.assert_frame_equal(off[off["frame"] <= 2], on[on["frame"] <= 2])
+    pd.testing.assert_frame_equal(off[["since_seen_subject", "since_seen_object"]],
+                                  on[["since_seen_subject", "since_seen_object"]])
+    # the cup is never seen: nothing to carry
+    cb = on[on["subject"] == "cup"]
+    assert cb["m1"].isna().all() and cb["since_seen_subject"].isna().all()
+
+
+def test_default_is_todays_output(handmade_video):
+    """Without the option the metrics are those of the per-frame pipeline (frame_metrics, then pair_rates),
+    and the only new columns are the two since_seen ones."""
+    pairs = pair_set(PAIRS)
+    options = PerceptionOptions(clouds=CLOUDS)
+    df = perceive_video(handmade_video, pairs, options=options)
+    views = camera_views(handmade_video)
+    T, times = len(views[0]), views[0].times
+    m1 = np.full((T, len(PAIRS)), np.nan)
+    centres = {n: np.full((T, 3), np.nan) for n in pairs.names}
+    for k, frame in enumerate(tracked_frames(views, pairs.objects)):
+        m1[k], seen = frame_metrics(views, frame, pairs, options)
+        for n, c in seen.items():
+            centres[n][k] = c
+    rates = np.stack([pair_rates(times, centres[s], centres[o]) for s, o in PAIRS], axis=1)
+    np.testing.assert_array_equal(df["m1"].to_numpy(), m1.reshape(-1))
+    for i in range(4):
+        np.testing.assert_array_equal(df[f"m{i + 2}"].to_numpy(), rates[:, :, i].reshape(-1))
+    assert list(df.columns) == ["sequence", "frame", "t", "subject", "object", "m1", "m2", "m3", "m4", "m5",
+                                "since_seen_subject", "since_seen_object"]
+
+
+def test_cli_carry_occluded_and_extra_columns_pass_fit_and_filter(handmade_video, tmp_path, capsys):
+    from qsr_kinematics.cli import main
+    from qsr_kinematics.tracks import read_tracks
+
+    pairs = tmp_path / "pairs.json"
+    pairs.write_text(json.dumps({"pairs": [list(p) for p in PAIRS]}))
+    out = tmp_path / "t.csv"
+    args = ["perceive", str(handmade_video), "--masks", "--pairs", str(pairs), "--erode", "0", "--outliers", "none",
+            "--no-progress", "--out", str(out)]
+    assert main(args) == 0
+    assert json.loads(capsys.readouterr().out)["unseen_share"] == pytest.approx(13 / 16)
+    assert read_tracks(out).query("subject == 'hand'")["m1"].isna().sum() == 5
+    assert main([*args, "--carry-occluded"]) == 0
+    capsys.readouterr()
+    carried = read_tracks(out)           # the validator accepts the extra numeric columns
+    assert carried.query("subject == 'hand'")["m1"].isna().sum() == 2
+    assert main([*args, "--carry-speed", "0.2"]) == 2
+    assert "--carry-speed / --carry-contact: they tune --carry-occluded" in capsys.readouterr().err
+    assert main([*args, "--carry-occluded", "--carry-contact", "-1"]) == 2
+    assert "carry contact_distance: expected a finite number >= 0, got -1.0" in capsys.readouterr().err
+
+
+def test_fit_and_filter_ignore_the_since_seen_columns(handmade_video, tmp_path, capsys):
+    from qsr_kinematics.cli import main
+
+    train, plain = tmp_path / "train.csv", tmp_path / "plain.csv"
+    assert main(["sample", "--spec", "qsrnet", "--seed", "1", "--sequences", "20", "--steps", "20",
+                 "--out", str(plain)]) == 0
+    df = pd.read_csv(plain)
+    df.assign(since_seen_subject=0.0, since_seen_object=np.where(np.arange(len(df)) % 3, 1.0, np.nan)).to_csv(
+        train, index=False)
+    perceived = tmp_path / "perceived.csv"
+    table(handmade_video, OPT).to_csv(perceived, index=False)
+    preds = []
+    for tracks in (plain, train):
+        model = tmp_path / f"{tracks.stem}.npz"
+        assert main(["fit", "--spec", "qsrnet", "--tracks", str(tracks), "--out", str(model)]) == 0
+        pred = tmp_path / f"pred_{tracks.stem}.csv"
+        assert main(["filter", "--model", str(model), "--tracks", str(perceived), "--out", str(pred)]) == 0
+        preds.append(pd.read_csv(pred))
+    capsys.readouterr()
+    pd.testing.assert_frame_equal(preds[0], preds[1])
+    assert len(preds[0]) == 16 and (preds[0]["rcc"].astype(str) != "").all()
