@@ -8,7 +8,8 @@ training videos of the DBN (seed 1, 160 x 120: only their exact metrics are used
 calibration videos (seed 2). The shipped segmenter (or, with --masks, the true masks) perceives each held-out
 video without and with carry-forward (`PerceptionOptions(carry=CarryOptions())`). Reported:
 - unseen pair-steps: rows where an object of the pair is not seen (since_seen_subject or since_seen_object != 0),
-  their share, and the share of them that get metrics with carry-forward;
+  their share, the share of them that get metrics with carry-forward, and of them the shares where an object of
+  the pair has not been seen yet (nothing to carry) and where the hand is unseen;
 - |perceived - exact| per metric (median / p90, as experiments/perception_eval.py) on seen rows and on carried rows;
 - accuracy (the paper's: per pair, then the mean over pairs; a missing label is wrong) of the thresholds baseline
   (`pipeline.thresholds_predict`) and of the DBN (`qsrnet()` fitted supervised on the training videos' exact
@@ -147,9 +148,16 @@ def main(argv=None) -> dict:
     assert (today[KEY].to_numpy() == carried[KEY].to_numpy()).all()
     unseen = unseen_rows(today)
     got = unseen & carried["m1"].notna().to_numpy()
+    # why nothing can be carried: an object of the pair not seen yet (nothing to carry), or the hand unseen (it
+    # vanishes while moving: behind the body, reaching into the refrigerator)
+    not_yet = (today["since_seen_subject"].isna() | today["since_seen_object"].isna()).to_numpy()
+    hand = (((today["subject"] == "hand") & (today["since_seen_subject"] != 0))
+            | ((today["object"] == "hand") & (today["since_seen_object"] != 0))).to_numpy()
     result = {
         "videos": [v.name for v in videos], "source": "true masks" if args.masks else "shipped segmenter",
         "rows": len(today), "unseen_rows": int(unseen.sum()), "unseen_share": round(float(unseen.mean()), 4),
+        "unseen_not_seen_yet": round(float(not_yet[unseen].mean()), 4),
+        "unseen_hand": round(float(hand[unseen].mean()), 4),
         "unseen_with_metrics_today": round(float(today["m1"].notna().to_numpy()[unseen].mean()), 4),
         "unseen_with_metrics_carry": round(float(got[unseen].mean()), 4),
         "errors_seen": errors(today, exact, ~unseen), "errors_carried": errors(carried, exact, got),
@@ -170,7 +178,9 @@ def main(argv=None) -> dict:
     result["accuracy"] = rows
     print(f"{result['source']}, {len(videos)} held-out videos, {len(today)} pair-steps, unseen "
           f"{100 * result['unseen_share']:.1f} %; unseen with metrics: today "
-          f"{100 * result['unseen_with_metrics_today']:.1f} %, carried {100 * result['unseen_with_metrics_carry']:.1f} %")
+          f"{100 * result['unseen_with_metrics_today']:.1f} %, carried {100 * result['unseen_with_metrics_carry']:.1f} %; "
+          f"of the unseen: an object not seen yet {100 * result['unseen_not_seen_yet']:.1f} %, the hand unseen "
+          f"{100 * result['unseen_hand']:.1f} %")
     print("\n| rows | " + " | ".join(f"{c} median / p90" for c in METRICS) + " |\n" + "|---" * 6 + "|")
     for label, key in (("seen", "errors_seen"), ("carried", "errors_carried")):
         e = result[key]

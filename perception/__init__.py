@@ -14,6 +14,7 @@ _EXPORTS = {
     ".decoders": ("Detection",),
     ".metrics": ("CloudIndex", "RateOptions", "pair_rates", "savgol_velocity"),
     ".model_card": ("ModelCard", "card_from_dict", "load_card", "preprocess"),
+    ".occlusion": ("CarryOptions", "carry_step", "initial_carry_state", "steps_since_seen"),
     ".pairs": ("PAPER_PAIRS", "PairSet", "load_pairs", "pair_set"),
     ".perceive": ("PerceptionOptions", "detections_from_ids", "perceive", "perceive_video", "tracked_frames"),
     ".segmenter": ("Segmenter", "default_model_path", "load_default"),
@@ -22,11 +23,11 @@ _EXPORTS = {
 }
 
 __all__ = [
-    "PAPER_PAIRS", "CameraModel", "CloudIndex", "CloudOptions", "Detection", "ModelCard", "PairSet",
+    "PAPER_PAIRS", "CameraModel", "CarryOptions", "CloudIndex", "CloudOptions", "Detection", "ModelCard", "PairSet",
     "PerceptionOptions", "RateOptions", "Segmenter", "Tracker", "TrackerOptions", "VideoFolder", "camera_from_dict",
-    "card_from_dict", "default_model_path", "detections_from_ids", "frame_clouds", "load_card", "load_default",
-    "load_pairs", "object_cloud", "pair_rates", "pair_set", "perceive", "perceive_video", "preprocess",
-    "savgol_velocity", "stitch", "tracked_frames",
+    "card_from_dict", "carry_step", "default_model_path", "detections_from_ids", "frame_clouds",
+    "initial_carry_state", "load_card", "load_default", "load_pairs", "object_cloud", "pair_rates", "pair_set", "perceive", "perceive_video", "preprocess",
+    "savgol_velocity", "steps_since_seen", "stitch", "tracked_frames",
 ]
 
 __getattr__, __dir__ = lazy_exports(globals(), _EXPORTS)

@@ -30,7 +30,7 @@ from .metrics import CloudIndex
 
 
 class CarryOptions(NamedTuple):
-    """When a vanished object's last cloud is carried forward (see the module docstring).
+    """Carry-forward thresholds: the centre speed that counts as moving, the cloud distance that counts as touching.
 
     moving_speed: m/s; an object whose centre moves faster than this between consecutive frames is moving.
     contact_distance: metres; two clouds at most this far apart (min point distance) touch.
@@ -74,7 +74,8 @@ class CarryState(NamedTuple):
     t: float | None
 
 
-def initial_state() -> CarryState:
+def initial_carry_state() -> CarryState:
+    """The state before the first frame: nothing remembered."""
     return CarryState({}, {}, None)
 
 
@@ -129,7 +130,7 @@ def carry_step(state: CarryState, clouds: Mapping[str, np.ndarray], t: float,
 
 
 def steps_since_seen(seen: np.ndarray) -> np.ndarray:
-    """Frames since an object was last seen [T] float, from seen (bool [T]): 0 where seen, k after k unseen
+    """Frames since an object was last seen, float [T], from seen (bool [T]): 0 where seen, k after k unseen
     frames, NaN before its first sighting (never seen yet)."""
     seen = np.asarray(seen, dtype=bool)
     steps = np.arange(len(seen))

@@ -31,7 +31,7 @@ from .camera import stitch
 from .clouds import CloudOptions, check_cloud_options, frame_clouds
 from .decoders import Detection
 from .metrics import CloudIndex, RateOptions, check_rate_options, pair_rates, savgol_velocity
-from .occlusion import CarryOptions, carry_step, check_carry_options, initial_state, steps_since_seen
+from .occlusion import CarryOptions, carry_step, check_carry_options, initial_carry_state, steps_since_seen
 from .pairs import PAPER_PAIRS, PairSet, pair_set
 from .tracking import Tracker, TrackerOptions
 from .video import VideoFolder
@@ -171,7 +171,7 @@ def perceive_video(path, pairs: PairSet, segmenter=None, options: PerceptionOpti
     m1 = np.full((T, P), np.nan)
     centres = {n: np.full((T, 3), np.nan) for n in names}
     seen = {n: np.zeros(T, bool) for n in names}
-    state = initial_state()
+    state = initial_carry_state()
     for k, frame in enumerate(tracked_frames(views, pairs.objects, segmenter, options.tracker)):
         clouds = seen_clouds(views, frame, pairs, options)
         for n in clouds:

@@ -15,7 +15,7 @@ from perception.occlusion import (
     CarryOptions,
     carry_step,
     check_carry_options,
-    initial_state,
+    initial_carry_state,
     steps_since_seen,
 )
 from perception.pairs import pair_set
@@ -34,7 +34,7 @@ def cube(centre, half=0.05, n=4) -> np.ndarray:
 
 def run(frames: list[dict[str, np.ndarray]], options: CarryOptions = OPT):
     """carry_step over frames -> (clouds per frame, carried names per frame)."""
-    state, outs, carried = initial_state(), [], []
+    state, outs, carried = initial_carry_state(), [], []
     for k, clouds in enumerate(frames):
         out, c, state = carry_step(state, clouds, k * DT, options)
         outs.append(out)
@@ -98,9 +98,9 @@ def test_an_object_whose_speed_is_unknown_counts_as_moving():
 
 
 def test_never_seen_stays_missing_and_state_is_not_modified():
-    state = initial_state()
+    state = initial_carry_state()
     out, carried, nxt = carry_step(state, {"box": BOX}, 0.0, OPT)
-    assert state == initial_state() and set(nxt.memory) == {"box"} and out == {"box": BOX}
+    assert state == initial_carry_state() and set(nxt.memory) == {"box"} and out == {"box": BOX}
     # seen in one frame only: its speed is unknown, so it may be moving and is not carried
     assert carry_step(nxt, {}, 0.25, OPT)[0] == {}
     out, carried, nxt = carry_step(nxt, {"box": BOX}, 0.25, OPT)
