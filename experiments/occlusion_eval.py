@@ -1,9 +1,9 @@
 """Occlusion carry-forward on perceived SimKitchen videos: what it recovers and what it costs (issue #11, part 4).
 
-    OPENBLAS_NUM_THREADS=1 .venv/bin/python -m experiments.occlusion_eval [--videos 4] [--train-videos 8]
+    OPENBLAS_NUM_THREADS=1 .venv/bin/python -m experiments.occlusion_eval [--videos 4] [--test-seed 0] [--train-videos 8]
         [--data out/occlusion] [--masks] [--no-dbn] [--calibrate] [--json out.json]
 
-Data (generated when missing, `qsrk simulate`): held-out set-A videos (seed 0, 640 x 480, 30 s at 4 Hz), the
+Data (generated when missing, `qsrk simulate`): held-out set-A videos (--test-seed, 640 x 480, 30 s at 4 Hz), the
 training videos of the DBN (seed 1, 160 x 120: only their exact metrics are used) and, for --calibrate, 2
 calibration videos (seed 2). The shipped segmenter (or, with --masks, the true masks) perceives each held-out
 video without and with carry-forward (`PerceptionOptions(carry=CarryOptions())`). Reported:
@@ -118,7 +118,8 @@ def calibrate(videos: list[Path], segmenter) -> dict:
 
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--videos", type=int, default=4, help="held-out set-A videos (seed 0; default 4)")
+    ap.add_argument("--videos", type=int, default=4, help="held-out set-A videos (default 4)")
+    ap.add_argument("--test-seed", type=int, default=0, help="seed of the held-out videos (default 0)")
     ap.add_argument("--train-videos", type=int, default=8, help="DBN training videos (seed 1; default 8)")
     ap.add_argument("--data", default="out/occlusion", help="where the videos are (generated when missing)")
     ap.add_argument("--masks", action="store_true", help="perceive with the true masks, not the segmenter")
@@ -136,7 +137,7 @@ def main(argv=None) -> dict:
         result = calibrate(ensure_videos(data / "calib_A", 2, 2), segmenter)
         print(json.dumps(result, indent=1))
         return result
-    videos = ensure_videos(data / "test_A", 0, args.videos)
+    videos = ensure_videos(data / f"test_A_s{args.test_seed}", args.test_seed, args.videos)
     exact = pd.concat([pd.read_parquet(v / "tracks.parquet").assign(sequence=v.name) for v in videos],
                       ignore_index=True)
     tables, seconds = {}, {}

@@ -51,6 +51,9 @@ def register(subparsers) -> None:
     p.add_argument("--carry-contact", type=float, default=None,
                    help="with --carry-occluded: min point distance in metres at or below which clouds touch "
                         "(default 0.05)")
+    p.add_argument("--carry-agents", default=None,
+                   help="with --carry-occluded: comma-separated classes that move on their own and are never "
+                        "carried (default hand,human; '' for none)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run_perceive)
 
@@ -118,11 +121,14 @@ def run_perceive(args) -> int:
 
     carry = None
     if args.carry_occluded:
-        given = {k: v for k, v in (("moving_speed", args.carry_speed), ("contact_distance", args.carry_contact))
-                 if v is not None}
+        agents = None if args.carry_agents is None else \
+            tuple(a.strip() for a in args.carry_agents.split(",") if a.strip())
+        given = {k: v for k, v in (("moving_speed", args.carry_speed), ("contact_distance", args.carry_contact),
+                                   ("agents", agents)) if v is not None}
         carry = check_carry_options(CarryOptions()._replace(**given))
-    elif args.carry_speed is not None or args.carry_contact is not None:
-        raise QSRKError("--carry-speed / --carry-contact: they tune --carry-occluded, which is not given")
+    elif any(v is not None for v in (args.carry_speed, args.carry_contact, args.carry_agents)):
+        raise QSRKError("--carry-speed / --carry-contact / --carry-agents: they tune --carry-occluded, which is "
+                        "not given")
     segmenter = _segmenter(args)
     pairs = _pairs(args, segmenter, args.videos)
     options = PerceptionOptions(

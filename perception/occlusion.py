@@ -3,7 +3,9 @@ touches it, and count the frames since each object was seen (docs/perception.md,
 
 A bottle inside a closed refrigerator stays where it was; a bottle that vanishes while the hand holds it may be
 travelling with the hand, and a hand that vanishes behind the body while reaching keeps moving, so neither is
-carried. Per declared object n and frame k, causally (frames <= k only):
+carried. Agents (objects of the classes in CarryOptions.agents, by default hand and human) move on their own, so
+permanence says nothing about where they are: they are never carried (they still count as movers). Per other
+declared object n and frame k, causally (frames <= k only):
 - n seen at k (its cloud has >= min_points points): its own cloud. It is remembered, with whether it is disturbed
   now: n itself is moving, or a moving object touches it (some other object m is moving and
   min distance(n, m) <= contact_distance); "moving" is speed(k) > moving_speed, or unknown.
@@ -19,7 +21,7 @@ reaching in) counts as moving, the cautious side: a wrong stop costs a NaN, a wr
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Collection, Mapping
 from typing import NamedTuple
 
 import numpy as np
@@ -42,10 +44,13 @@ class CarryOptions(NamedTuple):
     them, and the hand's contacts, the ones that matter, measured 5-7.5 cm.
     A wrong "moving" or "touching" only costs a NaN (the object is not carried, as without the option); a missed
     one invents a position, so both lean to the cautious side.
+    agents: classes of objects that move on their own and are never carried. On 4 held-out SimKitchen videos a
+      hand carried from a pause was 0.27-0.31 m (median) from where it really was, a passive object 0.03-0.08 m.
     """
 
     moving_speed: float = 0.1
     contact_distance: float = 0.05
+    agents: tuple[str, ...] = ("hand", "human")
 
 
 def check_carry_options(opt: CarryOptions) -> CarryOptions:
@@ -53,6 +58,8 @@ def check_carry_options(opt: CarryOptions) -> CarryOptions:
         value = getattr(opt, field)
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0:
             raise QSRKError(f"carry {field}: expected a finite number >= 0, got {value!r}")
+    if not (isinstance(opt.agents, tuple) and all(isinstance(a, str) for a in opt.agents)):
+        raise QSRKError(f"carry agents: expected a tuple of class names, got {opt.agents!r}")
     return opt
 
 
@@ -92,11 +99,12 @@ def centre_speeds(state: CarryState, centres: Mapping[str, np.ndarray], t: float
     return out
 
 
-def carry_step(state: CarryState, clouds: Mapping[str, np.ndarray], t: float,
-               options: CarryOptions) -> tuple[dict[str, np.ndarray], set[str], CarryState]:
+def carry_step(state: CarryState, clouds: Mapping[str, np.ndarray], t: float, options: CarryOptions,
+               agents: Collection[str] = ()) -> tuple[dict[str, np.ndarray], set[str], CarryState]:
     """One frame of carry-forward: the frame's seen clouds ({name: [N, 3]}, only objects seen at t) -> the clouds
     to measure (the seen ones plus the carried ones), the names carried, and the next state.
 
+    agents: the names of the objects never carried (perceive_video passes those of the classes options.agents).
     Pure: `state` is not modified. t: the frame's time in seconds, after state.t."""
     if state.t is not None and not t > state.t:
         raise QSRKError(f"carry t: expected a time after the previous frame's {state.t}, got {t}")
@@ -113,7 +121,7 @@ def carry_step(state: CarryState, clouds: Mapping[str, np.ndarray], t: float,
     out = dict(seen)
     carried = set()
     for name, mem in state.memory.items():
-        if name in seen:
+        if name in seen or name in agents:
             continue
         if mem.released or mem.disturbed:
             memory[name] = mem._replace(released=True)

@@ -172,12 +172,13 @@ def perceive_video(path, pairs: PairSet, segmenter=None, options: PerceptionOpti
     centres = {n: np.full((T, 3), np.nan) for n in names}
     seen = {n: np.zeros(T, bool) for n in names}
     state = initial_carry_state()
+    agents = {n for n, c in pairs.objects.items() if options.carry is not None and c in options.carry.agents}
     for k, frame in enumerate(tracked_frames(views, pairs.objects, segmenter, options.tracker)):
         clouds = seen_clouds(views, frame, pairs, options)
         for n in clouds:
             seen[n][k] = True
         if options.carry is not None:
-            clouds, _, state = carry_step(state, clouds, float(times[k]), options.carry)
+            clouds, _, state = carry_step(state, clouds, float(times[k]), options.carry, agents)
         m1[k], measured = cloud_metrics(clouds, pairs)
         for n, c in measured.items():
             centres[n][k] = c

@@ -97,6 +97,15 @@ def test_an_object_whose_speed_is_unknown_counts_as_moving():
     assert carried[2] == {"box"} and "box" not in outs[3]
 
 
+def test_agents_are_never_carried():
+    # a hand pausing, then hidden: it moves on its own, so where it paused says little about where it is
+    frames = [{"box": BOX, "hand": cube([1.0, 0, 0])}] * 2 + [{}]
+    state = initial_carry_state()
+    for k, clouds in enumerate(frames):
+        out, carried, state = carry_step(state, clouds, k * DT, OPT, agents={"hand"})
+    assert carried == {"box"} and set(out) == {"box"}
+
+
 def test_never_seen_stays_missing_and_state_is_not_modified():
     state = initial_carry_state()
     out, carried, nxt = carry_step(state, {"box": BOX}, 0.0, OPT)
@@ -222,7 +231,10 @@ def test_cli_carry_occluded_and_extra_columns_pass_fit_and_filter(handmade_video
     carried = read_tracks(out)           # the validator accepts the extra numeric columns
     assert carried.query("subject == 'hand'")["m1"].isna().sum() == 2
     assert main([*args, "--carry-speed", "0.2"]) == 2
-    assert "--carry-speed / --carry-contact: they tune --carry-occluded" in capsys.readouterr().err
+    assert "--carry-speed / --carry-contact / --carry-agents: they tune --carry-occluded" in capsys.readouterr().err
+    assert main([*args, "--carry-occluded", "--carry-agents", "box"]) == 0       # the box now moves on its own
+    capsys.readouterr()
+    assert read_tracks(out).query("subject == 'hand'")["m1"].isna().sum() == 5
     assert main([*args, "--carry-occluded", "--carry-contact", "-1"]) == 2
     assert "carry contact_distance: expected a finite number >= 0, got -1.0" in capsys.readouterr().err
 
