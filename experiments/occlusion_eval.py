@@ -110,7 +110,7 @@ def calibrate(videos: list[Path], segmenter) -> dict:
     for v in (0.05, 0.1, 0.15, 0.2):
         out["moving_speed"][v] = {"at_rest_counted_moving": round(float((rest["speed"] > v).mean()), 4),
                                   "faster_than_0.1_counted_moving": round(float((fast["speed"] > v).mean()), 4)}
-    for c in (0.01, 0.02, 0.03, 0.05):
+    for c in (0.01, 0.02, 0.03, 0.05, 0.08):
         out["contact_distance"][c] = {"touching_found": round(float((touch["d"] <= c).mean()), 4),
                                       "apart_5cm_called_touching": round(float((apart["d"] <= c).mean()), 4)}
     return out

@@ -50,7 +50,7 @@ def register(subparsers) -> None:
                    help="with --carry-occluded: centre speed in m/s above which an object is moving (default 0.1)")
     p.add_argument("--carry-contact", type=float, default=None,
                    help="with --carry-occluded: min point distance in metres at or below which clouds touch "
-                        "(default 0.05)")
+                        "(default 0.08)")
     p.add_argument("--carry-agents", default=None,
                    help="with --carry-occluded: comma-separated classes that move on their own and are never "
                         "carried (default hand,human; '' for none)")

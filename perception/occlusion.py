@@ -41,15 +41,16 @@ class CarryOptions(NamedTuple):
     count as moving (perceived centre jitter, mostly partial occlusion) and 97 % of frames where an object moves
     faster than 0.1 m/s do. Perceived clouds of touching solids are 1.3 cm apart at the median (erosion and depth
     noise take their facing border pixels), so the calculi's 0.01 m finds no contact at all; 0.05 m finds 99 % of
-    them, and the hand's contacts, the ones that matter, measured 5-7.5 cm.
+    them but only 3 of the hand's 6 (they measured 1.2-7.5 cm: the hand's mask is the worst segmented); 0.08 m
+    finds all, and calls 5.5 % of the pairs more than 5 cm apart touching (0.05 m: 4.6 %).
     A wrong "moving" or "touching" only costs a NaN (the object is not carried, as without the option); a missed
     one invents a position, so both lean to the cautious side.
-    agents: classes of objects that move on their own and are never carried. On 4 held-out SimKitchen videos a
-      hand carried from a pause was 0.27-0.31 m (median) from where it really was, a passive object 0.03-0.08 m.
+    agents: classes of objects that move on their own and are never carried. On 4 SimKitchen videos (seed 0) a
+      hand carried from a pause was 0.27-0.31 m (median per video) from where it really was, a passive object 3-8 cm.
     """
 
     moving_speed: float = 0.1
-    contact_distance: float = 0.05
+    contact_distance: float = 0.08
     agents: tuple[str, ...] = ("hand", "human")
 
 
