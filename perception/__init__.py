@@ -16,6 +16,7 @@ _EXPORTS = {
     ".decoders": ("Detection",),
     ".metrics": ("CloudIndex", "RateOptions", "pair_rates", "savgol_velocity"),
     ".model_card": ("ModelCard", "card_from_dict", "load_card", "preprocess"),
+    ".occlusion": ("CarryOptions", "carry_step", "initial_carry_state", "steps_since_seen"),
     ".pairs": ("PAPER_PAIRS", "PairSet", "load_pairs", "pair_set"),
     ".perceive": ("PerceptionOptions", "detections_from_ids", "perceive", "perceive_video", "tracked_frames"),
     ".segmenter": ("Segmenter", "default_model_path", "load_default"),
@@ -24,12 +25,13 @@ _EXPORTS = {
 }
 
 __all__ = [
-    "PAPER_PAIRS", "CameraModel", "CloudIndex", "CloudOptions", "Detection", "ModelCard", "PairSet",
+    "CameraModel", "CarryOptions", "CloudIndex", "CloudOptions", "Detection", "ModelCard", "PAPER_PAIRS", "PairSet",
     "PerceptionOptions", "RateOptions", "Segmenter", "Tracker", "TrackerOptions", "VideoFolder", "box_coverage",
-    "box_tracks", "camera_from_dict", "card_from_dict", "check_boxes", "default_model_path", "detections_from_ids",
-    "frame_clouds", "join_labels", "lift_centre", "load_card", "load_default", "load_pairs", "object_cloud",
-    "pair_rates", "pair_set", "perceive", "perceive_video", "preprocess", "read_box_labels", "read_boxes",
-    "rectangle_gap", "savgol_velocity", "stitch", "tracked_frames",
+    "box_tracks", "camera_from_dict", "card_from_dict", "carry_step", "check_boxes", "default_model_path",
+    "detections_from_ids", "frame_clouds", "initial_carry_state", "join_labels", "lift_centre", "load_card",
+    "load_default", "load_pairs", "object_cloud", "pair_rates", "pair_set", "perceive", "perceive_video",
+    "preprocess", "read_box_labels", "read_boxes", "rectangle_gap", "savgol_velocity", "steps_since_seen", "stitch",
+    "tracked_frames",
 ]
 
 __getattr__, __dir__ = lazy_exports(globals(), _EXPORTS)
