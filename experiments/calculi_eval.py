@@ -1,9 +1,14 @@
 """The calculi observation models against the paper's one-Gaussian DBN and the thresholds, on SimKitchen.
 
-Protocol of the demo's part 2: exact metrics from the geometry, both presets fitted by counting on 2/3 of the
+Exact metrics (the demo's part 2): metrics from the geometry, both presets fitted by counting on 2/3 of the
 set-A videos, filtered online on the held-out set-A videos and on set B (new object shapes).
+Perceived metrics (--perceived, the demo's part 3): 640 x 480 renders through the shipped ONNX segmenter and
+the point-cloud pipeline; both presets fitted on the perceived training videos (set A, seed 3), filtered on
+the perceived held-out videos (set A, seed 0), scored against the exact labels on all steps and split into
+steps where both objects are seen and steps where one is not (since_seen columns).
 
     python -m experiments.calculi_eval [--videos 12] [--seed 0] [--out out/calculi_eval]
+    python -m experiments.calculi_eval --perceived [--perceived-videos 4] [--out out/calculi_eval]
 """
 
 from __future__ import annotations
@@ -26,7 +31,11 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default="out/calculi_eval")
     ap.add_argument("--no-progress", action="store_true")
+    ap.add_argument("--perceived", action="store_true", help="perceived metrics instead of exact ones")
+    ap.add_argument("--perceived-videos", type=int, default=4, help="--perceived: training and held-out videos each")
     args = ap.parse_args(argv)
+    if args.perceived:
+        return _perceived(args)
     from experiments.simkitchen import generate_dataset
 
     t0 = time.perf_counter()
@@ -52,6 +61,38 @@ def main(argv=None) -> int:
         rows["thresholds baseline"] = evaluate(thresholds_predict(test), test)
         for name, acc in rows.items():
             print(f"{name:<24} {acc['rcc']:7.2f}% {acc['qtc']:7.2f}% {acc['qdc']:7.2f}%")
+    print(f"\n({time.perf_counter() - t0:.0f} s)")
+    return 0
+
+
+def _perceived(args) -> int:
+    from experiments.occlusion_eval import ensure_videos, unseen_rows
+    from perception import load_default, pair_set, perceive
+
+    t0 = time.perf_counter()
+    segmenter = load_default()
+    tables = {}
+    for part, seed in (("train", 3), ("test", 0)):
+        cached = Path(args.out) / f"perceived_{part}.parquet"
+        if cached.exists():
+            tables[part] = pd.read_parquet(cached)
+            continue
+        folders = ensure_videos(Path(args.out) / f"perceived_{part}", seed, args.perceived_videos)
+        tables[part] = perceive(folders, pair_set(), segmenter, progress=not args.no_progress)
+        tables[part].to_parquet(cached, index=False)
+    train, test = tables["train"], tables["test"]
+    models = {"qsrnet (one Gaussian)": fit(qsrnet(), train),
+              "qsrnet-calculi": fit(qsrnet(observations="calculi"), train)}
+    unseen = unseen_rows(test)
+    print(f"\nSimKitchen perceived metrics, {test['sequence'].nunique()} held-out set-A videos "
+          f"({100 * unseen.mean():.1f} % of pair-steps with an object unseen)")
+    print(f"{'estimator':<24} {'steps':<7} {'RCC':>8} {'QTC':>8} {'QDC':>8}")
+    preds = {name: predict(m, test, "filter") for name, m in models.items()}
+    preds["thresholds baseline"] = thresholds_predict(test)
+    for name, pred in preds.items():
+        for label, rows in (("all", slice(None)), ("seen", ~unseen), ("unseen", unseen)):
+            acc = evaluate(pred[rows], test[rows])
+            print(f"{name:<24} {label:<7} {acc['rcc']:7.2f}% {acc['qtc']:7.2f}% {acc['qdc']:7.2f}%")
     print(f"\n({time.perf_counter() - t0:.0f} s)")
     return 0
 

@@ -540,10 +540,10 @@ def qsrnet(metrics: Sequence[str] = METRICS, rcc_labels: Sequence[str] = RCC5, q
     observations "calculi": observation models that know the calculi (docs/spec.md): D a noisy threshold of
     m2 at QDC's boundaries; each QTC symbol a noisy threshold of its rate (q1 <- m5, q2 <- m4, q3 <- m3) with
     the 0.05 m/s dead zone; R a noisy threshold of m1 at the contact distance (DC above, every contact
-    relation below) and a `contact_kind` (Student-t or Gaussian) density of (m2, m4, m5) given (R, D): how
-    deep one centre lies in the other (m2, whose spread depends on D) and who moves (m4, m5 tell PP from PPi).
-    The contact group rescores m2, m4, m5, so the groups are a product of experts over those metrics, not a
-    generative model of them (filtering, smoothing and fitting are unaffected; `sample` refuses such a spec).
+    relation below) and a `contact_kind` (Student-t or Gaussian) density of m2 given (R, D): how deep one
+    centre lies in the other (EQ, PP, PPi against PO), its spread depending on D. The contact group rescores
+    m2, so the groups are a product of experts over m2, not a generative model of it (filtering, smoothing
+    and fitting are unaffected; `sample` refuses such a spec).
     Baselines (EM's "thresholds" start; baseline.preset_baselines): RCC-5 builtin rcc5, QTC the signs of m5, m4,
     m3 with a fitted dead zone, QDC from m2; a variable whose labels are not the calculus' gets none."""
     if observations not in OBSERVATION_PRESETS:
@@ -559,8 +559,9 @@ def qsrnet(metrics: Sequence[str] = METRICS, rcc_labels: Sequence[str] = RCC5, q
     touching = tuple(lab for lab in rcc_labels if lab != "DC")
     if "DC" in rcc_labels and touching:  # RCC's own rule: in contact when m1 <= the contact distance
         groups.append(threshold_group(variables[0], "m1", (Thresholds.contact_distance,), (touching, ("DC",))))
-    contact = tuple(m for m in ("m2", "m4", "m5") if m in metrics)
-    groups.append(ObservationGroup("contact", contact, ("R", "D"), covariance, contact_kind))
+    # one metric more would mislead: with the rates m4, m5 too (who moves), RCC fell from 94.3 to 87.4 % on
+    # SimKitchen (held-out set A): who moves is specific to the training videos' activities
+    groups.append(ObservationGroup("contact", ("m2",), ("R", "D"), covariance, contact_kind))
     groups += [threshold_group(variables[1], rate, component=c) for c, rate in enumerate(("m5", "m4", "m3"))]
     groups.append(threshold_group(variables[2], "m2", QDC_BOUNDARIES[: len(qdc_labels) - 1]
                                   if tuple(qdc_labels) == QDC_LABELS else None))

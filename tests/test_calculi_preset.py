@@ -1,0 +1,56 @@
+"""The calculi preset (qsrnet(observations="calculi"), --spec qsrnet-calculi): it cannot lose to the rule that
+defines the labels on noise-free metrics, and it runs by name from the CLI."""
+
+import numpy as np
+import pytest
+
+from qsr_kinematics.calculi import threshold_labels
+from qsr_kinematics.cli import main
+from qsr_kinematics.learning import fit
+from qsr_kinematics.model_io import Model
+from qsr_kinematics.pipeline import evaluate, predict, sample_tracks
+from qsr_kinematics.sampling import random_params
+from qsr_kinematics.spec import load_spec, qsrnet
+
+
+@pytest.fixture(scope="module")
+def exact_tables():
+    """Metrics sampled from a random qsrnet model, QTC and QDC relabelled by the calculi's thresholds: labels
+    that are exactly intervals of the metrics, as SimKitchen's exact metrics are."""
+    truth = Model(qsrnet(), random_params(qsrnet(), 0))
+    out = []
+    for seed in (1, 2):
+        df = sample_tracks(truth, 30, 60, seed=seed)
+        rules = threshold_labels(df[["m1", "m2", "m3", "m4", "m5"]].to_numpy())
+        df["qtc"], df["qdc"] = rules["qtc"], rules["qdc"]
+        out.append(df)
+    return out
+
+
+def test_the_calculi_preset_reproduces_threshold_labels_and_beats_one_gaussian(exact_tables):
+    train, test = exact_tables
+    calculi = evaluate(predict(fit(qsrnet(observations="calculi"), train), test), test)
+    gaussian = evaluate(predict(fit(qsrnet(), train), test), test)
+    assert calculi["qtc"] >= 99.5 and calculi["qdc"] >= 99.5
+    assert calculi["qtc"] > gaussian["qtc"] and calculi["qdc"] > gaussian["qdc"]
+
+
+def test_the_preset_runs_by_name_from_the_cli(exact_tables, tmp_path, capsys):
+    spec = load_spec("qsrnet-calculi")
+    assert spec == qsrnet(observations="calculi") and [g.kind for g in spec.observations] == [
+        "threshold", "student_t", "threshold", "threshold", "threshold", "threshold"]
+    train, test = exact_tables
+    train.to_csv(tmp_path / "train.csv", index=False)
+    test.to_csv(tmp_path / "test.csv", index=False)
+    assert main(["fit", "--spec", "qsrnet-calculi", "--tracks", str(tmp_path / "train.csv"), "--out",
+                 str(tmp_path / "m.npz")]) == 0
+    assert main(["show", str(tmp_path / "m.npz")]) == 0
+    assert "noisy threshold): intervals -, 0, + cut at -0.05, 0.05" in capsys.readouterr().out
+    assert main(["filter", "--model", str(tmp_path / "m.npz"), "--tracks", str(tmp_path / "test.csv"), "--out",
+                 str(tmp_path / "pred.csv")]) == 0
+    assert main(["baseline", "--spec", "qsrnet-calculi", "--tracks", str(tmp_path / "test.csv"), "--out",
+                 str(tmp_path / "base.csv")]) == 0
+    import pandas as pd
+
+    pred, base = pd.read_csv(tmp_path / "pred.csv"), pd.read_csv(tmp_path / "base.csv")
+    assert np.mean(pred["qdc"] == base["qdc"]) > 0.99  # the model and its own rule agree on exact metrics
