@@ -81,10 +81,13 @@ def baseline_predict(spec: ModelSpec, tracks: pd.DataFrame, skip_undeclared: boo
 
     A variable without a baseline raises QSRKError naming it, or, with skip_undeclared, is left out (the
     table then has no column for it). The table needs only the columns the rules read."""
-    undeclared = [v.name for v in spec.variables if v.baseline is None]
+    from .baseline import effective_baseline
+
+    undeclared = [v.name for v in spec.variables if effective_baseline(spec, v) is None]
     if undeclared and not skip_undeclared:
         raise QSRKError(f"spec {spec.name!r}: variable(s) {undeclared} declare no baseline (field 'baseline' of "
-                        "docs/spec.md); expected one for every variable, or skip them (--skip-undeclared)")
+                        "docs/spec.md) and no threshold observation group implies one; expected one for every "
+                        "variable, or skip them (--skip-undeclared)")
     if len(undeclared) == len(spec.variables):
         raise QSRKError(f"spec {spec.name!r}: expected at least one variable with a baseline, got none")
     labels = baseline_labels(spec, tracks, source=source)

@@ -533,16 +533,18 @@ OBSERVATION_PRESETS = ("gaussian", "calculi")
 
 def qsrnet(metrics: Sequence[str] = METRICS, rcc_labels: Sequence[str] = RCC5, qtc_labels: Sequence[str] = QTC27,
            qdc_labels: Sequence[str] = QDC_LABELS, covariance: str = "full", observations: str = "gaussian",
-           contact_kind: str = "student_t") -> ModelSpec:
+           contact_kind: str = "student_t", contact_metrics: Sequence[str] = ("m2",)) -> ModelSpec:
     """The paper's kinematic DBN: R' | R, Q;  Q' | Q;  D' | D, Q.
 
     observations "gaussian" (the paper's): m | R, Q, D, one Gaussian over m1..m5 per joint state.
     observations "calculi": observation models that know the calculi (docs/spec.md): D a noisy threshold of
     m2 at QDC's boundaries; each QTC symbol a noisy threshold of its rate (q1 <- m5, q2 <- m4, q3 <- m3) with
     the 0.05 m/s dead zone; R a noisy threshold of m1 at the contact distance (DC above, every contact
-    relation below) and a `contact_kind` (Student-t or Gaussian) density of m2 given (R, D): how deep one
-    centre lies in the other (EQ, PP, PPi against PO), its spread depending on D. The contact group rescores
-    m2, so the groups are a product of experts over m2, not a generative model of it (filtering, smoothing
+    relation below) and a `contact_kind` (Student-t or Gaussian) density of `contact_metrics` given (R, D):
+    by default m2, how deep one centre lies in the other (EQ, PP, PPi against PO), its spread depending on D.
+    With perceived metrics, contact_metrics=("m1", ..., "m5") (who moves, and m1's outliers in a Student-t)
+    is the better choice (docs/spec.md: measured). The contact group rescores metrics the thresholds score,
+    so the groups are a product of experts over those, not a generative model of them (filtering, smoothing
     and fitting are unaffected; `sample` refuses such a spec).
     Baselines (EM's "thresholds" start; baseline.preset_baselines): RCC-5 builtin rcc5, QTC the signs of m5, m4,
     m3 with a fitted dead zone, QDC from m2; a variable whose labels are not the calculus' gets none."""
@@ -559,9 +561,9 @@ def qsrnet(metrics: Sequence[str] = METRICS, rcc_labels: Sequence[str] = RCC5, q
     touching = tuple(lab for lab in rcc_labels if lab != "DC")
     if "DC" in rcc_labels and touching:  # RCC's own rule: in contact when m1 <= the contact distance
         groups.append(threshold_group(variables[0], "m1", (Thresholds.contact_distance,), (touching, ("DC",))))
-    # one metric more would mislead: with the rates m4, m5 too (who moves), RCC fell from 94.3 to 87.4 % on
-    # SimKitchen (held-out set A): who moves is specific to the training videos' activities
-    groups.append(ObservationGroup("contact", ("m2",), ("R", "D"), covariance, contact_kind))
+    # m2 alone by default: with the rates too (who moves), RCC on SimKitchen's exact metrics fell from 94.3 to
+    # 87.4 % (held-out set A), while on perceived metrics they raise it from 75.6 to 83.8 % (docs/spec.md)
+    groups.append(ObservationGroup("contact", tuple(contact_metrics), ("R", "D"), covariance, contact_kind))
     groups += [threshold_group(variables[1], rate, component=c) for c, rate in enumerate(("m5", "m4", "m3"))]
     groups.append(threshold_group(variables[2], "m2", QDC_BOUNDARIES[: len(qdc_labels) - 1]
                                   if tuple(qdc_labels) == QDC_LABELS else None))

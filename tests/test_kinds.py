@@ -157,7 +157,11 @@ def test_supervised_fit_recovers_each_kind_and_survives_a_model_file(tmp_path):
     model = fit(spec, (x, np.full(60, 100), labels))
     t_fit, t_true = model.params.observations[0], truth.observations[0]
     np.testing.assert_array_equal(np.asarray(t_fit.dof), 4.0)  # the spec fixes it
-    np.testing.assert_allclose(np.asarray(t_fit.mean), np.asarray(t_true.mean), atol=0.02)
+    counts = np.zeros(t_true.dof.shape)  # the group is given (R, D): compare the well-sampled configurations
+    np.add.at(counts, (labels[..., 0].ravel(), labels[..., 2].ravel()), 1)
+    well = counts >= 100
+    assert well.sum() >= 3
+    np.testing.assert_allclose(np.asarray(t_fit.mean)[well], np.asarray(t_true.mean)[well], atol=0.02)
     for g in (2, 3):
         fitted, true = model.params.observations[g], truth.observations[g]
         np.testing.assert_allclose(float(fitted.sigma), float(true.sigma), rtol=0.1)
