@@ -310,7 +310,8 @@ def fit_em(spec: ModelSpec, source: Callable[[], Iterable[Chunk]], init: Params,
            prepared: Prepared | None = None, desc: str = "EM"):
     """MAP-EM from `init`. Returns (params, history) with history = {"log_posterior": [...] (one entry per
     evaluated parameter set, the last for the returned params), "log_likelihood", "log_prior", "iterations",
-    "converged", "seconds", "sequences", "steps"}."""
+    "converged", "seconds", "sequences", "steps"}, and "decreased_at": the iteration whose M-step lowered the
+    log-posterior, if one did (the parameters before it are returned)."""
     opt = options or EMOptions()
     engine = engine_for(spec)
     prepared = prepared or prepare_source(spec, source)
@@ -318,6 +319,7 @@ def fit_em(spec: ModelSpec, source: Callable[[], Iterable[Chunk]], init: Params,
     t0 = time.perf_counter()
     params = jax.tree.map(lambda a: np.asarray(a, np.float32), init)
     # disable=None: tqdm draws the bar on a terminal only (logs and captured stderr stay clean)
+    previous = None  # (params, log-posterior) of the last evaluated step, to return if a step loses ground
     with tqdm(total=opt.max_iters, desc=desc, leave=False, disable=None if opt.progress else True) as bar:
         for it in range(opt.max_iters + 1):
             stats = estep(spec, params, source, prepared.centres, opt.shard, engine)
@@ -325,6 +327,13 @@ def fit_em(spec: ModelSpec, source: Callable[[], Iterable[Chunk]], init: Params,
             if not np.isfinite(lpost):  # -inf - x <= tol would read as convergence
                 raise QSRKError(f"EM: the log-posterior is {lpost} at iteration {it} (log-likelihood {ll:.6g}, "
                                 f"log-prior {lp:.6g}); {RESCALE_ADVICE}")
+            if previous is not None and lpost < previous[1] - 1e-6 * max(abs(previous[1]), 1.0):
+                # EM cannot lower the log-posterior in exact arithmetic; when float32 statistics or a generalised
+                # M-step that fell short do, keep the better parameters and stop (not "converged")
+                params = previous[0]
+                hist["decreased_at"] = it
+                hist["iterations"] = it - 1
+                break
             hist["log_posterior"].append(lpost)
             hist["log_likelihood"].append(ll)
             hist["log_prior"].append(lp)
@@ -335,6 +344,7 @@ def fit_em(spec: ModelSpec, source: Callable[[], Iterable[Chunk]], init: Params,
                 break
             if it == opt.max_iters:
                 break
+            previous = (params, lpost)
             params = mstep(spec, params, stats, prepared.hyper, prepared.centres, opt.prior)
             hist["iterations"] = it + 1
             bar.update(1)
