@@ -255,6 +255,17 @@ def spec_from_dict(d: Mapping) -> ModelSpec:
                      tuple(szeros), int(d.get("max_joint_states", DEFAULT_MAX_JOINT_STATES)))
 
 
+def _single(g: Mapping, field: str, plural: str, where: str, what: str):
+    """g[field], or the one entry of the list g[plural] (the general groups' spelling of the same field)."""
+    value = g.get(field, None)
+    if value is None:
+        values = _str_tuple(g.get(plural, ()), f"{where}.{plural}")
+        if len(values) != 1:
+            raise QSRKError(f"{where}.{field}: {what}, got {list(values)}")
+        value = values[0]
+    return value
+
+
 def _group_from_dict(g: Mapping, where: str, variables: Sequence[Variable]) -> ObservationGroup:
     """One observation group from JSON. A threshold group may be written {"kind": "threshold", "metric": m,
     "variable": v, "boundaries": [...], "intervals": [...], "component": c} (see threshold_group's defaults)."""
@@ -266,18 +277,8 @@ def _group_from_dict(g: Mapping, where: str, variables: Sequence[Variable]) -> O
     if kind == "threshold":
         _require_keys(g, where, ["kind"], ["name", "metric", "metrics", "variable", "given", "boundaries",
                                            "intervals", "component", "fit_boundaries"])
-        metric = g.get("metric", None)
-        if metric is None:
-            metrics = _str_tuple(g.get("metrics", ()), f"{where}.metrics")
-            if len(metrics) != 1:
-                raise QSRKError(f"{where}.metric: a threshold group observes one metric, got {list(metrics)}")
-            metric = metrics[0]
-        var = g.get("variable", None)
-        if var is None:
-            given = _str_tuple(g.get("given", ()), f"{where}.given")
-            if len(given) != 1:
-                raise QSRKError(f"{where}.variable: a threshold group is given one variable, got {list(given)}")
-            var = given[0]
+        metric = _single(g, "metric", "metrics", where, "a threshold group observes one metric")
+        var = _single(g, "variable", "given", where, "a threshold group is given one variable")
         named = [v for v in variables if v.name == var]
         if not named:
             raise QSRKError(f"{where}.variable: {var!r} is not a declared variable; declared: "

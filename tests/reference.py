@@ -143,6 +143,14 @@ def emission_loglik(spec, params, states, x):
     return out
 
 
+def clamp_log_evidence(states, labels):
+    """labels [T, V] (-1 = free) -> [T, K]: log 1[state k agrees with every clamped label] (0 or -inf)."""
+    allowed = np.array([[all(row[v] < 0 or row[v] == z[v] for v in range(len(z))) for z in states]
+                        for row in labels])
+    with np.errstate(divide="ignore"):
+        return np.log(allowed)
+
+
 def scaled_messages(init, trans, ll):
     """Scaled forward-backward messages in float64: (alpha [T, K], beta [T, K], c [T], e [T, K], shift [T]).
 

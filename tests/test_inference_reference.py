@@ -127,11 +127,8 @@ def test_clamped_labels_are_evidence():
     for b in range(2):
         n = lengths[b]
         ll = ref.emission_loglik(spec, params, states, x[b, :n].astype(np.float64))
-        allowed = np.array([[all(lab[v] < 0 or lab[v] == z[v] for v in range(3)) for z in states]
-                            for lab in labels[b, :n]])
-        with np.errstate(divide="ignore"):
-            ll = ll + np.log(allowed)
-        lik, _, gamma = ref.forward_backward(init, trans, ll)
+        evidence = ref.clamp_log_evidence(states, labels[b, :n])
+        lik, _, gamma = ref.forward_backward(init, trans, ll + evidence)
         np.testing.assert_allclose(loglik[b], lik, rtol=1e-5, atol=1e-3)
         np.testing.assert_allclose(smooth[b, :n], gamma, atol=1e-4)
-        assert allowed[np.arange(n), path[b, :n]].all()
+        assert np.isfinite(evidence[np.arange(n), path[b, :n]]).all()

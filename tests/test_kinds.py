@@ -43,10 +43,7 @@ def test_every_inference_call_matches_the_dense_reference(index):
             n = lengths[b]
             ll = ref.emission_loglik(spec, params, states, x[b, :n].astype(np.float64))
             if lab is not None:
-                allowed = np.array([[all(row[v] < 0 or row[v] == z[v] for v in range(3)) for z in states]
-                                    for row in lab[b, :n]])
-                with np.errstate(divide="ignore"):
-                    ll = ll + np.log(allowed)
+                ll = ll + ref.clamp_log_evidence(states, lab[b, :n])
             lik, alpha, gamma = ref.forward_backward(init, trans, ll)
             np.testing.assert_allclose(loglik[b], lik, rtol=1e-5, atol=2e-3)
             np.testing.assert_allclose(filt[b, :n], alpha, atol=2e-4)

@@ -21,11 +21,10 @@ import numpy as np
 import optax
 
 from ..inference import kinds
-from ..params import GROUP_TYPES, Gaussian, Mixture, StudentT, Threshold, component_shape, group_config_shape
+from ..params import Gaussian, Mixture, StudentT, Threshold, component_shape, group_config_shape
 
 RELATIVE_FLOOR = 1e-4   # variance floor, relative to the metric's variance
 THRESHOLD_FLOOR = 1e-5  # sigma and tails floor, relative to the metric's standard deviation
-JITTER = 1e-6
 
 
 class Floors(NamedTuple):
@@ -220,4 +219,4 @@ def initial_group(spec, g: int, gaussian: Gaussian, x: np.ndarray, weights: np.n
 
 def non_conjugate(group) -> bool:
     """Groups this module fits (every kind but the Gaussian, whose update is conjugate)."""
-    return group.kind != "gaussian" and group.kind in GROUP_TYPES
+    return group.kind != "gaussian"
