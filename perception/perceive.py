@@ -152,11 +152,15 @@ def frame_metrics(views: list[VideoFolder], frame: list[TrackedFrame], pairs: Pa
 
 def perceive_video(path, pairs: PairSet, segmenter=None, options: PerceptionOptions | None = None,
                    progress: Callable[[int], None] | None = None,
-                   views: list[VideoFolder] | None = None) -> pd.DataFrame:
+                   views: list[VideoFolder] | None = None,
+                   observer: Callable[[int, float, list[TrackedFrame], dict[str, np.ndarray]], None] | None = None,
+                   ) -> pd.DataFrame:
     """The metric-track table of one video folder (one or several cameras); see the module docstring.
 
     segmenter: a perception.segmenter.Segmenter, or None to read each camera's masks/ folder;
-    views: the folder's `camera_views`, when the caller has opened them already."""
+    views: the folder's `camera_views`, when the caller has opened them already;
+    observer: called per frame as observer(frame index, time, tracked frames, seen clouds) before any carrying,
+    e.g. a perception.objects.ObjectRecorder that keeps what box- and shape-based estimators need."""
     options = options or PerceptionOptions()
     check_cloud_options(options.clouds)
     check_rate_options(options.rates)
@@ -177,6 +181,8 @@ def perceive_video(path, pairs: PairSet, segmenter=None, options: PerceptionOpti
         clouds = seen_clouds(views, frame, pairs, options)
         for n in clouds:
             seen[n][k] = True
+        if observer is not None:
+            observer(k, float(times[k]), frame, clouds)
         if options.carry is not None:
             clouds, _, state = carry_step(state, clouds, float(times[k]), options.carry, agents)
         m1[k], measured = cloud_metrics(clouds, pairs)

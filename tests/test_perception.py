@@ -301,3 +301,35 @@ def test_cli_perceive_and_overlay(tiny_video, tmp_path, capsys):
     assert main(["perceive", str(tiny_video), "--masks", "--pairs", str(pairs), "--out", str(out),
                  "--no-progress"]) == 2
     assert "pairs.json: unknown object class(es) ['unicorn']" in capsys.readouterr().err
+
+
+def test_object_recorder_agrees_with_the_metrics_and_the_masks(tiny_video):
+    from perception.objects import OBJECT_COLUMNS, ObjectRecorder
+    from perception.perceive import camera_views
+
+    pairs = pair_set()
+    views = camera_views(tiny_video)
+    recorder = ObjectRecorder(views, pairs, samples=64)
+    df = perceive_video(tiny_video, pairs, views=views, observer=recorder)
+    obj = recorder.table()
+    assert tuple(obj.columns) == OBJECT_COLUMNS and len(obj) == df["frame"].nunique() * len(pairs.names)
+    # an object is seen exactly where its pairs have m1 (no carrying): the two readings of one pass agree
+    hand = obj[obj["object"] == "hand"].set_index("frame")["seen"]
+    m1 = df[(df["subject"] == "hand") & (df["object"] == "bottle")].set_index("frame")["m1"]
+    bottle = obj[obj["object"] == "bottle"].set_index("frame")["seen"]
+    assert ((hand & bottle) == m1.notna()).all()
+    points = recorder.points()
+    seen = obj[obj["seen"]]
+    assert len(points) == len(seen) and all(len(p) <= 64 for p in points.values())
+    for row in seen.head(20).itertuples(index=False):
+        p = points[(row.frame, row.object)]
+        lo, hi = np.array([row.wx0, row.wy0, row.wz0]), np.array([row.wx1, row.wy1, row.wz1])
+        assert (p >= lo - 1e-5).all() and (p <= hi + 1e-5).all()
+        assert lo[0] <= row.cx <= hi[0] and row.kz0 <= row.kz1
+    # the image rectangle is the true mask's bounding rectangle
+    names = {n: i for i, n in views[0].instance_names.items()}
+    row = seen.iloc[len(seen) // 2]
+    ids = views[0].masks(int(row.frame))
+    v, u = np.nonzero(ids == names[row.object])
+    assert (row.u0, row.v0, row.u1, row.v1) == (u.min(), v.min(), u.max() + 1, v.max() + 1)
+    assert row.depth > 0
