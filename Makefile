@@ -15,7 +15,7 @@ $(STAMP): pyproject.toml constraints.txt
 venv: $(STAMP)
 
 demo: $(STAMP)
-	OPENBLAS_NUM_THREADS=1 $(PY) -m qsr_kinematics.demo
+	OPENBLAS_NUM_THREADS=1 $(PY) -m experiments.demo
 
 test: $(STAMP)
 	OPENBLAS_NUM_THREADS=1 $(PY) -m pytest

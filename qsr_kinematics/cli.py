@@ -12,8 +12,11 @@ import threading
 
 from .errors import QSRKError
 
-# Modules that add their own sub-commands: each has register(subparsers) -> sets func=run(args) -> int.
-COMMAND_MODULES: tuple[str, ...] = ("qsr_kinematics.qsrlib.cli", "experiments.simkitchen.cli", "perception.cli")
+# Modules that add their own sub-commands: each has register(subparsers) -> sets func=run(args) -> int. The core's
+# own are named here; other packages (perception, experiments, a user's plugin) declare theirs as entry points of
+# COMMAND_GROUP, so the core imports neither of them.
+CORE_COMMAND_MODULES: tuple[str, ...] = ("qsr_kinematics.qsrlib.cli",)
+COMMAND_GROUP = "qsr_kinematics.commands"
 
 
 BAYES_ONLY = ("samples", "warmup")
@@ -320,9 +323,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--columns", nargs="+", default=["m3,m4,m5"],
                    help="columns to smooth, space- or comma-separated (default m3 m4 m5)")
     p.set_defaults(func=_cmd_smooth_rates)
-    for module in COMMAND_MODULES:
+    for module in command_modules():
         importlib.import_module(module).register(sub)
     return ap
+
+
+def command_modules() -> list[str]:
+    """The modules that register sub-commands: the core's, then the COMMAND_GROUP entry points sorted by name."""
+    from importlib.metadata import entry_points
+
+    plugins = sorted(entry_points(group=COMMAND_GROUP), key=lambda e: e.name)
+    return [*CORE_COMMAND_MODULES, *(e.value for e in plugins if e.value not in CORE_COMMAND_MODULES)]
 
 
 @contextlib.contextmanager

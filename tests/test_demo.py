@@ -1,4 +1,4 @@
-from qsr_kinematics.demo import main
+from experiments.demo import main
 
 
 def test_demo_smoke(tmp_path, capsys):

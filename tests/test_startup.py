@@ -126,3 +126,27 @@ def test_public_name_wins_over_its_submodule_of_the_same_name():
             "from perception import perceive\nassert perceive is perception.perceive")
     proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
+
+
+def test_the_core_imports_neither_perception_nor_experiments():
+    """Layering: qsr_kinematics/ is the library; perception/ and experiments/ build on it (their commands reach
+    `qsrk` as entry points), never the reverse — checked on every import statement of the core's source."""
+    import ast
+
+    offenders = []
+    for path in sorted((ROOT / "qsr_kinematics").rglob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            names = ([a.name for a in node.names] if isinstance(node, ast.Import)
+                     else [node.module or ""] if isinstance(node, ast.ImportFrom) and node.level == 0 else [])
+            offenders += [f"{path.relative_to(ROOT)}:{node.lineno} {n}" for n in names
+                          if n.split(".")[0] in ("perception", "experiments")]
+    assert not offenders, offenders
+
+
+def test_plugin_commands_come_from_entry_points():
+    from qsr_kinematics.cli import build_parser, command_modules
+
+    assert command_modules()[0] == "qsr_kinematics.qsrlib.cli"
+    assert {"perception.cli", "experiments.simkitchen.cli"} <= set(command_modules())
+    helptext = build_parser().format_help()
+    assert "perceive" in helptext and "simulate" in helptext

@@ -8,7 +8,7 @@ Part 3: the whole QSRNet pipeline on RGB-D video: SimKitchen renders (640 x 480)
 tracked point clouds -> perceived m1..m5 -> both models fitted on perceived set-A videos, evaluated on held-out
 perceived set-A and set-B videos against the exact labels.
 
-    python -m qsr_kinematics.demo [--train 200] [--test 100] [--steps 120] [--seed 0] [--out out/demo]
+    python -m experiments.demo [--train 200] [--test 100] [--steps 120] [--seed 0] [--out out/demo]
                                   [--kitchen-videos 12] [--no-kitchen] [--perceive-videos 4] [--no-perception]
                                   [--no-progress]
 
@@ -22,16 +22,16 @@ import sys
 import time
 from pathlib import Path
 
-from .learning import fit
-from .model_io import Model, save_model
-from .pipeline import evaluate, predict, sample_tracks, thresholds_predict
-from .sampling import random_params
-from .spec import independent_hmms, qsrnet
-from .tracks import write_tracks
+from qsr_kinematics.learning import fit
+from qsr_kinematics.model_io import Model, save_model
+from qsr_kinematics.pipeline import evaluate, predict, sample_tracks, thresholds_predict
+from qsr_kinematics.sampling import random_params
+from qsr_kinematics.spec import independent_hmms, qsrnet
+from qsr_kinematics.tracks import write_tracks
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="qsr_kinematics.demo", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="experiments.demo", description=__doc__.splitlines()[0])
     ap.add_argument("--train", type=int, default=200, help="training sequences (default 200)")
     ap.add_argument("--test", type=int, default=100, help="held-out sequences (default 100)")
     ap.add_argument("--steps", type=int, default=120, help="steps per sequence (default 120 = 30 s at 4 Hz)")
