@@ -81,10 +81,15 @@ def rigid_fit(src: np.ndarray, dst: np.ndarray, upright: bool = False) -> np.nda
     return T
 
 
+def trimmed(dist: np.ndarray, trim: float) -> np.ndarray:
+    """Mask [N] of the ceil(trim N) smallest distances [N] (ties at the cut all kept)."""
+    k = max(int(np.ceil(trim * len(dist))), 1)
+    return dist <= np.partition(dist, k - 1)[k - 1]
+
+
 def trimmed_rms(dist: np.ndarray, trim: float) -> float:
     """RMS of the closest `trim` share of the distances [N]."""
-    keep = dist <= np.quantile(dist, trim)
-    return float(np.sqrt(np.mean(dist[keep] ** 2)))
+    return float(np.sqrt(np.mean(dist[trimmed(dist, trim)] ** 2)))
 
 
 def icp(nearest: Nearest, cloud: np.ndarray, init: np.ndarray, iterations: int = 10, trim: float = 0.8,
@@ -100,7 +105,7 @@ def icp(nearest: Nearest, cloud: np.ndarray, init: np.ndarray, iterations: int =
     T = np.array(init, dtype=float)
     for _ in range(int(iterations)):
         closest, dist = nearest(inverse_transform(T, cloud))
-        keep = dist <= np.quantile(dist, trim)
+        keep = trimmed(dist, trim)
         new = rigid_fit(closest[keep], cloud[keep], upright)
         step = np.abs(new - T)[:3].max()
         T = new

@@ -42,6 +42,7 @@ from .tracks import check_columns, check_mode, frame_times, label_rows, video_pa
 
 DOOR_ANGLES = np.radians(np.arange(0.0, 90.1, 4.5))  # candidate door openings (SimKitchen: 0 or 60-72 deg)
 HEADINGS = np.radians((0.0, 45.0, 90.0, 135.0))     # first-sighting starts; SimKitchen's shapes are pi-symmetric
+ANGLE_POINTS = 64  # cloud points that score the door angles (evenly spaced; the fit itself uses them all)
 
 
 @dataclass(frozen=True)
@@ -137,7 +138,8 @@ class ObjectTracker:
         """The rigid model's nearest, or for a hinged one the door angle that fits best at `start`."""
         if self.door is None:
             return self.nearest
-        local = inverse_transform(start, cloud)
+        subset = np.linspace(0, len(cloud) - 1, min(len(cloud), ANGLE_POINTS)).astype(int)
+        local = inverse_transform(start, cloud[subset])
         fits = [(trimmed_rms(hinged_nearest(self.nearest, self.door, self.model.hinge, a)(local)[1], self.trim), a)
                 for a in DOOR_ANGLES]
         self.angle = float(min(fits)[1])
@@ -150,8 +152,6 @@ class ObjectTracker:
             if best is None or fit.rms < best.rms:
                 best = fit
         self.pose, self.seen_at = best.pose, cloud.mean(axis=0)
-        if self.door is not None:   # the door angle again at the fitted body pose
-            self._model_nearest(cloud, best.pose)
         return upright_pose(best.pose), (self.angle if self.door is not None else float("nan"))
 
 
