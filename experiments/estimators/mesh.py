@@ -14,8 +14,9 @@ surface samples to its sampled cloud (icp.py: cloud -> model matching, upright p
 only turn about z, and its exact geometry is of vertical prisms). Initial pose: the previous frame's fit,
 moved by the cloud centroid's displacement since (a carried item moves fast between frames); at an object's
 first sighting, the model centroid on the cloud centroid at a few headings, the best fit kept. Furniture
-(`static`) starts from its nominal place and follows the previous fit without the centroid shift (its
-centroid moves with occlusion and the door, not with the furniture).
+(`static`: the refrigerator, the dining table) is not moved: it stands where the scene's layout puts it (the
+identity pose, its parts being in world coordinates); only the refrigerator door's opening is fitted, the
+candidate angle whose surface fits the cloud best.
 
 Relations: groundtruth.pair_truth on the placed solids, the geometry SimKitchen's labels come from: m1 = the
 solids' surface distance, containment by solid_inside, rates from the solids' volume centroids, then the
@@ -36,7 +37,7 @@ from experiments.simkitchen.scene import Part
 from qsr_kinematics.calculi import Thresholds
 from qsr_kinematics.errors import QSRKError
 
-from .icp import Fit, icp, inverse_transform, pose_matrix, tree_nearest, trimmed_rms, upright_pose
+from .icp import icp, inverse_transform, pose_matrix, tree_nearest, trimmed_rms, upright_pose
 from .shapes import shape_surface
 from .tracks import check_columns, check_mode, frame_times, label_rows, video_pairs
 
@@ -58,7 +59,7 @@ class Hinge:
 @dataclass(frozen=True)
 class ShapeModel:
     """A known shape: its solid's parts and surface samples [M, 3] in its frame, whether it is furniture
-    (static: fitted from its nominal pose, the identity), and an optional hinged door."""
+    (static: kept at its nominal pose, the identity), and an optional hinged door."""
 
     name: str
     parts: tuple[Part, ...]
@@ -114,45 +115,49 @@ class ObjectTracker:
     def __post_init__(self):
         self.nearest = tree_nearest(self.model.surface)
         self.centroid = self.model.surface.mean(axis=0)
+        self.top = self.model.surface[:, 2].max()
         self.door = tree_nearest(self.model.hinge.surface) if self.model.hinge else None
         self.pose: np.ndarray | None = None        # the last fit [4, 4]
         self.seen_at: np.ndarray | None = None     # the cloud centroid at the last fit
-        self.angle = 0.0
+
+    def _placed(self, cloud: np.ndarray, yaw: float, top: bool) -> np.ndarray:
+        """A start at heading yaw: the model's centroid on the cloud's in x, y; in z its centroid on the
+        cloud's (top=False) or its top on the cloud's highest point (top=True: seen from above, the top is
+        in view while the centroid of the visible surface lies above the solid's)."""
+        T = pose_matrix(0, 0, 0, yaw)
+        T[:3, 3] = cloud.mean(axis=0) - T[:3, :3] @ self.centroid
+        if top:
+            T[2, 3] = cloud[:, 2].max() - self.top
+        return T
 
     def _starts(self, cloud: np.ndarray) -> list[np.ndarray]:
-        if self.model.static:
-            return [self.pose if self.pose is not None else np.eye(4)]
-        c = cloud.mean(axis=0)
-        if self.pose is not None:
-            moved = self.pose.copy()
-            moved[:3, 3] += c - self.seen_at
-            return [moved]
-        starts = []
-        for yaw in HEADINGS:
-            T = pose_matrix(0, 0, 0, yaw)
-            T[:3, 3] = c - T[:3, :3] @ self.centroid
-            starts.append(T)
-        return starts
+        """The tracked start (the last fit moved by the centroid's displacement) and a fresh one at its heading:
+        the fresh start gets the fit out of a local minimum it was carried into; at a first sighting, fresh
+        starts at HEADINGS."""
+        if self.pose is None:
+            return [self._placed(cloud, yaw, top) for yaw in HEADINGS for top in (False, True)]
+        moved = self.pose.copy()
+        moved[:3, 3] += cloud.mean(axis=0) - self.seen_at
+        return [moved, self._placed(cloud, float(upright_pose(self.pose)[3]), True)]
 
-    def _model_nearest(self, cloud: np.ndarray, start: np.ndarray):
-        """The rigid model's nearest, or for a hinged one the door angle that fits best at `start`."""
-        if self.door is None:
-            return self.nearest
-        subset = np.linspace(0, len(cloud) - 1, min(len(cloud), ANGLE_POINTS)).astype(int)
-        local = inverse_transform(start, cloud[subset])
-        fits = [(trimmed_rms(hinged_nearest(self.nearest, self.door, self.model.hinge, a)(local)[1], self.trim), a)
+    def door_angle(self, cloud: np.ndarray) -> float:
+        """The candidate opening (DOOR_ANGLES) whose body-and-door surface fits `cloud` (body frame) best by
+        the trimmed RMS, scored on ANGLE_POINTS evenly spaced points."""
+        local = cloud[np.linspace(0, len(cloud) - 1, min(len(cloud), ANGLE_POINTS)).astype(int)]
+        fits = [trimmed_rms(hinged_nearest(self.nearest, self.door, self.model.hinge, a)(local)[1], self.trim)
                 for a in DOOR_ANGLES]
-        self.angle = float(min(fits)[1])
-        return hinged_nearest(self.nearest, self.door, self.model.hinge, self.angle)
+        return float(DOOR_ANGLES[int(np.argmin(fits))])
 
     def step(self, cloud: np.ndarray) -> tuple[np.ndarray, float]:
-        best: Fit | None = None
-        for start in self._starts(cloud):
-            fit = icp(self._model_nearest(cloud, start), cloud, start, self.iterations, self.trim)
-            if best is None or fit.rms < best.rms:
-                best = fit
+        if self.model.static:
+            # furniture stays where the scene puts it: fitting its body let the refrigerator slide along its
+            # front by 5-30 cm (a front-on view hardly constrains it), so only the door is fitted
+            self.pose = np.eye(4)
+            return upright_pose(self.pose), (self.door_angle(cloud) if self.door is not None else float("nan"))
+        fits = [icp(self.nearest, cloud, start, self.iterations, self.trim) for start in self._starts(cloud)]
+        best = min(fits, key=lambda f: f.rms)
         self.pose, self.seen_at = best.pose, cloud.mean(axis=0)
-        return upright_pose(best.pose), (self.angle if self.door is not None else float("nan"))
+        return upright_pose(best.pose), float("nan")
 
 
 def fit_poses(model: ShapeModel, clouds: list[np.ndarray | None], iterations: int = 10, trim: float = 0.8
