@@ -13,7 +13,9 @@ Per video, object and frame where the object is seen, its pose (x, y, z, yaw) is
 surface samples to its sampled cloud (icp.py: cloud -> model matching, upright poses: SimKitchen's objects
 only turn about z, and its exact geometry is of vertical prisms). Initial pose: the previous frame's fit,
 moved by the cloud centroid's displacement since (a carried item moves fast between frames); at an object's
-first sighting, the model centroid on the cloud centroid at a few headings, the best fit kept. Furniture
+first sighting, the model centroid on the cloud centroid at a few headings, the best fit kept; every later
+frame also tries a fresh start at the tracked heading, the model's top on the cloud's highest point (the
+tracked start alone stayed in a local minimum once carried into one), the lower trimmed RMS winning. Furniture
 (`static`: the refrigerator, the dining table) is not moved: it stands where the scene's layout puts it (the
 identity pose, its parts being in world coordinates); only the refrigerator door's opening is fitted, the
 candidate angle whose surface fits the cloud best.
@@ -111,6 +113,7 @@ class ObjectTracker:
     model: ShapeModel
     iterations: int = 10
     trim: float = 0.8
+    upright: bool = True   # False: full 6-D ICP, its heading kept for the (upright) solid
 
     def __post_init__(self):
         self.nearest = tree_nearest(self.model.surface)
@@ -154,17 +157,18 @@ class ObjectTracker:
             # front by 5-30 cm (a front-on view hardly constrains it), so only the door is fitted
             self.pose = np.eye(4)
             return upright_pose(self.pose), (self.door_angle(cloud) if self.door is not None else float("nan"))
-        fits = [icp(self.nearest, cloud, start, self.iterations, self.trim) for start in self._starts(cloud)]
+        fits = [icp(self.nearest, cloud, start, self.iterations, self.trim, self.upright)
+                for start in self._starts(cloud)]
         best = min(fits, key=lambda f: f.rms)
         self.pose, self.seen_at = best.pose, cloud.mean(axis=0)
         return upright_pose(best.pose), float("nan")
 
 
-def fit_poses(model: ShapeModel, clouds: list[np.ndarray | None], iterations: int = 10, trim: float = 0.8
-              ) -> tuple[np.ndarray, np.ndarray]:
+def fit_poses(model: ShapeModel, clouds: list[np.ndarray | None], iterations: int = 10, trim: float = 0.8,
+              upright: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """Poses [T, 4] (x, y, z, yaw) and door angles [T] of one shape over a video's clouds (None / empty =
     unseen: NaN rows)."""
-    tracker = ObjectTracker(model, iterations, trim)
+    tracker = ObjectTracker(model, iterations, trim, upright)
     poses, angles = np.full((len(clouds), 4), np.nan), np.full(len(clouds), np.nan)
     for k, cloud in enumerate(clouds):
         if cloud is not None and len(cloud):
@@ -200,7 +204,8 @@ def pair_labels(t: np.ndarray, a: tuple, b: tuple, seen_a: np.ndarray, seen_b: n
 
 
 def video_labels(metrics: pd.DataFrame, points: dict, shapes: dict[str, ShapeModel],
-                 thresholds: Thresholds | None = None, iterations: int = 10, trim: float = 0.8) -> pd.DataFrame:
+                 thresholds: Thresholds | None = None, iterations: int = 10, trim: float = 0.8,
+                 upright: bool = True) -> pd.DataFrame:
     """The mesh-model labels of one video (a row per row of `metrics`, tracks.OUTPUT_COLUMNS); points:
     (frame, object) -> world points [N, 3] of the seen objects (ObjectRecorder.points())."""
     frames, t = frame_times(metrics)
@@ -212,7 +217,7 @@ def video_labels(metrics: pd.DataFrame, points: dict, shapes: dict[str, ShapeMod
     solids, seen = {}, {}
     for n in names:
         clouds = [points.get((int(k), n)) for k in frames]
-        poses, angles = fit_poses(shapes[n], clouds, iterations, trim)
+        poses, angles = fit_poses(shapes[n], clouds, iterations, trim, upright)
         seen[n] = np.isfinite(poses[:, 0])
         solids[n] = placed_solid(shapes[n], np.nan_to_num(poses), np.nan_to_num(angles))
     labels = {(s, o): pair_labels(t, solids[s], solids[o], seen[s], seen[o], thresholds) for s, o in pairs}
@@ -227,10 +232,10 @@ class MeshModel:
     source = "segmenter"
 
     def __init__(self, object_set: str = "A", thresholds: Thresholds | None = None, iterations: int = 10,
-                 trim: float = 0.8):
+                 trim: float = 0.8, upright: bool = True):
         self.shapes = simkitchen_shapes(object_set)
         self.thresholds = thresholds or Thresholds()
-        self.iterations, self.trim = int(iterations), float(trim)
+        self.iterations, self.trim, self.upright = int(iterations), float(trim), bool(upright)
 
     def fit(self, train: list) -> None:
         return None
@@ -240,5 +245,6 @@ class MeshModel:
         out = []
         for v in test:
             check_columns(v.metrics, ("sequence", "frame", "t", "subject", "object"), f"{v.name}: metrics")
-            out.append(video_labels(v.metrics, v.points, self.shapes, self.thresholds, self.iterations, self.trim))
+            out.append(video_labels(v.metrics, v.points, self.shapes, self.thresholds, self.iterations, self.trim,
+                                    self.upright))
         return pd.concat(out, ignore_index=True)
