@@ -43,10 +43,12 @@ def check_predictions(predictions: pd.DataFrame) -> pd.DataFrame:
 
 def _filtered(predictions: pd.DataFrame, mode: str = "filter") -> pd.DataFrame:
     rows = check_predictions(predictions)
-    rows = rows[rows["mode"] == mode]
+    rows = rows[rows["mode"] == mode].copy()
     if rows.empty:
         raise QSRKError(f"predictions: column 'mode': expected rows with mode {mode!r}, got modes "
                         f"{sorted(set(predictions['mode']))}")
+    labels = [*CALCULI, *(f"{c}_true" for c in CALCULI)]
+    rows[labels] = rows[labels].astype(object).where(rows[labels].notna(), "").astype(str)  # missing = ""
     return rows
 
 
@@ -178,7 +180,10 @@ def marginals_over_time(model, metrics: pd.DataFrame, truth: pd.DataFrame, subje
     frames = rows["frame"].to_numpy()
     unseen = ((rows["since_seen_subject"].to_numpy() > 0) | (rows["since_seen_object"].to_numpy() > 0)
               if {"since_seen_subject", "since_seen_object"} <= set(rows.columns) else np.zeros(len(rows), bool))
-    gt = truth[(truth["subject"] == subject) & (truth["object"] == object)].set_index("frame").reindex(frames)
+    gt = truth[(truth["subject"] == subject) & (truth["object"] == object)]
+    if "sequence" in gt.columns:
+        gt = gt[gt["sequence"] == rows["sequence"].iloc[0]]
+    gt = gt.set_index("frame").reindex(frames)
     fig = Figure(figsize=(12, 11), layout="constrained")
     axes = fig.subplots(3, 1, sharex=True, height_ratios=[5, 27, 5])
     for ax, (col, m) in zip(axes, marg.items(), strict=True):

@@ -321,6 +321,11 @@ def test_pair_accuracy_bars_plot_the_hand_computed_accuracies(tmp_path):
     assert rcc.loc["hand-bottle"].tolist() == [100.0, 75.0]
     assert rcc.loc["human-refrigerator"].tolist() == [50.0, 50.0]
     assert (tables["qtc"] == 100.0).all().all()    # QTC's unlabelled first step is not scored
+    missing = toy_predictions()
+    missing.loc[missing["rcc"] == "", "rcc"] = None                              # a missing label: wrong too
+    missing.loc[missing["qtc_true"] == "", "qtc_true"] = np.nan                  # and unscored in the truth
+    again = pair_accuracy_bars(missing, tmp_path / "bars2.png")
+    assert all(again[c].equals(tables[c]) for c in tables)
 
 
 def test_confusion_matrices_are_row_normalised_counts(tmp_path):
