@@ -252,12 +252,13 @@ def both_seen_accuracy(pred: pd.DataFrame, video: VideoData) -> dict[str, float]
 # 320 x 240): QSRlib 100 / 93.3 / 75.8, 2-D box 89.4 / 92.5 / 75.8, mesh 94.7 / 95.8 / 97.0 (RCC / QTC / QDC).
 # The bounds leave room for small changes and keep the orderings that matter: the mesh model's centroids
 # are the solids' (QDC near exact); box centres are not.
-@pytest.mark.parametrize("estimator,bounds", [
-    (QSRlibBoxes(), (90, 80, 65)),
-    (BoundingBox2D(), (75, 80, 65)),
-    (M.MeshModel(), (75, 85, 90)),
+@pytest.mark.parametrize("make,bounds", [
+    (QSRlibBoxes, (90, 80, 65)),
+    (BoundingBox2D, (75, 80, 65)),
+    (M.MeshModel, (85, 85, 90)),
 ])
-def test_estimator_end_to_end(video, estimator, bounds):
+def test_estimator_end_to_end(video, make, bounds):
+    estimator = make()
     pred = estimator.predict(estimator.fit([video]), [video], mode="filter")
     assert list(pred.columns) == list(OUTPUT_COLUMNS) and len(pred) == len(video.metrics)
     keys = ["sequence", "frame", "subject", "object"]

@@ -21,6 +21,7 @@ import pandas as pd
 
 from perception.boxes import box_tracks
 from perception.objects import RECT_COLUMNS
+from perception.perceive import camera_views
 from qsr_kinematics.calculi import Thresholds, threshold_labels
 
 from .tracks import check_columns, check_mode, frame_times, label_rows, video_pairs
@@ -87,5 +88,6 @@ class BoundingBox2D:
 
     def predict(self, fitted, test: list, mode: str = "filter") -> pd.DataFrame:
         check_mode(mode)
-        return pd.concat([video_labels(v.metrics, v.objects, v.camera, Path(v.folder) / "depth", self.thresholds)
-                          for v in test], ignore_index=True)
+        # the rectangles are the first camera's (ObjectRecorder), so are the depth frames
+        return pd.concat([video_labels(v.metrics, v.objects, v.camera, camera_views(v.folder)[0].path / "depth",
+                                       self.thresholds) for v in test], ignore_index=True)

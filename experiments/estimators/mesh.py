@@ -233,7 +233,8 @@ class MeshModel:
 
     def __init__(self, object_set: str = "A", thresholds: Thresholds | None = None, iterations: int = 10,
                  trim: float = 0.8, upright: bool = True):
-        self.shapes = simkitchen_shapes(object_set)
+        S.object_parts(object_set)   # checks the name; the shapes are built (once, cached) at the first predict
+        self.object_set = object_set
         self.thresholds = thresholds or Thresholds()
         self.iterations, self.trim, self.upright = int(iterations), float(trim), bool(upright)
 
@@ -242,9 +243,10 @@ class MeshModel:
 
     def predict(self, fitted, test: list, mode: str = "filter") -> pd.DataFrame:
         check_mode(mode)
+        shapes = simkitchen_shapes(self.object_set)
         out = []
         for v in test:
             check_columns(v.metrics, ("sequence", "frame", "t", "subject", "object"), f"{v.name}: metrics")
-            out.append(video_labels(v.metrics, v.points, self.shapes, self.thresholds, self.iterations, self.trim,
+            out.append(video_labels(v.metrics, v.points, shapes, self.thresholds, self.iterations, self.trim,
                                     self.upright))
         return pd.concat(out, ignore_index=True)
