@@ -85,6 +85,20 @@ def test_box_rcc5_is_empty_without_a_box_and_vectorised():
     assert box_rcc5(lo, hi, np.zeros((3, 3)), np.ones((3, 3))).tolist() == ["DC", "", "PP"]
 
 
+def test_trimmed_boxes_ignore_stray_points_and_are_in_the_camera_frame():
+    from experiments.estimators.qsrlib_boxes import trimmed_boxes
+
+    grid = np.stack(np.meshgrid(*[np.linspace(0, 1, 11)] * 3, indexing="ij"), -1).reshape(-1, 3)   # 1331 points
+    stray = np.vstack([grid, [[0.5, 0.5, 9.0]]])                                                  # one far point
+    camera = CameraModel(100, 100, 50, 50, camera_to_world=pose_matrix(1.0, 2.0, 3.0, np.pi / 2))
+    world = transform(camera.camera_to_world, stray)
+    box = trimmed_boxes({(0, "a"): world}, camera, ["a"], 2, 0.01)["a"]
+    np.testing.assert_allclose(box[0], [0, 0, 0, 1, 1, 1], atol=1e-9)      # the stray point is cut off
+    assert np.isnan(box[1]).all()                                           # frame 1: unseen
+    with pytest.raises(QSRKError, match="trim"):
+        trimmed_boxes({}, camera, ["a"], 1, 0.5)
+
+
 def test_centre_labels_of_known_motion():
     t = np.arange(5) * 0.5
     c2 = np.zeros((5, 3))

@@ -8,7 +8,8 @@ objects table: QSRlib's boxes are "calculated from the viewpoint of the camera",
        ...; docs/qsrlib.md) and named as the project's labels (qsrlib.mapping.RCC_TO_PROJECT: dr -> DC, ...).
   QTC, QDC: from the box centres (lo + hi) / 2 by the perceived metrics' convention (tracks.centre_labels). The
        centres are in the camera frame; distances and their rates do not depend on the frame.
-An object without a cloud has no box: its pairs get "" labels.
+An object without a cloud has no box: its pairs get "" labels. Option trim > 0: boxes between quantiles of
+the sampled points instead of the extremes (segmented clouds with stray points; see QSRlibBoxes).
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ import pandas as pd
 
 from perception.objects import CAMERA_BOX_COLUMNS
 from qsr_kinematics.calculi import Thresholds
+from qsr_kinematics.errors import QSRKError
 from qsr_kinematics.qsrlib.mapping import RCC_TO_PROJECT
 from qsr_kinematics.qsrlib.rcc import rcc8_codes, rcc_labels
 
@@ -44,17 +46,39 @@ def box_rcc5(lo1: np.ndarray, hi1: np.ndarray, lo2: np.ndarray, hi2: np.ndarray,
     return np.where(known, lab, "").astype(object)
 
 
-def video_labels(metrics: pd.DataFrame, objects: pd.DataFrame, thresholds: Thresholds | None = None,
-                 quantisation_factor: float = 0.0) -> pd.DataFrame:
-    """The QSRlib labels of one video: a row per row of `metrics` (tracks.OUTPUT_COLUMNS)."""
+def recorded_boxes(objects: pd.DataFrame, names, n_frames: int) -> dict[str, np.ndarray]:
+    """name -> boxes [T, 6] (lo xyz, hi xyz; camera frame) of the clouds as recorded (kx0..kz1: the whole
+    cloud's extremes), NaN rows where unseen."""
     check_columns(objects, ("frame", "object", "seen", *CAMERA_BOX_COLUMNS), "objects")
-    frames, t = frame_times(metrics)
-    boxes = {}
+    return {n: object_track(objects, n, CAMERA_BOX_COLUMNS, n_frames) for n in names}
+
+
+def trimmed_boxes(points: dict, camera, names, n_frames: int, trim: float) -> dict[str, np.ndarray]:
+    """name -> boxes [T, 6] in the first camera's frame from the sampled world points ((frame, name) -> [N, 3],
+    ObjectRecorder.points()): per camera axis the `trim` and 1 - `trim` quantiles of the points, so that a
+    few stray points (mask bleed onto the background, depth outliers) do not stretch the box."""
+    if not 0 <= trim < 0.5:
+        raise QSRKError(f"trim: expected a share in [0, 0.5), got {trim!r}")
+    to_camera = np.linalg.inv(camera.camera_to_world)
+    out = {}
+    for n in names:
+        boxes = np.full((n_frames, 6), np.nan)
+        for k in range(n_frames):
+            p = points.get((k, n))
+            if p is not None and len(p):
+                pc = np.asarray(p, dtype=float) @ to_camera[:3, :3].T + to_camera[:3, 3]
+                boxes[k] = np.concatenate(np.quantile(pc, [trim, 1 - trim], axis=0))
+        out[n] = boxes
+    return out
+
+
+def video_labels(metrics: pd.DataFrame, boxes: dict[str, np.ndarray], thresholds: Thresholds | None = None,
+                 quantisation_factor: float = 0.0) -> pd.DataFrame:
+    """The QSRlib labels of one video: a row per row of `metrics` (tracks.OUTPUT_COLUMNS); boxes: name ->
+    camera-frame boxes [T, 6] by frame (recorded_boxes or trimmed_boxes)."""
+    _, t = frame_times(metrics)
     labels = {}
     for s, o in video_pairs(metrics):
-        for name in (s, o):
-            if name not in boxes:
-                boxes[name] = object_track(objects, name, CAMERA_BOX_COLUMNS, len(frames))   # [T, 6]
         a, b = boxes[s], boxes[o]
         labels[(s, o)] = {"rcc": box_rcc5(a[:, :3], a[:, 3:], b[:, :3], b[:, 3:], quantisation_factor),
                           **centre_labels(t, (a[:, :3] + a[:, 3:]) / 2, (b[:, :3] + b[:, 3:]) / 2, thresholds)}
@@ -62,19 +86,28 @@ def video_labels(metrics: pd.DataFrame, objects: pd.DataFrame, thresholds: Thres
 
 
 class QSRlibBoxes:
-    """Estimator "QSRlib" (source "segmenter"): nothing to fit; see the module docstring."""
+    """Estimator "QSRlib" (source "segmenter"): nothing to fit; see the module docstring. trim = 0 (default):
+    the clouds' whole boxes; trim > 0: boxes between the trim and 1 - trim quantiles of the sampled points
+    (trimmed_boxes; not QSRlib's, an option for segmented clouds with stray points)."""
 
     name = "QSRlib"
     source = "segmenter"
 
-    def __init__(self, thresholds: Thresholds | None = None, quantisation_factor: float = 0.0):
+    def __init__(self, thresholds: Thresholds | None = None, quantisation_factor: float = 0.0, trim: float = 0.0):
         self.thresholds = thresholds or Thresholds()
         self.quantisation_factor = float(quantisation_factor)
+        self.trim = float(trim)
 
     def fit(self, train: list) -> None:
         return None
 
     def predict(self, fitted, test: list, mode: str = "filter") -> pd.DataFrame:
         check_mode(mode)
-        return pd.concat([video_labels(v.metrics, v.objects, self.thresholds, self.quantisation_factor)
-                          for v in test], ignore_index=True)
+        out = []
+        for v in test:
+            frames, _ = frame_times(v.metrics)
+            names = list(dict.fromkeys(n for p in video_pairs(v.metrics) for n in p))
+            boxes = (trimmed_boxes(v.points, v.camera, names, len(frames), self.trim) if self.trim > 0
+                     else recorded_boxes(v.objects, names, len(frames)))
+            out.append(video_labels(v.metrics, boxes, self.thresholds, self.quantisation_factor))
+        return pd.concat(out, ignore_index=True)
