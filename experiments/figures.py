@@ -172,7 +172,7 @@ def marginals_over_time(model, metrics: pd.DataFrame, truth: pd.DataFrame, subje
                         object: str = "bottle", path: str | os.PathLike = "marginals.png", mode: str = "filter"
                         ) -> dict[str, pd.DataFrame]:
     """The filtered marginals of R, Q and D over time for one pair of one test video (heat maps, labels x
-    frame), the true label drawn over them (white dots; truth: the exact table with rcc, qtc, qdc by frame),
+    frame), the true label drawn over them (green dots; truth: the exact table with rcc, qtc, qdc by frame),
     and the frames where an object of the pair is unseen (since_seen_subject / object > 0) shaded. Returns
     pair_marginals."""
     marg = pair_marginals(model, metrics, subject, object, mode)
@@ -193,12 +193,13 @@ def marginals_over_time(model, metrics: pd.DataFrame, truth: pd.DataFrame, subje
         if col in gt.columns:
             index = {lab: i for i, lab in enumerate(labels)}
             y = np.array([index.get(str(v), np.nan) for v in gt[col]], dtype=float)
-            ax.plot(frames, y, "o", ms=2.5, color="white", mec="black", mew=0.3, label="truth")
+            ax.plot(frames, y, "o", ms=3, color="lime", mec="black", mew=0.5, label="truth")
         for k in np.flatnonzero(unseen):
-            ax.axvspan(frames[k] - 0.5, frames[k] + 0.5, color="cyan", alpha=0.18, lw=0)
+            ax.axvspan(frames[k] - 0.5, frames[k] + 0.5, color="white", alpha=0.3, lw=0)
         ax.set_yticks(range(len(labels)), labels, fontsize=6 if len(labels) > 10 else 8)
         ax.set_ylabel(TITLES.get(col, col))
-    axes[0].set_title(f"{subject}-{object}: {mode}ed marginals (colour), truth (dots), an object unseen (shaded)")
+    axes[0].set_title(f"{subject}-{object}: {mode}ed marginals (colour), truth (green dots), "
+                      "an object unseen (light bands)")
     axes[0].legend(loc="upper right", fontsize=7)
     axes[-1].set_xlabel("frame")
     _save(fig, path)

@@ -71,7 +71,8 @@ def rigid_fit(src: np.ndarray, dst: np.ndarray, upright: bool = False) -> np.nda
     a, b = src - ms, dst - md
     T = np.eye(4)
     if upright:
-        theta = np.arctan2((a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]).sum(), (a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1]).sum())
+        cross = (a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]).sum()
+        theta = np.arctan2(cross, (a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1]).sum())
         T[:3, :3] = pose_matrix(0, 0, 0, theta)[:3, :3]
     else:
         U, _, Vt = np.linalg.svd(a.T @ b)
