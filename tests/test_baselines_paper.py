@@ -390,3 +390,20 @@ def test_kinematic_cpt_shows_the_transition_table_of_R(fitted, tmp_path):
     # the row "PO | +,0,-" is P(R' | R = PO, Q = +,0,-): parents (R, Q) in that order
     np.testing.assert_allclose(table.loc["PO | +,0,-"].to_numpy(), known[1, QTC27.index("+,0,-")])
     np.testing.assert_allclose(table.sum(axis=1), 1.0, atol=1e-5)
+
+
+def test_estimators_validate_their_inputs(video):
+    """Unseen everywhere -> empty labels, not an error; unknown shapes and broken frame numbers -> QSRKError."""
+    from experiments.estimators import bbox2d
+    from experiments.estimators.tracks import frame_times
+
+    blind = video.objects.assign(u0=np.nan, v0=np.nan, u1=np.nan, v1=np.nan)
+    out = bbox2d.video_labels(video.metrics, blind, video.camera, video.folder / "depth")
+    assert len(out) == len(video.metrics) and (out[["rcc", "qtc", "qdc"]] == "").all().all()
+    renamed = video.metrics.replace({"subject": {"hand": "paw"}})
+    with pytest.raises(QSRKError, match="paw"):
+        M.video_labels(renamed, video.points, M.simkitchen_shapes("A"))
+    with pytest.raises(QSRKError, match="frame"):
+        frame_times(video.metrics[video.metrics["frame"] != 1])
+    with pytest.raises(QSRKError, match="object_set"):
+        M.MeshModel(object_set="C")
