@@ -22,6 +22,7 @@ from matplotlib.figure import Figure
 from perception.pairs import PAPER_PAIRS
 from qsr_kinematics.calculi import QDC_LABELS, QTC27, RCC5
 from qsr_kinematics.errors import QSRKError
+from qsr_kinematics.outputs import atomic_output
 
 CALCULI = ("rcc", "qtc", "qdc")
 TITLES = {"rcc": "RCC-5", "qtc": "QTC", "qdc": "QDC"}
@@ -53,9 +54,10 @@ def _filtered(predictions: pd.DataFrame, mode: str = "filter") -> pd.DataFrame:
 
 
 def _save(fig: Figure, path: str | os.PathLike) -> Path:
+    """Write the PNG through atomic_output: an interruption leaves no half-written figure."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
+    with atomic_output(path) as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
     return path
 
 
