@@ -1,0 +1,57 @@
+"""The protocol's SimKitchen video sets, rendered once and reused (paper section V; issue #10).
+
+Set A (the shapes known beforehand) serves Tables II and IV, set B (new shapes) Table III. The default seed is 0:
+the shipped segmenter trains on seeds 100 and 200 (docs/default_model.md), so these videos are held out from it.
+
+Layout: <root>/<set folder>/ is one `generate_dataset` output (dataset.json, tracks.parquet, one folder per
+video); the set folder's name carries every rendering parameter, so sets rendered at other sizes, rates or
+durations sit side by side and are never mistaken for each other.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from qsr_kinematics.errors import QSRKError
+
+# The dataset.json fields that must agree with the request for a rendered set to be reused.
+RENDER_FIELDS = ("object_set", "seed", "fps", "width", "height", "duration")
+
+
+def set_folder_name(object_set: str, seed: int, duration: float, fps: float, width: int, height: int) -> str:
+    """e.g. 'A_s0_640x480_4hz_30s': one folder per set and rendering parameters."""
+    return f"{object_set}_s{seed}_{width}x{height}_{fps:g}hz_{duration:g}s"
+
+
+def _reusable(folder: Path, wanted: dict, videos: int) -> bool:
+    """Whether folder holds a finished rendering (dataset.json is written last) of at least `videos` videos with
+    these parameters; QSRKError when it holds a rendering with other parameters (never written over)."""
+    summary_path = folder / "dataset.json"
+    if not summary_path.is_file():
+        return False
+    summary = json.loads(summary_path.read_text())
+    for field in RENDER_FIELDS:
+        if summary.get(field) != wanted[field]:
+            raise QSRKError(f"{summary_path}: {field}: expected {wanted[field]!r} for this video set, got "
+                            f"{summary.get(field)!r}; remove the folder or choose another data folder")
+    return int(summary.get("videos", 0)) >= videos
+
+
+def ensure_videos(root, object_set: str, videos: int, seed: int = 0, duration: float = 30.0, fps: float = 4.0,
+                  width: int = 640, height: int = 480, progress: bool = True, workers: int | None = None
+                  ) -> list[Path]:
+    """The folders of videos 0..videos-1 of one SimKitchen set under root (see the module docstring), rendered
+    by `experiments.simkitchen.generate_dataset` unless a finished rendering of at least that many videos with
+    these parameters is there. Video i does not depend on how many are rendered (its own seed sequence), so a
+    larger set extends a smaller one. workers: rendering processes (None = all cores)."""
+    from experiments.simkitchen.dataset import check_params, generate_dataset, video_name
+
+    check_params(videos, seed, object_set, fps, width, height, duration)
+    folder = Path(root) / set_folder_name(object_set, seed, duration, fps, width, height)
+    wanted = {"object_set": object_set, "seed": seed, "fps": float(fps), "width": width, "height": height,
+              "duration": float(duration)}
+    if not _reusable(folder, wanted, videos):
+        generate_dataset(folder, videos=videos, seed=seed, object_set=object_set, fps=fps, width=width,
+                         height=height, duration=duration, progress=progress, workers=workers)
+    return [folder / video_name(object_set, seed, i) for i in range(videos)]
