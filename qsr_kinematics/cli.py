@@ -13,7 +13,8 @@ import threading
 from .errors import QSRKError
 
 # Modules that add their own sub-commands: each has register(subparsers) -> sets func=run(args) -> int.
-COMMAND_MODULES: tuple[str, ...] = ("qsr_kinematics.qsrlib.cli", "experiments.simkitchen.cli", "perception.cli")
+COMMAND_MODULES: tuple[str, ...] = ("qsr_kinematics.qsrlib.cli", "experiments.simkitchen.cli", "perception.cli",
+                                    "experiments.cli")
 
 
 BAYES_ONLY = ("samples", "warmup")

@@ -1,0 +1,75 @@
+"""The `experiment` command: the paper's Tables II-IV (experiments/tables.py).
+
+qsrk experiment table2|table3|table4 [--videos N] [--folds K] [--seed S] [--out DIR] [--jobs J] [--cache DIR]
+    [--data DIR] [--estimators NAME ...] [--duration SEC] [--fps HZ] [--width W] [--height H] [--no-progress]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from qsr_kinematics.errors import QSRKError
+
+TABLE_NAMES = ("table2", "table3", "table4")
+
+
+def register(subparsers) -> argparse.ArgumentParser:
+    """Add the `experiment` subparser (its func is run)."""
+    p = subparsers.add_parser("experiment", help="the paper's Tables II-IV on SimKitchen (render, perceive, "
+                                                 "k-fold, every estimator)",
+                              description="Render the SimKitchen sets, perceive them (cached), fit and run every "
+                                          "estimator over k folds and write the paper's table with the "
+                                          "seen / unseen split (experiments/tables.py).")
+    p.add_argument("table", choices=TABLE_NAMES, help="table2 (set A), table3 (train A, test B), table4 "
+                                                      "(QSRNet vs the comparison model)")
+    p.add_argument("--videos", type=int, default=20, help="videos per object set (default 20)")
+    p.add_argument("--folds", type=int, default=5, help="folds over videos (default 5)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the videos and of the folds (default 0; the "
+                                                       "shipped segmenter trains on seeds 100 and 200)")
+    p.add_argument("--out", default=None, help="output folder (default out/experiments/<table>)")
+    p.add_argument("--jobs", type=int, default=1, help="processes for rendering and perception (default 1)")
+    p.add_argument("--cache", default=None, help="perception cache (default <out>/../cache)")
+    p.add_argument("--data", default=None, help="rendered videos (default <out>/../videos)")
+    p.add_argument("--estimators", nargs="+", default=None, metavar="NAME",
+                   help="table rows, each one argument (names hold commas: quote them, e.g. \"QSRNet, true "
+                        "masks\"); default: the table's rows that are registered")
+    p.add_argument("--duration", type=float, default=30.0, help="seconds per video (default 30)")
+    p.add_argument("--fps", type=float, default=4.0, help="frame rate in Hz (default 4, the paper's)")
+    p.add_argument("--width", type=int, default=640, help="image width (default 640)")
+    p.add_argument("--height", type=int, default=480, help="image height (default 480)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars (on stderr)")
+    p.set_defaults(func=run)
+    return p
+
+
+def run(args) -> int:
+    """Run the table; prints table.md and the stage timings. Bad input raises QSRKError."""
+    from .tables import run_table
+
+    rows = None if args.estimators is None else [r.strip() for r in args.estimators]
+    out = Path(args.out) if args.out else Path("out/experiments") / args.table
+    result = run_table(args.table, out, videos=args.videos, folds=args.folds, seed=args.seed, jobs=args.jobs,
+                       cache=args.cache, data=args.data, rows=rows, duration=args.duration, fps=args.fps,
+                       width=args.width, height=args.height, progress=not args.no_progress)
+    print(result["text"])
+    print("wall seconds per stage: " + json.dumps(result["timings"]))
+    print(f"-> {result['out']}")
+    return 0
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m experiments.cli")
+    register(parser.add_subparsers(dest="command", required=True))
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except QSRKError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
