@@ -8,7 +8,7 @@ import pandas as pd
 import pytest
 
 from experiments.estimators.thresholds import hold_last
-from experiments.observations import observe_video, read_points, write_points
+from experiments.observations import observe_all, observe_video, read_points, write_points
 from experiments.protocol import PREDICTION_TABLE_COLUMNS, fold_scores, kfold, kfold_splits, pair_accuracy
 from qsr_kinematics.cli import main
 from qsr_kinematics.errors import QSRKError
@@ -218,7 +218,7 @@ def test_hold_last_carries_the_last_seen_label_per_pair():
     assert list(out["rcc"]) == ["PO", "", "PO", "DC", "PO", "DC", "", "PO"]
 
 
-def test_points_round_trip_and_an_interrupted_cache_leaves_nothing(tmp_path, monkeypatch):
+def test_points_round_trip_an_interrupted_cache_leaves_nothing_and_a_pool_agrees(tmp_path, monkeypatch):
     rng = np.random.default_rng(1)
     points = {(0, "hand"): rng.normal(size=(5, 3)).astype(np.float32), (3, "bottle"): np.zeros((1, 3), np.float32),
               (3, "hand"): rng.normal(size=(7, 3)).astype(np.float32)}
@@ -229,9 +229,10 @@ def test_points_round_trip_and_an_interrupted_cache_leaves_nothing(tmp_path, mon
     from experiments import observations
     from experiments.simkitchen.dataset import generate_dataset
 
-    summary = generate_dataset(tmp_path / "v", videos=1, seed=5, fps=2.0, duration=2.0, width=160, height=120,
+    summary = generate_dataset(tmp_path / "v", videos=2, seed=5, fps=2.0, duration=2.0, width=160, height=120,
                                progress=False, workers=1)
-    video = tmp_path / "v" / summary["names"][0]
+    videos = [tmp_path / "v" / n for n in summary["names"]]
+    video = videos[0]
 
     def broken(path, pts):
         raise KeyboardInterrupt
@@ -245,3 +246,11 @@ def test_points_round_trip_and_an_interrupted_cache_leaves_nothing(tmp_path, mon
     assert sorted(p.name for p in cache.iterdir()) == ["meta.json", "metrics.parquet", "objects.parquet", "points.npz"]
     with pytest.raises(QSRKError, match="source: expected one of"):
         observe_video(video, "masks", tmp_path / "cache")
+    # two worker processes make the same caches as the serial loop
+    serial = observe_all(videos, "true-masks", tmp_path / "cache", jobs=1, progress=False)
+    pooled = observe_all(videos, "true-masks", tmp_path / "pooled", jobs=2, progress=False)
+    assert [v.name for v in pooled] == summary["names"]
+    for a, b in zip(serial, pooled, strict=True):
+        pd.testing.assert_frame_equal(a.metrics, b.metrics)
+        pd.testing.assert_frame_equal(a.objects, b.objects)
+        assert a.points.keys() == b.points.keys() and all(np.array_equal(a.points[k], b.points[k]) for k in a.points)
