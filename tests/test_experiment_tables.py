@@ -254,3 +254,18 @@ def test_points_round_trip_an_interrupted_cache_leaves_nothing_and_a_pool_agrees
         pd.testing.assert_frame_equal(a.metrics, b.metrics)
         pd.testing.assert_frame_equal(a.objects, b.objects)
         assert a.points.keys() == b.points.keys() and all(np.array_equal(a.points[k], b.points[k]) for k in a.points)
+
+
+def test_ensure_videos_refuses_a_folder_rendered_with_other_parameters(tmp_path):
+    import json
+
+    from experiments.videos import ensure_videos, set_folder_name
+
+    folder = tmp_path / set_folder_name("A", 0, 8.0, 2.0, 320, 240)
+    folder.mkdir()
+    (folder / "dataset.json").write_text(json.dumps({"object_set": "A", "seed": 0, "fps": 4.0, "width": 320,
+                                                     "height": 240, "duration": 8.0, "videos": 3}))
+    with pytest.raises(QSRKError, match=r"dataset.json: fps: expected 2.0 for this video set, got 4.0"):
+        ensure_videos(tmp_path, "A", 3, duration=8.0, fps=2.0, width=320, height=240, progress=False)
+    with pytest.raises(QSRKError, match="object_set: expected one of"):
+        ensure_videos(tmp_path, "C", 3)
