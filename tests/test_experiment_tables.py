@@ -69,6 +69,11 @@ def test_thresholds_on_exact_metrics_are_exact_on_qtc_and_qdc(runs):
 
 
 def test_thresholds_score_zero_on_unseen_steps_and_hold_last_equals_them_on_seen_ones(runs):
+    pred = pd.read_parquet(runs[0] / "predictions.parquet")
+    seen = pred[pred["both_seen"]]
+    a, b = (seen[seen["estimator"] == e].set_index(["fold", "sequence", "frame", "subject", "object"])
+            for e in ("Thresholds", "Hold last"))
+    pd.testing.assert_frame_equal(a[["rcc", "qtc", "qdc"]], b[["rcc", "qtc", "qdc"]])
     vis = pd.read_csv(runs[0] / "visibility.csv").set_index(["estimator", "subset"])
     assert (vis.loc[("Thresholds", "unseen"), ["rcc", "qtc", "qdc"]] == 0).all()  # NaN metrics: no label
     np.testing.assert_allclose(vis.loc[("Hold last", "seen"), ["rcc", "qtc", "qdc"]].to_numpy(float),
@@ -213,9 +218,10 @@ def test_hold_last_carries_the_last_seen_label_per_pair():
                            "qtc": ["0,0,0"] * 8, "qdc": ["close"] * 8})
     seen = np.array([True, False, False, True, False, True, False, True])
     out = hold_last(labels, keys, seen)
-    # (s, a, b): PO seen, then unseen -> PO, then unseen EQ ignored -> PO; (s, a, c): nothing before its first
-    # seen step, then DC, then a seen step without a label -> DC; (t, a, b): a new sequence starts empty
-    assert list(out["rcc"]) == ["PO", "", "PO", "DC", "PO", "DC", "", "PO"]
+    # (s, a, b): PO seen, then unseen -> PO, then an unseen step's own EQ is ignored -> PO; (s, a, c): nothing
+    # before its first seen step, then DC, then a seen step keeps its own (empty) label; (t, a, b): a new
+    # sequence starts empty
+    assert list(out["rcc"]) == ["PO", "", "PO", "DC", "PO", "", "", "PO"]
 
 
 def test_points_round_trip_an_interrupted_cache_leaves_nothing_and_a_pool_agrees(tmp_path, monkeypatch):

@@ -2,9 +2,9 @@
 
 "Thresholds": `qsr_kinematics.pipeline.thresholds_predict` on the perceived m1..m5 (the calculi's fixed
 thresholds; no label where a metric it needs is NaN, i.e. an object of the pair is unseen).
-"Hold last": the same labels where both objects of the pair are seen, and through the steps where one is unseen
-(or a rate is not defined yet) the last label the pair had, per label column; nothing before the first. The
-floor that a temporal model must beat on unseen steps.
+"Hold last": the same labels where both objects of the pair are seen, and on the steps where one is unseen the
+last label the pair had on a seen step, per label column; nothing before the first. So it equals "Thresholds"
+on seen steps: the floor that a temporal model must beat on unseen steps.
 """
 
 from __future__ import annotations
@@ -18,14 +18,16 @@ from . import LABELS, as_predictions, input_tables
 
 
 def hold_last(labels: pd.DataFrame, keys: pd.DataFrame, seen: np.ndarray) -> pd.DataFrame:
-    """labels [N] per column of LABELS kept where seen [N] and non-empty, else the group's last kept label.
+    """Per column of LABELS: the label [N] where seen [N], else the last non-empty label of a seen step of the
+    row's group ("" before the first).
 
-    keys: the rows' sequence, subject, object (groups), in frame order within each group."""
+    keys: the rows' sequence, subject, object (the groups), in frame order within each group."""
     groups = [keys[c].to_numpy() for c in ("sequence", "subject", "object")]
     out = pd.DataFrame(index=labels.index)
     for c in LABELS:
-        kept = labels[c].astype(object).where(seen & (labels[c].fillna("") != "").to_numpy())
-        out[c] = kept.groupby(groups).ffill().fillna("")
+        label = labels[c].astype(object).fillna("")
+        last = label.where(seen & (label != "").to_numpy()).groupby(groups).ffill().fillna("")
+        out[c] = label.where(seen, last)
     return out
 
 
