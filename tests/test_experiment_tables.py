@@ -14,7 +14,7 @@ from qsr_kinematics.cli import main
 from qsr_kinematics.errors import QSRKError
 
 ROWS = ["QSRNet", "Thresholds", "Hold last", "Thresholds, exact metrics"]
-TINY = ["--videos", "3", "--folds", "3", "--duration", "8", "--fps", "2", "--width", "320", "--height", "240",
+TINY = ["--videos", "3", "--folds", "3", "--duration", "6", "--fps", "2", "--width", "320", "--height", "240",
         "--no-progress"]
 
 
@@ -53,8 +53,8 @@ def test_table_files_have_the_columns_and_rows(runs):
     assert tuple(pred.columns) == PREDICTION_TABLE_COLUMNS and pred["both_seen"].dtype == bool
     assert set(pred["mode"]) == {"filter", "smooth"} and set(pred.loc[pred["mode"] == "smooth", "estimator"]) == {
         "QSRNet"}
-    # every step of every test video is predicted once per estimator and mode: 3 videos x 16 frames x 20 pairs
-    assert (pred.groupby(["estimator", "mode"]).size() == 3 * 16 * 20).all()
+    # every step of every test video is predicted once per estimator and mode: 3 videos x 12 frames x 20 pairs
+    assert (pred.groupby(["estimator", "mode"]).size() == 3 * 12 * 20).all()
     text = (out / "table.md").read_text()
     assert "| QSRNet (smoothed) |" in text and "| Hold last | unseen |" in text
     from qsr_kinematics.model_io import load_model
