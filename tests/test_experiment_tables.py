@@ -13,7 +13,7 @@ from experiments.protocol import PREDICTION_TABLE_COLUMNS, fold_scores, kfold, k
 from qsr_kinematics.cli import main
 from qsr_kinematics.errors import QSRKError
 
-ROWS = ["QSRNet", "Thresholds", "Hold last", "Thresholds, exact metrics"]
+ROWS = ["QSRNet", "Mesh model", "2-D bounding box", "QSRlib", "Thresholds", "Hold last", "Thresholds, exact metrics"]
 TINY = ["--videos", "3", "--folds", "3", "--duration", "6", "--fps", "2", "--width", "320", "--height", "240",
         "--no-progress"]
 
@@ -47,6 +47,8 @@ def test_table_files_have_the_columns_and_rows(runs):
     assert list(table.columns) == ["estimator", "rcc", "qtc", "qdc"] and list(table["estimator"]) == ROWS
     values = table[["rcc", "qtc", "qdc"]].to_numpy()
     assert np.isfinite(values).all() and (values >= 0).all() and (values <= 100).all()
+    for png in ("pair_accuracy.png", "confusion.png", "marginals.png", "kinematic_cpt.png"):
+        assert (out / png).stat().st_size > 10_000, png
     smoothed = pd.read_csv(out / "table_smoothed.csv")
     assert list(smoothed["estimator"]) == ["QSRNet (smoothed)"]  # the only row with a temporal model
     pred = pd.read_parquet(out / "predictions.parquet")
