@@ -4,12 +4,14 @@ Part 1: sample labelled sequences from the qsrnet preset, fit the kinematic DBN 
 comparison model, filter held-out sequences online, print accuracies.
 Part 2: the paper's kitchen scenario (SimKitchen, exact metrics from the geometry): fit both models on set-A
 videos, filter held-out set-A and set-B videos, print accuracies.
-Part 3: the whole QSRNet pipeline on RGB-D video: SimKitchen renders (640 x 480) -> the shipped ONNX segmenter ->
-tracked point clouds -> perceived m1..m5 -> both models fitted on perceived set-A videos, evaluated on held-out
-perceived set-A and set-B videos against the exact labels.
+Part 3: the whole QSRNet pipeline on RGB-D video, by the paper's Table II protocol (experiments.tables, the
+engine of `qsrk experiment table2`): SimKitchen renders (640 x 480) -> the shipped ONNX segmenter -> tracked point
+clouds -> perceived m1..m5 (and the boxes / clouds the baselines read) -> QSRNet fitted per fold, filtered
+online on the held-out videos, beside the mesh-model, 2-D box, QSRlib, thresholds and hold-last baselines.
 
     python -m experiments.demo [--train 200] [--test 100] [--steps 120] [--seed 0] [--out out/demo]
-                                  [--kitchen-videos 12] [--no-kitchen] [--perceive-videos 4] [--no-perception]
+                                  [--kitchen-videos 12] [--no-kitchen] [--perceive-videos 6] [--perceive-folds 3]
+                                  [--no-perception]
                                   [--no-progress]
 
 Rendering and perceiving show tqdm progress bars on stderr (the results go to stdout).
@@ -39,9 +41,12 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default="out/demo", help="folder for the tables and fitted models")
     ap.add_argument("--kitchen-videos", type=int, default=12, help="SimKitchen videos per object set (default 12)")
     ap.add_argument("--no-kitchen", action="store_true", help="skip part 2 (SimKitchen)")
-    ap.add_argument("--perceive-videos", type=int, default=4,
-                    help="part 3: rendered videos per object set (default 4: 3 to fit, 1 held out in set A)")
+    ap.add_argument("--perceive-videos", type=int, default=6,
+                    help="part 3: rendered set-A videos (default 6; k-fold, so each is held out once)")
+    ap.add_argument("--perceive-folds", type=int, default=3, help="part 3: folds over videos (default 3)")
     ap.add_argument("--perceive-duration", type=float, default=30.0, help="part 3: seconds per video (default 30)")
+    ap.add_argument("--perceive-width", type=int, default=640, help="part 3: image width (default 640)")
+    ap.add_argument("--perceive-height", type=int, default=480, help="part 3: image height (default 480)")
     ap.add_argument("--no-perception", action="store_true", help="skip part 3 (perception)")
     ap.add_argument("--no-progress", action="store_true", help="no progress bars (on stderr)")
     args = ap.parse_args(argv)
@@ -108,7 +113,8 @@ def _kitchen(args, out, say):
         _table(f"Part 2: SimKitchen exact metrics, {label}", rows)
     print("QTC and QDC ground truth are the calculi's thresholds applied to these exact metrics, so the baseline\n"
           "is exact there by construction; the models earn their keep on RCC (PPi/PP from m1 = 0 contacts) and on\n"
-          "noisy perceived metrics (part 3).\n")
+          "noisy perceived metrics (part 3). The calculi preset (--spec qsrnet-calculi) observes through those\n"
+          "thresholds: python -m experiments.calculi_eval.\n")
 
 
 def _split(table, n_train):
@@ -116,35 +122,32 @@ def _split(table, n_train):
     return table[table["sequence"].isin(names[:n_train])], table[table["sequence"].isin(names[n_train:])]
 
 
-def _perceived(args, out, say):
-    from experiments.simkitchen import generate_dataset
-    from perception import load_default, pair_set, perceive
+# Part 3's rows: the paper's Table II estimators that need no oracle, in its order.
+DEMO_ROWS = ("QSRNet", "Mesh model", "2-D bounding box", "QSRlib", "Thresholds", "Hold last")
 
-    segmenter = load_default()
-    tables = {}
-    for object_set in ("A", "B"):
-        summary = generate_dataset(out / f"rgbd_{object_set}", videos=args.perceive_videos, seed=args.seed + 7,
-                                   object_set=object_set, duration=args.perceive_duration,
-                                   progress=not args.no_progress)
-        say(f"rendered {args.perceive_videos} set-{object_set} RGB-D videos at 640 x 480 -> {out}/rgbd_{object_set}")
-        folders = [Path(summary["out_dir"]) / n for n in summary["names"]]
-        tables[object_set] = perceive(folders, pair_set(), segmenter, progress=not args.no_progress)
-        write_tracks(tables[object_set], out / f"perceived_{object_set}.parquet")
-        frames = int(tables[object_set].groupby("sequence")["frame"].nunique().sum())
-        say(f"perceived them ({frames} frames: segmenter -> tracks -> point clouds -> m1..m5) "
-            f"-> {out}/perceived_{object_set}.parquet")
-    n_train = max(1, args.perceive_videos - 1)
-    train, test_a = _split(tables["A"], n_train)
-    models = {"qsrnet (fitted DBN)": fit(qsrnet(), train),
-              "independent HMMs (fitted)": fit(independent_hmms(), train)}
-    say(f"fitted both models on {n_train} perceived set-A videos")
-    for label, test in ((f"held-out set A ({args.perceive_videos - n_train} videos)", test_a),
-                        (f"set B ({args.perceive_videos} videos)", tables["B"])):
-        if test.empty:
-            continue
-        rows = {name: evaluate(predict(m, test, "filter"), test) for name, m in models.items()}
-        rows["thresholds baseline"] = evaluate(thresholds_predict(test), test)
-        _table(f"Part 3: perceived metrics (ONNX segmenter + point clouds), {label}", rows)
+
+def _perceived(args, out, say):
+    from experiments.tables import run_table
+
+    result = run_table("table2", out / "table2", videos=args.perceive_videos, folds=args.perceive_folds,
+                       seed=args.seed, rows=list(DEMO_ROWS), duration=args.perceive_duration,
+                       width=args.perceive_width, height=args.perceive_height, progress=not args.no_progress)
+    t = result["timings"]
+    say(f"rendered {args.perceive_videos} set-A RGB-D videos ({t['render']['A']:.0f} s), perceived them with the "
+        f"ONNX segmenter ({t['perceive']['segmenter']:.0f} s), ran {args.perceive_folds}-fold cross-validation "
+        f"over videos -> {out}/table2 (table.md, figures; `qsrk experiment table2` is the full protocol)")
+    summary = result["summary"]
+    rows = {}
+    for _, r in summary[(summary["mode"] == "filter") & (summary["subset"] == "all")].iterrows():
+        rows[r["estimator"]] = {c: r[c] for c in ("rcc", "qtc", "qdc")}
+    _table(f"Part 3: perceived RGB-D video, Table II protocol ({args.perceive_videos} set-A videos, each held out "
+           f"once; mean over {args.perceive_folds} folds)", rows)
+    seen = summary[(summary["mode"] == "filter") & (summary["estimator"] == "QSRNet")].set_index("subset")
+    print(f"QSRNet on the {100 * seen.loc['seen', 'share']:.0f} % of steps where both objects are seen: RCC "
+          f"{seen.loc['seen', 'rcc']:.2f} / QTC {seen.loc['seen', 'qtc']:.2f} / QDC {seen.loc['seen', 'qdc']:.2f} %; "
+          f"where one is unseen: {seen.loc['unseen', 'rcc']:.2f} / {seen.loc['unseen', 'qtc']:.2f} / "
+          f"{seen.loc['unseen', 'qdc']:.2f} % (experiments/RESULTS.md).\n")
+    return result
 
 
 if __name__ == "__main__":
