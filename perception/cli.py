@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 from pathlib import Path
 
@@ -59,6 +60,12 @@ def register(subparsers) -> None:
     p.add_argument("--carry-agents", default=None,
                    help="with --carry-occluded: comma-separated classes that move on their own and are never "
                         "carried (default hand,human; '' for none)")
+    p.add_argument("--jobs", type=int, default=None,
+                   help="videos perceived at once, each in its own process (default 1; with --scheduler local: "
+                        "the cluster's workers, default the CPU count); docs/distributed.md")
+    p.add_argument("--scheduler", default=None,
+                   help="run the videos on Dask distributed: a scheduler address (tcp://host:8786) or 'local' "
+                        "(a LocalCluster on this machine); needs qsr-kinematics[dask]")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run_perceive)
 
@@ -102,7 +109,9 @@ def register(subparsers) -> None:
     b.set_defaults(func=run_boxes)
 
 
-def _segmenter(args):
+def _segmenter(args, workers: int = 1):
+    """The segmenter of --model / --masks; with `workers` processes on this machine, each gets CPU count /
+    workers onnxruntime threads unless --threads says otherwise (so the processes do not oversubscribe)."""
     if args.masks:
         if args.model:
             raise QSRKError("--model and --masks: give one (segment with a model, or read masks/ folders)")
@@ -112,7 +121,10 @@ def _segmenter(args):
     providers = args.providers
     if providers and providers != "auto":
         providers = [s.strip() for s in providers.split(",") if s.strip()]
-    return Segmenter(args.model or default_model_path(), providers=providers, threads=args.threads)
+    threads = args.threads
+    if threads is None and workers > 1:
+        threads = max(1, (os.cpu_count() or 1) // workers)
+    return Segmenter(args.model or default_model_path(), providers=providers, threads=threads)
 
 
 def _pairs(args, segmenter, videos):
@@ -129,6 +141,19 @@ def _pairs(args, segmenter, videos):
     if args.pairs:
         return load_pairs(args.pairs, classes=classes)
     return pair_set(PAPER_PAIRS, classes=classes, source="the default pairs (the paper's Table I)")
+
+
+def _jobs(args) -> tuple[int, int]:
+    """(jobs for map_videos, processes on this machine that share its CPUs) from --jobs and --scheduler;
+    refuses bad combinations, and --scheduler without Dask, before any work."""
+    from .parallel import check_parallel
+
+    local = args.scheduler == "local"
+    if args.jobs is not None and args.jobs < 1:
+        raise QSRKError(f"--jobs: expected an integer >= 1, got {args.jobs}")
+    jobs = args.jobs if args.jobs is not None else (os.cpu_count() or 1) if local else 1
+    check_parallel(jobs, args.scheduler, names=("--jobs", "--scheduler"))
+    return jobs, jobs if (local or args.scheduler is None) else 1
 
 
 def run_perceive(args) -> int:
@@ -153,19 +178,22 @@ def run_perceive(args) -> int:
     elif any(v is not None for v in (args.carry_speed, args.carry_contact, args.carry_agents)):
         raise QSRKError("--carry-speed / --carry-contact / --carry-agents: they tune --carry-occluded, which is "
                         "not given")
-    segmenter = _segmenter(args)
+    jobs, workers = _jobs(args)
+    segmenter = _segmenter(args, workers)
     pairs = _pairs(args, segmenter, args.videos)
     options = PerceptionOptions(
         clouds=CloudOptions(erode_px=args.erode, outliers=args.outliers, voxel=args.voxel),
         rates=RateOptions(args.rate_method, args.rate_window, args.savgol_order), min_points=args.min_points,
         carry=carry)
     t0 = time.perf_counter()
-    df = perceive(args.videos, pairs, segmenter, options, progress=not args.no_progress)
+    df = perceive(args.videos, pairs, segmenter, options, progress=not args.no_progress, jobs=jobs,
+                  scheduler=args.scheduler)
     seconds = time.perf_counter() - t0
     write_tracks(df, args.out)
     frames = int(df.groupby("sequence")["frame"].nunique().sum())
     print(json.dumps({"out": str(args.out), "videos": len(args.videos), "frames": frames, "rows": len(df),
-                      "pairs": len(pairs.pairs), "seconds": round(seconds, 2),
+                      "pairs": len(pairs.pairs), "seconds": round(seconds, 2), "jobs": jobs,
+                      "scheduler": args.scheduler,
                       "frames_per_second": round(frames / seconds, 2) if seconds > 0 else None,
                       "m1_missing_share": round(float(df["m1"].isna().mean()), 4),
                       "unseen_share": round(float(((df["since_seen_subject"] != 0)

@@ -16,6 +16,7 @@ first). Label columns (rcc, qtc, qdc) of a <video>/tracks.parquet are carried ov
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import NamedTuple
@@ -33,6 +34,7 @@ from .decoders import Detection
 from .metrics import CloudIndex, RateOptions, check_rate_options, pair_rates, savgol_velocity
 from .occlusion import CarryOptions, carry_step, check_carry_options, initial_carry_state, steps_since_seen
 from .pairs import PAPER_PAIRS, PairSet, pair_set
+from .parallel import check_parallel, map_videos
 from .tracking import Tracker, TrackerOptions
 from .video import VideoFolder
 
@@ -218,26 +220,24 @@ def perceive_video(path, pairs: PairSet, segmenter=None, options: PerceptionOpti
 
 
 def perceive(video_dirs: Sequence, pairs: PairSet | None = None, segmenter=None,
-             options: PerceptionOptions | None = None, progress: bool = True) -> pd.DataFrame:
-    """Several video folders -> one track table (sequence = folder name), with a progress bar over frames."""
+             options: PerceptionOptions | None = None, progress: bool = True, jobs: int = 1,
+             scheduler=None) -> pd.DataFrame:
+    """Several video folders -> one track table (sequence = folder name, rows in the folders' order).
+
+    jobs / scheduler: where the videos run (perception.parallel.map_videos): serially (the default), in `jobs`
+    processes, or on Dask ("local", a scheduler address or a distributed.Client); the table is the same.
+    progress: a bar over videos."""
     if not video_dirs:
         raise QSRKError("video folders: expected at least one, got none")
     names = [Path(v).name for v in video_dirs]
     if len(set(names)) != len(names):
         raise QSRKError(f"video folders: their names are the sequence ids and must differ, got {names}")
-    views = [camera_views(v) for v in video_dirs]
+    check_parallel(jobs, scheduler)
+    for v in video_dirs:  # every folder is checked before any video is worked on
+        camera_views(v)
     if pairs is None:
         classes = segmenter.card.object_classes if segmenter is not None else None
         pairs = pair_set(PAPER_PAIRS, classes=classes, source="the default pairs (the paper's Table I)")
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=sum(len(v[0]) for v in views), unit="frame", desc="perceive", disable=None)  # terminal only
-    try:
-        tables = [perceive_video(v, pairs, segmenter, options, bar.update if bar else None, views=w)
-                  for v, w in zip(video_dirs, views, strict=True)]
-    finally:
-        if bar:
-            bar.close()
+    task = functools.partial(perceive_video, pairs=pairs, segmenter=segmenter, options=options)
+    tables = map_videos(task, list(video_dirs), jobs, scheduler, progress, desc="perceive")
     return pd.concat(tables, ignore_index=True)

@@ -10,6 +10,7 @@ convention (`perception.decoders`), and the card's class count against the outpu
 
 from __future__ import annotations
 
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -73,13 +74,16 @@ class Segmenter:
     """An ONNX segmenter and its card. `segment` = preprocess -> onnxruntime -> the card's decoder.
 
     card: ModelCard, a path to its JSON, or None (= model_path with suffix .json). providers: None = CPU,
-    "auto" = best available, or an explicit onnxruntime list. threads: intra-op threads (None = default)."""
+    "auto" = best available, or an explicit onnxruntime list. threads: intra-op threads (None = default).
+    Pickling sends what it was loaded from, not the session: the receiving process loads the model once and
+    reuses it for every later copy (`shared_segmenter`), so per-video tasks in workers can carry it."""
 
     def __init__(self, model_path, card=None, providers=None, threads=None):
         self.model_path = Path(model_path)
         if card is None:
             card = self.model_path.with_suffix(".json")
         self.card: ModelCard = card if isinstance(card, ModelCard) else load_card(card)
+        self._recipe = (str(self.model_path), self.card, providers, threads)
         if self.card.convention not in CONVENTIONS:
             raise QSRKError(f"{self.card.source}: convention: expected one of {list(CONVENTIONS)}, "
                             f"got {self.card.convention!r}")
@@ -149,9 +153,25 @@ class Segmenter:
         outputs = dict(zip(self.roles.keys(), arrays, strict=True))
         return self._decode(outputs, self.card, resized, model=str(self.model_path))
 
+    def __reduce__(self):
+        return shared_segmenter, self._recipe
+
     def __repr__(self) -> str:
         return (f"Segmenter({str(self.model_path)!r}, convention={self.card.convention!r}, "
                 f"classes={len(self.card.classes)}, providers={self.providers})")
+
+
+_LOADED: dict[str, Segmenter] = {}
+_LOADING = threading.Lock()  # Dask threads of one worker may unpickle the same segmenter at once
+
+
+def shared_segmenter(model_path, card=None, providers=None, threads=None) -> Segmenter:
+    """The Segmenter of these arguments, loaded once per process (what an unpickled Segmenter becomes)."""
+    key = repr((str(model_path), card, providers, threads))
+    with _LOADING:
+        if key not in _LOADED:
+            _LOADED[key] = Segmenter(model_path, card, providers, threads)
+        return _LOADED[key]
 
 
 def default_model_path(must_exist: bool = True) -> Path:

@@ -149,7 +149,17 @@ def _estep_jit(engine: Engine):
 
 
 def _as_host(tree):
-    return jax.tree.map(lambda a: np.asarray(a, dtype=np.float64), tree)
+    return jax.tree.map(lambda a: np.asarray(_addressable(a), dtype=np.float64), tree)
+
+
+def _addressable(a):
+    """`a` as an array this process can read: a batch-sharded result of a multi-process run (jax.distributed;
+    docs/distributed.md) spans other processes' devices, so it is gathered first; sums are replicated already."""
+    if isinstance(a, jax.Array) and not a.is_fully_addressable and not a.is_fully_replicated:
+        from jax.experimental import multihost_utils
+
+        return multihost_utils.process_allgather(a, tiled=True)
+    return a
 
 
 def estep(spec: ModelSpec, params: Params, source: Callable[[], Iterable[Chunk]], centres, shard: bool = True,
@@ -169,7 +179,8 @@ def estep(spec: ModelSpec, params: Params, source: Callable[[], Iterable[Chunk]]
         chunk, weights = _pad_batch(chunk, ndev)
         m, lengths, labels = check_inputs(engine, chunk.metrics, chunk.lengths, chunk.labels)
         host = np.asarray(m).copy()
-        host[np.arange(host.shape[1])[None, :] >= np.asarray(lengths)[:, None]] = np.nan  # padding has no pattern
+        host_lengths = np.asarray(lengths)  # host copies: sharded over several processes, m and lengths are not
+        host[np.arange(host.shape[1])[None, :] >= host_lengths[:, None]] = np.nan  # padding has no pattern
         for g, idx in enumerate(engine.group_metric_index):
             seen[g].update(emissions.present_patterns(host[..., idx]))
         # non-conjugate groups keep rows and weights instead of pattern sums (no patterns: no features)
@@ -185,7 +196,7 @@ def estep(spec: ModelSpec, params: Params, source: Callable[[], Iterable[Chunk]]
         if bool(out[-1]):
             out = fn(params, m, lengths, labels, w, centres, patterns=patterns, robust=True)
         init_c, trans_c, groups, ll, posteriors = _as_host(out[:-1])
-        valid = (np.arange(host.shape[1])[None, :] < np.asarray(lengths)[:, None])[:n_real]
+        valid = (np.arange(host.shape[1])[None, :] < host_lengths[:, None])[:n_real]
         chunk_rows = iter(posteriors)
         for g, group in enumerate(spec.observations):
             if group.kind != "gaussian":
