@@ -126,6 +126,16 @@ def _mesh(shard: bool):
     return jax.sharding.Mesh(np.array(devices), ("batch",))
 
 
+def _shard(a, sharding):
+    """`a`, the whole batch (the same in every process), split over the mesh's devices. Each process places only
+    its own devices' slices, so this also serves a mesh over several jax.distributed processes, where
+    jax.device_put would first compare the values across processes and fail on NaN (a missing metric)."""
+    if a is None:
+        return None
+    host = np.asarray(a)
+    return jax.make_array_from_callback(host.shape, sharding, lambda index: host[index])
+
+
 def _pad_batch(chunk: Chunk, multiple: int):
     """Pad the batch to a multiple of `multiple` with length-1, all-NaN, weight-0 sequences (labels -1)."""
     b, t_len, m = chunk.metrics.shape
@@ -191,7 +201,7 @@ def estep(spec: ModelSpec, params: Params, source: Callable[[], Iterable[Chunk]]
         w = jnp.asarray(weights)
         if mesh is not None:
             sh = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("batch"))
-            m, lengths, labels, w = (jax.device_put(a, sh) for a in (m, lengths, labels, w))
+            m, lengths, labels, w = (_shard(a, sh) for a in (m, lengths, labels, w))
         out = fn(params, m, lengths, labels, w, centres, patterns=patterns, robust=False)
         if bool(out[-1]):
             out = fn(params, m, lengths, labels, w, centres, patterns=patterns, robust=True)
