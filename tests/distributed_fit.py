@@ -1,11 +1,12 @@
 """One process of the multi-process EM fit of tests/test_distributed.py (and docs/distributed.md):
 
-    python tests/distributed_fit.py PROCESS_ID NUM_PROCESSES COORDINATOR_PORT OUT.npz
+    python tests/distributed_fit.py PROCESS_ID NUM_PROCESSES COORDINATOR_PORT OUT.npz [PROBLEM.pkl]
 
 With NUM_PROCESSES > 1 the process joins a jax.distributed run (coordinator on localhost:PORT, process 0 hosts
 it; CPU collectives by gloo, JAX's default), so jax.devices() holds every process's CPU device and the E-step
 shards each batch over all of them. NUM_PROCESSES 1 is the single-process reference. Every process builds the
-same data and start (`problem`) and writes the fitted parameters and the log-posterior history to OUT.npz.
+same data and start (`problem`, or the pickle of its result the caller wrote, which saves each process the
+sampling) and writes the fitted parameters and the log-posterior history to OUT.npz.
 """
 
 from __future__ import annotations
@@ -46,6 +47,8 @@ def as_arrays(params, history) -> dict[str, np.ndarray]:
 
 def main(argv: list[str]) -> int:
     process_id, num_processes, port, out = int(argv[0]), int(argv[1]), int(argv[2]), argv[3]
+    import pickle
+
     import jax
 
     if num_processes > 1:
@@ -53,7 +56,12 @@ def main(argv: list[str]) -> int:
                                    initialization_timeout=60)
     devices = jax.devices()
     assert len(devices) == num_processes and len(jax.local_devices()) == 1, devices
-    np.savez(out, **as_arrays(*fit(*problem())), devices=len(devices))
+    if len(argv) > 4:
+        with open(argv[4], "rb") as f:
+            spec, metrics, init = pickle.load(f)  # written by tests/test_distributed.py from problem()
+    else:
+        spec, metrics, init = problem()
+    np.savez(out, **as_arrays(*fit(spec, metrics, init)), devices=len(devices))
     if num_processes > 1:
         jax.distributed.shutdown()
     return 0

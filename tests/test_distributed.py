@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import pickle
 import socket
 import subprocess
 import sys
@@ -24,13 +25,20 @@ def _free_port() -> int:
 def test_two_process_em_fit_equals_the_single_process_fit(tmp_path):
     port = _free_port()
     outs = [tmp_path / f"process{i}.npz" for i in range(2)]
-    # one CPU device per process, whatever the caller's XLA flags say
-    env = {**os.environ, "JAX_PLATFORMS": "cpu", "XLA_FLAGS": "", "OPENBLAS_NUM_THREADS": "1"}
-    procs = [subprocess.Popen([sys.executable, str(SCRIPT), str(i), "2", str(port), str(out)], env=env,
+    spec, metrics, init = problem()
+    with open(tmp_path / "problem.pkl", "wb") as f:
+        pickle.dump((spec, metrics, init), f)
+    # One CPU device per process, whatever the caller's XLA flags say. The two compile without XLA's backend
+    # optimisations: that saves about a third of this test's time on a busy 2-core machine, and changes no
+    # number beyond the float32 tolerance below (the two processes run the same program, so agree exactly).
+    env = {**os.environ, "JAX_PLATFORMS": "cpu", "OPENBLAS_NUM_THREADS": "1",
+           "XLA_FLAGS": "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"}
+    procs = [subprocess.Popen([sys.executable, str(SCRIPT), str(i), "2", str(port), str(out),
+                               str(tmp_path / "problem.pkl")], env=env,
                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
              for i, out in enumerate(outs)]
     try:
-        single = as_arrays(*fit(*problem()))  # the reference, in this process, while the two run
+        single = as_arrays(*fit(spec, metrics, init))  # the reference, in this process, while the two run
         logs = [p.communicate(timeout=TIMEOUT)[0] for p in procs]
     finally:
         for p in procs:

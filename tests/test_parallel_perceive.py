@@ -17,7 +17,7 @@ from perception.perceive import perceive
 from perception.segmenter import load_default
 from qsr_kinematics.cli import main
 from qsr_kinematics.errors import QSRKError
-from qsr_kinematics.tracks import read_tracks
+from qsr_kinematics.tracks import read_tracks, write_tracks
 
 
 @pytest.fixture(scope="module")
@@ -40,29 +40,28 @@ def dask_client():
         yield client
 
 
+@pytest.fixture(scope="module")
+def serial(videos):
+    """The serial table of the two videos from their masks/ folders (no segmenter: the tests stay fast; the
+    segmenter's trip to the workers is test_a_segmenter_is_loaded_once_per_process)."""
+    return perceive(videos, pair_set(), None, progress=False)
+
+
 def _divide_by_zero(video):
     return 1 / 0
 
 
-def test_jobs_2_from_the_cli_gives_the_serial_table(videos, tmp_path, capsys):
-    serial = perceive(videos, pair_set(), load_default(), progress=False)
+def test_jobs_2_from_the_cli_gives_the_serial_table(videos, serial, tmp_path, capsys):
     out = tmp_path / "t.parquet"
-    assert main(["perceive", *map(str, videos), "--jobs", "2", "--no-progress", "--out", str(out)]) == 0
+    argv = ["perceive", *map(str, videos), "--masks", "--jobs", "2", "--no-progress", "--out", str(out)]
+    assert main(argv) == 0
     assert '"jobs": 2' in capsys.readouterr().out
-    pd.testing.assert_frame_equal(read_tracks(out), read_tracks_like(serial, tmp_path), check_exact=True)
+    written = tmp_path / "serial.parquet"  # the serial table through the same writer and reader
+    write_tracks(serial, written)
+    pd.testing.assert_frame_equal(read_tracks(out), read_tracks(written), check_exact=True)
 
 
-def read_tracks_like(df: pd.DataFrame, tmp_path) -> pd.DataFrame:
-    """df as written and read back by the CLI's table writer (the same dtypes as the CLI's output)."""
-    from qsr_kinematics.tracks import write_tracks
-
-    path = tmp_path / "serial.parquet"
-    write_tracks(df, path)
-    return read_tracks(path)
-
-
-def test_dask_gives_the_serial_table(videos, dask_client):
-    serial = perceive(videos, pair_set(), None, progress=False)
+def test_dask_gives_the_serial_table(videos, serial, dask_client):
     on_dask = perceive(videos, pair_set(), None, progress=False, scheduler=dask_client)
     pd.testing.assert_frame_equal(on_dask, serial, check_exact=True)
 
