@@ -149,8 +149,6 @@ def _jobs(args) -> tuple[int, int]:
     from .parallel import check_parallel
 
     local = args.scheduler == "local"
-    if args.jobs is not None and args.jobs < 1:
-        raise QSRKError(f"--jobs: expected an integer >= 1, got {args.jobs}")
     jobs = args.jobs if args.jobs is not None else (os.cpu_count() or 1) if local else 1
     check_parallel(jobs, args.scheduler, names=("--jobs", "--scheduler"))
     return jobs, jobs if (local or args.scheduler is None) else 1
