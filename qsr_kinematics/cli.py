@@ -11,6 +11,7 @@ import sys
 import threading
 
 from .errors import QSRKError
+from .processes import join_processes
 
 # Modules that add their own sub-commands: each has register(subparsers) -> sets func=run(args) -> int.
 COMMAND_MODULES: tuple[str, ...] = ("qsr_kinematics.qsrlib.cli", "experiments.simkitchen.cli", "perception.cli")
@@ -54,6 +55,11 @@ def _cmd_fit(args) -> int:
     from .outputs import Output, check_outputs
 
     check_outputs([Output("--out", args.out, "model")], {"--tracks": args.tracks, "--spec": args.spec})
+    if args.method == "supervised" and args.coordinator is not None:
+        raise QSRKError("fit: --coordinator applies to --method em|gradient|bayes (their E-step is split over "
+                        "the processes; counting is not)")
+    # before anything imports JAX's backends: every process of a multi-process run joins first
+    joined = join_processes(args.coordinator, args.num_processes, args.process_id)
     for name in BAYES_ONLY if args.method != "bayes" else ():
         if getattr(args, name) is not None:
             raise QSRKError(f"fit: {_flag(name)} applies to --method bayes, got --method {args.method}")
@@ -85,13 +91,18 @@ def _cmd_fit(args) -> int:
             kwargs["bayes_samples"] = 200 if args.samples is None else args.samples
             kwargs["bayes_warmup"] = 200 if args.warmup is None else args.warmup
         model = fit(spec, args.tracks, source=args.tracks, method=args.method, **kwargs)
-    save_model(model, args.out)  # atomic: an interrupted fit leaves no model file
+    writer = not joined or args.process_id == 0  # every process holds the same parameters; process 0 writes
+    if writer:
+        save_model(model, args.out)  # atomic: an interrupted fit leaves no model file
     info = model.info
     extra = f", log-posterior {info['final_log_posterior']:.6g}" if "final_log_posterior" in info else ""
     if "num_samples" in info:
         extra += f", {info['num_samples']} NUTS samples after {info['num_warmup']} warm-up steps"
+    where = args.out if writer else f"{args.out} (written by process 0)"
+    if joined:
+        extra += f", process {args.process_id} of {args.num_processes}"
     print(f"fitted {spec.name} ({spec.num_states} joint states, {args.method}) on {info['sequences']} tracks, "
-          f"{info['steps']} steps{extra} -> {args.out}")
+          f"{info['steps']} steps{extra} -> {where}")
     return 0
 
 
@@ -259,6 +270,10 @@ def build_parser() -> argparse.ArgumentParser:
                    "inverse-gamma prior's extra degrees of freedom (em/gradient/bayes, default 1)")
     p.add_argument("--cov-floor", type=float, help="supervised: added to every variance, as a fraction of the "
                    "metric's squared robust scale (default 1e-4, i.e. 1 %% of its scale as a standard deviation)")
+    p.add_argument("--coordinator", help="HOST:PORT of process 0: join a multi-process JAX run (with "
+                   "--num-processes, --process-id; em/gradient/bayes); docs/distributed.md")
+    p.add_argument("--num-processes", type=int, help="processes of the multi-process run")
+    p.add_argument("--process-id", type=int, help="this process's index, 0 .. --num-processes - 1 (0 writes --out)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_fit)
     p = sub.add_parser("show", help="a model's spec, sample counts, each observation group's means and standard "
