@@ -55,9 +55,9 @@ def _cmd_fit(args) -> int:
     from .outputs import Output, check_outputs
 
     check_outputs([Output("--out", args.out, "model")], {"--tracks": args.tracks, "--spec": args.spec})
-    if args.method == "supervised" and args.coordinator is not None:
-        raise QSRKError("fit: --coordinator applies to --method em|gradient|bayes (their E-step is split over "
-                        "the processes; counting is not)")
+    if args.method != "em" and args.coordinator is not None:
+        raise QSRKError(f"fit: --coordinator applies to --method em (its E-step is split over the processes), "
+                        f"got --method {args.method}")
     # before anything imports JAX's backends: every process of a multi-process run joins first
     joined = join_processes(args.coordinator, args.num_processes, args.process_id)
     for name in BAYES_ONLY if args.method != "bayes" else ():
@@ -271,7 +271,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cov-floor", type=float, help="supervised: added to every variance, as a fraction of the "
                    "metric's squared robust scale (default 1e-4, i.e. 1 %% of its scale as a standard deviation)")
     p.add_argument("--coordinator", help="HOST:PORT of process 0: join a multi-process JAX run (with "
-                   "--num-processes, --process-id; em/gradient/bayes); docs/distributed.md")
+                   "--num-processes, --process-id; --method em); docs/distributed.md")
     p.add_argument("--num-processes", type=int, help="processes of the multi-process run")
     p.add_argument("--process-id", type=int, help="this process's index, 0 .. --num-processes - 1 (0 writes --out)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")

@@ -100,4 +100,5 @@ def test_supervised_fit_refuses_the_process_flags(problem, tmp_path, capsys):
     argv = ["fit", "--spec", str(spec_path), "--tracks", str(tracks), "--out", str(tmp_path / "m.npz"),
             "--coordinator", "localhost:1234", "--num-processes", "2", "--process-id", "0"]
     assert main(argv) == 2
-    assert "--coordinator applies to --method em|gradient|bayes" in capsys.readouterr().err
+    assert "--coordinator applies to --method em (its E-step is split over the processes), got --method " \
+           "supervised" in capsys.readouterr().err
