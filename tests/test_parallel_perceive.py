@@ -106,3 +106,16 @@ def test_bad_jobs_and_scheduler_are_refused_before_any_work(videos, tmp_path, ca
                                                                                  "scheduler tcp://127.0.0.1:1")):
         assert main(["perceive", str(videos[0]), "--masks", "--no-progress", "--out", str(out), *argv]) == 2
         assert message in capsys.readouterr().err and not out.exists()
+
+
+def test_a_scheduler_that_does_not_answer_is_named(monkeypatch):
+    import socket
+
+    import perception.parallel as parallel
+
+    with socket.socket() as s:  # a port nobody listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    monkeypatch.setattr(parallel, "CONNECT_SECONDS", 1)
+    with pytest.raises(QSRKError, match=rf"scheduler: cannot connect to the Dask scheduler at tcp://127.0.0.1:{port}"):
+        map_videos(str.upper, ["a"], scheduler=f"tcp://127.0.0.1:{port}", progress=False)
