@@ -77,7 +77,7 @@ def video_error(video, err: BaseException, where: str = "") -> QSRKError:
     """The QSRKError to raise for `err` met while working on `video`: its message names the video (once: the
     messages of a video's own files start with the file's path, hence the video's)."""
     message = str(err) if isinstance(err, QSRKError) else f"{type(err).__name__}: {err}"
-    if message.startswith(str(video)):
+    if message.startswith(str(video).rstrip("/") or str(video)):  # "data/v/" as given, "data/v/rgb/..." in messages
         return QSRKError(f"{message}{where}")
     return QSRKError(f"video {video}: {message}{where}")
 
