@@ -126,6 +126,16 @@ def _mesh(shard: bool):
     return jax.sharding.Mesh(np.array(devices), ("batch",))
 
 
+def _shard(a, sharding):
+    """`a`, the whole batch (the same in every process), split over the mesh's devices. Each process places only
+    its own devices' slices, so this also serves a mesh over several jax.distributed processes, where
+    jax.device_put would first compare the values across processes and fail on NaN (a missing metric)."""
+    if a is None:
+        return None
+    host = np.asarray(a)
+    return jax.make_array_from_callback(host.shape, sharding, lambda index: host[index])
+
+
 def _pad_batch(chunk: Chunk, multiple: int):
     """Pad the batch to a multiple of `multiple` with length-1, all-NaN, weight-0 sequences (labels -1)."""
     b, t_len, m = chunk.metrics.shape
@@ -149,7 +159,17 @@ def _estep_jit(engine: Engine):
 
 
 def _as_host(tree):
-    return jax.tree.map(lambda a: np.asarray(a, dtype=np.float64), tree)
+    return jax.tree.map(lambda a: np.asarray(_addressable(a), dtype=np.float64), tree)
+
+
+def _addressable(a):
+    """`a` as an array this process can read: a batch-sharded result of a multi-process run (jax.distributed;
+    docs/distributed.md) spans other processes' devices, so it is gathered first; sums are replicated already."""
+    if isinstance(a, jax.Array) and not a.is_fully_addressable and not a.is_fully_replicated:
+        from jax.experimental import multihost_utils
+
+        return multihost_utils.process_allgather(a, tiled=True)
+    return a
 
 
 def estep(spec: ModelSpec, params: Params, source: Callable[[], Iterable[Chunk]], centres, shard: bool = True,
@@ -169,7 +189,8 @@ def estep(spec: ModelSpec, params: Params, source: Callable[[], Iterable[Chunk]]
         chunk, weights = _pad_batch(chunk, ndev)
         m, lengths, labels = check_inputs(engine, chunk.metrics, chunk.lengths, chunk.labels)
         host = np.asarray(m).copy()
-        host[np.arange(host.shape[1])[None, :] >= np.asarray(lengths)[:, None]] = np.nan  # padding has no pattern
+        host_lengths = np.asarray(lengths)  # host copies: sharded over several processes, m and lengths are not
+        host[np.arange(host.shape[1])[None, :] >= host_lengths[:, None]] = np.nan  # padding has no pattern
         for g, idx in enumerate(engine.group_metric_index):
             seen[g].update(emissions.present_patterns(host[..., idx]))
         # non-conjugate groups keep rows and weights instead of pattern sums (no patterns: no features)
@@ -180,12 +201,12 @@ def estep(spec: ModelSpec, params: Params, source: Callable[[], Iterable[Chunk]]
         w = jnp.asarray(weights)
         if mesh is not None:
             sh = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("batch"))
-            m, lengths, labels, w = (jax.device_put(a, sh) for a in (m, lengths, labels, w))
+            m, lengths, labels, w = (_shard(a, sh) for a in (m, lengths, labels, w))
         out = fn(params, m, lengths, labels, w, centres, patterns=patterns, robust=False)
         if bool(out[-1]):
             out = fn(params, m, lengths, labels, w, centres, patterns=patterns, robust=True)
         init_c, trans_c, groups, ll, posteriors = _as_host(out[:-1])
-        valid = (np.arange(host.shape[1])[None, :] < np.asarray(lengths)[:, None])[:n_real]
+        valid = (np.arange(host.shape[1])[None, :] < host_lengths[:, None])[:n_real]
         chunk_rows = iter(posteriors)
         for g, group in enumerate(spec.observations):
             if group.kind != "gaussian":
