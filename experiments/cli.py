@@ -1,7 +1,7 @@
 """The `experiment` command: the paper's Tables II-IV (experiments/tables.py).
 
-qsrk experiment table2|table3|table4 [--videos N] [--folds K] [--seed S] [--out DIR] [--jobs J] [--cache DIR]
-    [--data DIR] [--estimators NAME ...] [--duration SEC] [--fps HZ] [--width W] [--height H] [--no-progress]
+qsrk experiment table2|table3|table4 [--videos N] [--folds K] [--seed S] [--out DIR] [--jobs J]
+    [--scheduler local|ADDRESS] [--cache DIR] [--data DIR] [--estimators NAME ...] [--duration SEC] [--fps HZ] [--width W] [--height H] [--no-progress]
 """
 
 from __future__ import annotations
@@ -31,6 +31,8 @@ def register(subparsers) -> argparse.ArgumentParser:
                                                        "shipped segmenter trains on seeds 100 and 200)")
     p.add_argument("--out", default=None, help="output folder (default out/experiments/<table>)")
     p.add_argument("--jobs", type=int, default=1, help="processes for rendering and perception (default 1)")
+    p.add_argument("--scheduler", help="perceive the videos on Dask: 'local' (a LocalCluster of --jobs workers) or "
+                                       "a scheduler address tcp://HOST:PORT (the dask extra; docs/distributed.md)")
     p.add_argument("--cache", default=None, help="perception cache (default <out>/../cache)")
     p.add_argument("--data", default=None, help="rendered videos (default <out>/../videos)")
     p.add_argument("--estimators", nargs="+", default=None, metavar="NAME",
@@ -52,7 +54,7 @@ def run(args) -> int:
     rows = None if args.estimators is None else [r.strip() for r in args.estimators]
     out = Path(args.out) if args.out else Path("out/experiments") / args.table
     result = run_table(args.table, out, videos=args.videos, folds=args.folds, seed=args.seed, jobs=args.jobs,
-                       cache=args.cache, data=args.data, rows=rows, duration=args.duration, fps=args.fps,
+                       scheduler=args.scheduler, cache=args.cache, data=args.data, rows=rows, duration=args.duration, fps=args.fps,
                        width=args.width, height=args.height, progress=not args.no_progress)
     print(result["text"])
     print("wall seconds per stage: " + json.dumps(result["timings"]))

@@ -183,35 +183,10 @@ def load_video_data(folder, source: str, cache_dir) -> VideoData:
                      camera=camera_views(folder)[0].camera)
 
 
-def map_videos(function, folders: list[Path], jobs: int, progress: bool, desc: str) -> list:
-    """function(folder) for every folder, in order: a serial loop for jobs = 1, else a spawn-context process pool
-    (the one place that chooses how per-video work runs in parallel). tqdm over videos on stderr."""
-    from tqdm import tqdm
-
-    bar = tqdm(total=len(folders), unit="video", desc=desc, disable=not progress)
-    try:
-        if jobs == 1:
-            out = []
-            for f in folders:
-                out.append(function(f))
-                bar.update(1)
-            return out
-        import multiprocessing as mp
-        from concurrent.futures import ProcessPoolExecutor
-
-        with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as pool:
-            futures = [pool.submit(function, f) for f in folders]
-            for fut in futures:
-                fut.result()
-                bar.update(1)
-            return [fut.result() for fut in futures]
-    finally:
-        bar.close()
-
-
-def observe_all(folders, source: str, cache_dir, jobs: int = 1, progress: bool = True) -> list[VideoData]:
-    """Every video's VideoData for one source: the uncached videos perceived first (jobs processes), then all
-    loaded from the cache."""
+def observe_all(folders, source: str, cache_dir, jobs: int = 1, progress: bool = True,
+                scheduler=None) -> list[VideoData]:
+    """Every video's VideoData for one source: the uncached videos perceived first (perception.parallel.map_videos:
+    serially, in `jobs` processes, or on a Dask scheduler), then all loaded from the cache."""
     check_source(source)
     if not isinstance(jobs, int) or isinstance(jobs, bool) or jobs < 1:
         raise QSRKError(f"jobs: expected an integer >= 1, got {jobs!r}")
@@ -221,8 +196,10 @@ def observe_all(folders, source: str, cache_dir, jobs: int = 1, progress: bool =
         raise QSRKError(f"video folders: their names are the sequence ids and must differ, got {names}")
     todo = [f for f in folders if not _cache_valid(cache_folder(f, source, cache_dir), f)]
     if todo:
+        from perception.parallel import map_videos
+
         map_videos(functools.partial(observe_video, source=source, cache_dir=str(cache_dir)), todo,
-                   min(jobs, len(todo)), progress, f"perceive ({source})")
+                   min(jobs, len(todo)), scheduler, progress, desc=f"perceive ({source})")
     return [load_video_data(f, source, cache_dir) for f in folders]
 
 

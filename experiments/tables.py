@@ -140,14 +140,18 @@ def check_table_args(table: str, videos: int, folds: int, jobs: int, rows: list[
 
 def run_table(table: str, out, videos: int = 20, folds: int = 5, seed: int = 0, jobs: int = 1, cache=None,
               data=None, rows: list[str] | None = None, duration: float = 30.0, fps: float = 4.0,
-              width: int = 640, height: int = 480, progress: bool = True) -> dict:
+              width: int = 640, height: int = 480, progress: bool = True, scheduler=None) -> dict:
     """Run one table (see the module docstring) and write its files under `out`; returns a summary dict
     (summary DataFrame, timings, paths). cache / data: the perception cache and the rendered videos (default
-    <out>/../cache and <out>/../videos, shared by the three tables)."""
+    <out>/../cache and <out>/../videos, shared by the three tables); scheduler: perceive on a Dask scheduler
+    (perception.parallel.map_videos: "local" or an address) instead of `jobs` local processes."""
     from experiments.simkitchen.dataset import check_params
 
     rows = default_rows(table) if rows is None else list(rows)
     check_table_args(table, videos, folds, jobs, rows)
+    from perception.parallel import check_parallel
+
+    check_parallel(jobs, scheduler, ("--jobs", "--scheduler"))
     check_params(videos, seed, "A", fps, width, height, duration)
     spec = TABLES[table]
     out = Path(out)
@@ -171,7 +175,7 @@ def run_table(table: str, out, videos: int = 20, folds: int = 5, seed: int = 0, 
     perceived = {}
     for source in sources:
         t0 = time.perf_counter()
-        perceived[source] = {v.name: v for v in observe_all(folders, source, cache, jobs, progress)}
+        perceived[source] = {v.name: v for v in observe_all(folders, source, cache, jobs, progress, scheduler)}
         timings["perceive"][source] = time.perf_counter() - t0
 
     train_names = [f.name for f in sets[spec.train_set]]
