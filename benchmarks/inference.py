@@ -3,8 +3,9 @@
     OPENBLAS_NUM_THREADS=1 python benchmarks/inference.py [--batch 1000] [--steps 120] [--repeats 3]
 
 Times, after JIT warm-up (medians): filter end to end (emissions included), smoothed marginals, and one
-OnlineFilter step for 20 pairs. Checks both engines give the same log-likelihoods and the same filtered and
-smoothed joint marginals (loglik_match, marginals_match). Last line: one JSON object.
+OnlineFilter step for 20 pairs; the calculi preset's filter against the Gaussian preset's, timed in turn within
+each repeat, in wall and process-CPU time. Checks both engines give the same log-likelihoods and the same
+filtered and smoothed joint marginals (loglik_match, marginals_match). Last line: one JSON object.
 """
 
 from __future__ import annotations
@@ -42,6 +43,22 @@ def timed(fn, repeats):
         jax.block_until_ready(fn())
         times.append(time.perf_counter() - t0)
     return statistics.median(times)
+
+
+def timed_alternating(fns: dict, repeats):
+    """The median wall and process-CPU seconds of each fn, after a warm-up each, timed in turn within every
+    repeat (a comparison on a shared machine: each repeat's load falls on every fn alike). Returns
+    {name: (wall_s, cpu_s)}; CPU time (all of XLA's threads) measures the work, wall time also the waiting."""
+    for fn in fns.values():
+        jax.block_until_ready(fn())
+    wall, cpu = {k: [] for k in fns}, {k: [] for k in fns}
+    for _ in range(repeats):
+        for k, fn in fns.items():
+            t0, c0 = time.perf_counter(), time.process_time()
+            jax.block_until_ready(fn())
+            wall[k].append(time.perf_counter() - t0)
+            cpu[k].append(time.process_time() - c0)
+    return {k: (statistics.median(wall[k]), statistics.median(cpu[k])) for k in fns}
 
 
 def dense_transition(spec, params):
@@ -82,20 +99,26 @@ def main(argv=None):
     res = {"batch": args.batch, "steps": args.steps, "states": spec.num_states, "device": jax.devices()[0].platform}
     # filter / smooth: per-variable marginals (what the library returns by default); *_joint: the full joint
     # [B, T, K] array, the same output as dynamax's filtered_probs / smoothed_probs.
-    res["filter_s"] = timed(lambda: engine.filter(params, metrics), args.repeats)
+    # the calculi preset (noisy thresholds + a Student-t contact group) on the same metrics, timed in turn with
+    # the Gaussian preset's filter
+    calculi = qsrnet(observations="calculi")
+    calculi_params = random_params(calculi, seed=0)
+    calculi_engine = engine_for(calculi)
+    pair = timed_alternating({"gaussian": lambda: engine.filter(params, metrics),
+                              "calculi": lambda: calculi_engine.filter(calculi_params, metrics)}, args.repeats)
+    res["filter_s"], res["filter_cpu_s"] = pair["gaussian"]
+    res["calculi_filter_s"], res["calculi_filter_cpu_s"] = pair["calculi"]
+    res["calculi_filter_cost_vs_gaussian"] = res["calculi_filter_s"] / res["filter_s"]
+    res["calculi_filter_cpu_vs_gaussian"] = res["calculi_filter_cpu_s"] / res["filter_cpu_s"]
+    print(f"filter: qsrnet {res['filter_s'] * 1e3:.1f} ms, qsrnet-calculi {res['calculi_filter_s'] * 1e3:.1f} ms "
+          f"-> {res['calculi_filter_cost_vs_gaussian']:.2f}x the Gaussian preset's cost (CPU time "
+          f"{res['filter_cpu_s'] * 1e3:.0f} / {res['calculi_filter_cpu_s'] * 1e3:.0f} ms: "
+          f"{res['calculi_filter_cpu_vs_gaussian']:.2f}x)")
     res["filter_joint_s"] = timed(lambda: engine.filter_joint(params, metrics), args.repeats)
     res["smooth_s"] = timed(lambda: engine.smooth(params, metrics), args.repeats)
     res["smooth_joint_s"] = timed(lambda: engine.smooth_joint(params, metrics), args.repeats)
     res["log_likelihood_s"] = timed(lambda: engine.log_likelihood(params, metrics), args.repeats)
     ll_ours = np.asarray(engine.log_likelihood(params, metrics))
-    # the calculi preset (noisy thresholds + a Student-t contact group) on the same metrics, same run
-    calculi = qsrnet(observations="calculi")
-    calculi_params = random_params(calculi, seed=0)
-    calculi_engine = engine_for(calculi)
-    res["calculi_filter_s"] = timed(lambda: calculi_engine.filter(calculi_params, metrics), args.repeats)
-    res["calculi_filter_cost_vs_gaussian"] = res["calculi_filter_s"] / res["filter_s"]
-    print(f"filter: qsrnet {res['filter_s'] * 1e3:.1f} ms, qsrnet-calculi {res['calculi_filter_s'] * 1e3:.1f} ms "
-          f"-> {res['calculi_filter_cost_vs_gaussian']:.2f}x the Gaussian preset's cost")
 
     online = OnlineFilter(Model(spec, params), 20)
     step_metrics = np.resize(metrics[:, 0], (20, metrics.shape[-1]))  # 20 pairs even for a smaller batch

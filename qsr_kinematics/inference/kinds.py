@@ -70,8 +70,15 @@ def group_loglik(spec, g: int, table: tuple, x, label_interval=None, batch_last:
     if kind == "gaussian":
         return emissions.loglik_any_pattern(x, *table, batch_last=batch_last)
     if kind == "threshold":
-        ll = threshold_loglik(x[..., 0], *table)[..., label_interval]  # [T, B, S]
-        return jnp.swapaxes(ll, 1, 2) if batch_last else ll
+        # clamped finite (only |m - b| / sigma > 1e19 reaches -inf) so that the product below stays exact
+        ll = threshold_loglik(x[..., 0], *table)
+        ll = jnp.maximum(ll, jnp.finfo(ll.dtype).min)  # [T, B, intervals]
+        # labels from intervals by a product with the one-hot [S, intervals] (exact: one nonzero term per
+        # label), not a gather: XLA fuses the normal CDFs into a gather and evaluates them once per label (9
+        # times over for a QTC symbol's 27 labels), a product's operand once at the intervals' size
+        onehot = jnp.asarray(np.eye(ll.shape[-1])[label_interval], ll.dtype)  # [S, intervals]
+        return jnp.einsum("tbi,si->tsb" if batch_last else "tbi,si->tbs", ll, onehot,
+                          precision=jax.lax.Precision.HIGHEST)  # full float32 (no TF32 on GPUs)
     if kind == "student_t":
         centre, mean, cov, dof = table
         nu = dof[:, None] if batch_last else dof
