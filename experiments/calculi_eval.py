@@ -5,7 +5,9 @@ set-A videos, filtered online on the held-out set-A videos and on set B (new obj
 Perceived metrics (--perceived, the demo's part 3): 640 x 480 renders through the shipped ONNX segmenter and
 the point-cloud pipeline; both presets fitted on the perceived training videos (set A, seed 3), filtered on
 the perceived held-out videos (set A, seed 0), scored against the exact labels on all steps and split into
-steps where both objects are seen and steps where one is not (since_seen columns).
+steps where both objects are seen and steps where one is not (since_seen columns); both presets also with
+the visibility variable (qsrnet(visibility=True), the preset qsrnet-calculi-visibility; the visibility column
+from the since_seen columns, perception.visibility).
 
     python -m experiments.calculi_eval [--videos 12] [--seed 0] [--out out/calculi_eval]
     python -m experiments.calculi_eval --perceived [--perceived-videos 4] [--out out/calculi_eval]
@@ -22,7 +24,7 @@ import pandas as pd
 
 from qsr_kinematics.learning import fit
 from qsr_kinematics.pipeline import evaluate, predict, thresholds_predict
-from qsr_kinematics.spec import qsrnet
+from qsr_kinematics.spec import load_spec, qsrnet
 
 
 def main(argv=None) -> int:
@@ -67,7 +69,7 @@ def main(argv=None) -> int:
 
 def _perceived(args) -> int:
     from experiments.occlusion_eval import ensure_videos, unseen_rows
-    from perception import load_default, pair_set, perceive
+    from perception import load_default, pair_set, perceive, visibility
 
     t0 = time.perf_counter()
     segmenter = load_default()
@@ -80,19 +82,23 @@ def _perceived(args) -> int:
         folders = ensure_videos(Path(args.out) / f"perceived_{part}", seed, args.perceived_videos)
         tables[part] = perceive(folders, pair_set(), segmenter, progress=not args.no_progress)
         tables[part].to_parquet(cached, index=False)
+    for table in tables.values():  # the observed column of the visibility presets
+        table["visibility"] = visibility(table["since_seen_subject"], table["since_seen_object"])
     train, test = tables["train"], tables["test"]
     models = {"qsrnet (one Gaussian)": fit(qsrnet(), train),
-              "qsrnet-calculi": fit(qsrnet(observations="calculi"), train)}
+              "qsrnet-calculi": fit(qsrnet(observations="calculi"), train),
+              "qsrnet + visibility": fit(qsrnet(visibility=True), train),
+              "qsrnet-calculi-visibility": fit(load_spec("qsrnet-calculi-visibility"), train)}
     unseen = unseen_rows(test)
     print(f"\nSimKitchen perceived metrics, {test['sequence'].nunique()} held-out set-A videos "
           f"({100 * unseen.mean():.1f} % of pair-steps with an object unseen)")
-    print(f"{'estimator':<24} {'steps':<7} {'RCC':>8} {'QTC':>8} {'QDC':>8}")
+    print(f"{'estimator':<26} {'steps':<7} {'RCC':>8} {'QTC':>8} {'QDC':>8}")
     preds = {name: predict(m, test, "filter") for name, m in models.items()}
     preds["thresholds baseline"] = thresholds_predict(test)
     for name, pred in preds.items():
         for label, rows in (("all", slice(None)), ("seen", ~unseen), ("unseen", unseen)):
-            acc = evaluate(pred[rows], test[rows])
-            print(f"{name:<24} {label:<7} {acc['rcc']:7.2f}% {acc['qtc']:7.2f}% {acc['qdc']:7.2f}%")
+            acc = evaluate(pred[rows], test[rows], columns=["rcc", "qtc", "qdc"])
+            print(f"{name:<26} {label:<7} {acc['rcc']:7.2f}% {acc['qtc']:7.2f}% {acc['qdc']:7.2f}%")
     print(f"\n({time.perf_counter() - t0:.0f} s)")
     return 0
 

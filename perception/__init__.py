@@ -16,7 +16,8 @@ _EXPORTS = {
     ".decoders": ("Detection",),
     ".metrics": ("CloudIndex", "RateOptions", "pair_rates", "savgol_velocity"),
     ".model_card": ("ModelCard", "card_from_dict", "load_card", "preprocess"),
-    ".occlusion": ("CarryOptions", "carry_step", "initial_carry_state", "steps_since_seen"),
+    ".occlusion": ("CarryOptions", "carry_step", "initial_carry_state", "steps_since_seen",
+                   "visibility"),
     ".pairs": ("PAPER_PAIRS", "PairSet", "load_pairs", "pair_set"),
     ".perceive": ("PerceptionOptions", "detections_from_ids", "perceive", "perceive_video", "tracked_frames"),
     ".segmenter": ("Segmenter", "default_model_path", "load_default"),
@@ -31,7 +32,7 @@ __all__ = [
     "detections_from_ids", "frame_clouds", "initial_carry_state", "join_labels", "lift_centre", "load_card",
     "load_default", "load_pairs", "object_cloud", "pair_rates", "pair_set", "perceive", "perceive_video",
     "preprocess", "read_box_labels", "read_boxes", "rectangle_gap", "savgol_velocity", "steps_since_seen", "stitch",
-    "tracked_frames",
+    "tracked_frames", "visibility",
 ]
 
 __getattr__, __dir__ = lazy_exports(globals(), _EXPORTS)

@@ -138,6 +138,18 @@ def carry_step(state: CarryState, clouds: Mapping[str, np.ndarray], t: float, op
     return out, carried, CarryState(memory, centres, float(t))
 
 
+def visibility(since_subject, since_object) -> np.ndarray:
+    """A pair's visibility per step, the observed column of `qsrnet(visibility=True)` (spec.VISIBILITY_LABELS),
+    from its since_seen_subject / since_seen_object columns [N]: "never_seen" while an object of the pair has
+    not been seen yet (NaN), "unseen" while one is out of sight (> 0; carried or not), else "seen". Object [N]."""
+    from qsr_kinematics.spec import VISIBILITY_LABELS
+
+    seen_, unseen, never = VISIBILITY_LABELS
+    s, o = np.asarray(since_subject, float), np.asarray(since_object, float)
+    out = np.where(np.isnan(s) | np.isnan(o), never, np.where((s != 0) | (o != 0), unseen, seen_))
+    return out.astype(object)
+
+
 def steps_since_seen(seen: np.ndarray) -> np.ndarray:
     """Frames since an object was last seen, float [T], from seen (bool [T]): 0 where seen, k after k unseen
     frames, NaN before its first sighting (never seen yet)."""

@@ -231,7 +231,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
     p = sub.add_parser("fit", help="fit a model spec to a track table (supervised counting, EM, gradient, "
                        "Bayesian)")
-    p.add_argument("--spec", required=True, help="qsrnet, qsrnet-calculi, independent, or a spec JSON file")
+    p.add_argument("--spec", required=True, help="qsrnet, qsrnet-calculi, qsrnet-calculi-visibility, independent, or a spec JSON file")
     p.add_argument("--tracks", required=True, help="track table (.csv or .parquet; Parquet streams for em)")
     p.add_argument("--out", required=True, help="model file to write (.npz)")
     p.add_argument("--method", choices=["supervised", "em", "gradient", "bayes"], default="supervised",
@@ -278,7 +278,7 @@ def build_parser() -> argparse.ArgumentParser:
         p.set_defaults(func=_cmd_predict)
     p = sub.add_parser("baseline", help="per-row labels of the spec's deterministic baselines (its variables' "
                        "baseline rules; no model)")
-    p.add_argument("--spec", required=True, help="qsrnet, qsrnet-calculi, independent, or a spec JSON file")
+    p.add_argument("--spec", required=True, help="qsrnet, qsrnet-calculi, qsrnet-calculi-visibility, independent, or a spec JSON file")
     p.add_argument("--tracks", required=True, help="track table (.csv or .parquet) with the columns the rules read")
     p.add_argument("--out", required=True, help="output table (.csv or .parquet), scored by `qsrk evaluate`")
     p.add_argument("--skip-undeclared", action="store_true",

@@ -530,11 +530,13 @@ def _check_zeros_leave_a_path(spec: ModelSpec) -> None:
 
 
 OBSERVATION_PRESETS = ("gaussian", "calculi")
+VISIBILITY_LABELS = ("seen", "unseen", "never_seen")  # perception.visibility: the column of qsrnet(visibility=True)
 
 
 def qsrnet(metrics: Sequence[str] = METRICS, rcc_labels: Sequence[str] = RCC5, qtc_labels: Sequence[str] = QTC27,
            qdc_labels: Sequence[str] = QDC_LABELS, covariance: str = "full", observations: str = "gaussian",
-           contact_kind: str = "student_t", contact_metrics: Sequence[str] = ("m2",)) -> ModelSpec:
+           contact_kind: str = "student_t", contact_metrics: Sequence[str] = ("m2",),
+           visibility: bool = False) -> ModelSpec:
     """The paper's kinematic DBN: R' | R, Q;  Q' | Q;  D' | D, Q.
 
     observations "gaussian" (the paper's): m | R, Q, D, one Gaussian over m1..m5 per joint state.
@@ -547,6 +549,10 @@ def qsrnet(metrics: Sequence[str] = METRICS, rcc_labels: Sequence[str] = RCC5, q
     is the better choice (docs/spec.md: measured). The contact group rescores metrics the thresholds score,
     so the groups are a product of experts over those, not a generative model of them (filtering, smoothing
     and fitting are unaffected; `sample` refuses such a spec).
+    visibility: a fourth variable V, observed (the table's "visibility" column, perception.visibility: seen,
+    unseen, never_seen), V' | V, R, D: that a pair is out of sight is evidence about its relations (an item
+    never seen yet is in a closed fridge, far from the table), through the initial joint p(R, Q, D, V) and the
+    transitions of V; 3 x the joint states (docs/spec.md: measured).
     Baselines (EM's "thresholds" start; baseline.preset_baselines): RCC-5 builtin rcc5, QTC the signs of m5, m4,
     m3 with a fitted dead zone, QDC from m2; a variable whose labels are not the calculus' gets none."""
     if observations not in OBSERVATION_PRESETS:
@@ -555,9 +561,13 @@ def qsrnet(metrics: Sequence[str] = METRICS, rcc_labels: Sequence[str] = RCC5, q
     variables = (Variable("R", tuple(rcc_labels), ("R", "Q"), "rcc", rcc),
                  Variable("Q", tuple(qtc_labels), ("Q",), "qtc", qtc),
                  Variable("D", tuple(qdc_labels), ("D", "Q"), "qdc", qdc))
+    name = "qsrnet" if observations == "gaussian" else "qsrnet-calculi"
+    if visibility:
+        variables += (Variable("V", VISIBILITY_LABELS, ("V", "R", "D"), "visibility", observed=True),)
+        name += "-visibility"
     if observations == "gaussian":
-        return ModelSpec("qsrnet", variables, (ObservationGroup("metrics", tuple(metrics), ("R", "Q", "D"),
-                                                                covariance),), initial="joint")
+        return ModelSpec(name, variables, (ObservationGroup("metrics", tuple(metrics), ("R", "Q", "D"),
+                                                            covariance),), initial="joint")
     groups = []
     touching = tuple(lab for lab in rcc_labels if lab != "DC")
     if "DC" in rcc_labels and touching:  # RCC's own rule: in contact when m1 <= the contact distance
@@ -568,7 +578,7 @@ def qsrnet(metrics: Sequence[str] = METRICS, rcc_labels: Sequence[str] = RCC5, q
     groups += [threshold_group(variables[1], rate, component=c) for c, rate in enumerate(("m5", "m4", "m3"))]
     groups.append(threshold_group(variables[2], "m2", QDC_BOUNDARIES[: len(qdc_labels) - 1]
                                   if tuple(qdc_labels) == QDC_LABELS else None))
-    return ModelSpec("qsrnet-calculi", variables, tuple(groups), initial="joint")
+    return ModelSpec(name, variables, tuple(groups), initial="joint")
 
 
 def independent_hmms(metrics: Sequence[str] = METRICS, rcc_labels: Sequence[str] = RCC5,
@@ -598,11 +608,15 @@ def independent_hmms(metrics: Sequence[str] = METRICS, rcc_labels: Sequence[str]
 
 
 PRESETS = {"qsrnet": qsrnet, "independent": independent_hmms,
-           "qsrnet-calculi": lambda: qsrnet(observations="calculi")}
+           "qsrnet-calculi": lambda: qsrnet(observations="calculi"),
+           # for perceived tables: the visibility column, and the rates in the contact group (docs/spec.md)
+           "qsrnet-calculi-visibility": lambda: qsrnet(observations="calculi", visibility=True,
+                                                       contact_metrics=METRICS)}
 
 
 def load_spec(name_or_path: str) -> ModelSpec:
-    """A preset name (qsrnet, qsrnet-calculi, independent) or a path to a spec JSON file."""
+    """A preset name (PRESETS: qsrnet, qsrnet-calculi, qsrnet-calculi-visibility, independent) or a path to a
+    spec JSON file."""
     if name_or_path in PRESETS:
         return PRESETS[name_or_path]()
     import pathlib

@@ -54,3 +54,16 @@ def test_the_preset_runs_by_name_from_the_cli(exact_tables, tmp_path, capsys):
 
     pred, base = pd.read_csv(tmp_path / "pred.csv"), pd.read_csv(tmp_path / "base.csv")
     assert np.mean(pred["qdc"] == base["qdc"]) > 0.99  # the model and its own rule agree on exact metrics
+
+
+def test_the_visibility_preset_observes_visibility_from_the_since_seen_columns():
+    from perception import visibility
+
+    labels = visibility([0, 0, np.nan, 2, 0], [0, 3, 0, np.nan, 1])
+    assert labels.tolist() == ["seen", "unseen", "never_seen", "never_seen", "unseen"]
+    spec = load_spec("qsrnet-calculi-visibility")
+    v = spec.variable("V")
+    assert v.observed and v.label_column == "visibility" and v.parents == ("V", "R", "D")
+    assert spec.num_states == 3 * qsrnet(observations="calculi").num_states
+    assert spec.observations == qsrnet(observations="calculi", contact_metrics=("m1", "m2", "m3", "m4", "m5")).observations
+    assert type(spec).from_json(spec.to_json()) == spec
