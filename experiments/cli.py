@@ -1,6 +1,6 @@
 """The `experiment` command: the paper's Tables II-IV (experiments/tables.py).
 
-qsrk experiment table2|table3|table4 [--videos N] [--folds K] [--seed S] [--out DIR] [--jobs J]
+qsrk experiment table2|table3|table4|observations [--videos N] [--folds K] [--seed S] [--out DIR] [--jobs J]
     [--scheduler local|ADDRESS] [--cache DIR] [--data DIR] [--estimators NAME ...] [--duration SEC] [--fps HZ] [--width W] [--height H] [--no-progress]
 """
 
@@ -13,7 +13,7 @@ from pathlib import Path
 
 from qsr_kinematics.errors import QSRKError
 
-TABLE_NAMES = ("table2", "table3", "table4")
+TABLE_NAMES = ("table2", "table3", "table4", "observations")  # tables.TABLES (not imported here: pandas)
 
 
 def register(subparsers) -> argparse.ArgumentParser:
@@ -24,7 +24,8 @@ def register(subparsers) -> argparse.ArgumentParser:
                                           "estimator over k folds and write the paper's table with the "
                                           "seen / unseen split (experiments/tables.py).")
     p.add_argument("table", choices=TABLE_NAMES, help="table2 (set A), table3 (train A, test B), table4 "
-                                                      "(QSRNet vs the comparison model)")
+                                                      "(QSRNet vs the comparison model), observations (QSRNet's "
+                                                      "observation models)")
     p.add_argument("--videos", type=int, default=20, help="videos per object set (default 20)")
     p.add_argument("--folds", type=int, default=5, help="folds over videos (default 5)")
     p.add_argument("--seed", type=int, default=0, help="seed of the videos and of the folds (default 0; the "

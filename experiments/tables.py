@@ -3,6 +3,7 @@
   table2  set A, k-fold over videos: every estimator (the paper's Table II, with baselines and oracle rows)
   table3  new shapes: fold i trains on set A's training videos of fold i, tests on every set-B video
   table4  set A, k-fold: QSRNet against the comparison model (independent HMMs)
+  observations  set A, k-fold: QSRNet's one joint Gaussian against factored and calculi observation models
 
 Files under the output folder:
   table.md             the paper's layout (estimator | RCC | QTC | QDC, mean ± spread over folds), smoothed rows
@@ -53,6 +54,10 @@ TABLES = {
     "table3": TableSpec("Table III: accuracy comparisons using new objects", "A", "B", FULL_ROWS),
     "table4": TableSpec("Table IV: accuracy comparisons with the comparison model", "A", None,
                         ("QSRNet", "Comparison model")),
+    # beyond the paper: the one joint Gaussian against observation models that follow the calculi (issue #11)
+    "observations": TableSpec("Observation models: the joint Gaussian against factored and calculi observations",
+                              "A", None, ("QSRNet", "QSRNet, factored observations", "QSRNet, calculi observations",
+                                          "Thresholds")),
 }
 OUTPUT_FILES = {"table.csv": "table", "table_smoothed.csv": "table", "visibility.csv": "table",
                 "folds.csv": "table", "predictions.parquet": "table", "qsrnet_fold0.npz": "model"}

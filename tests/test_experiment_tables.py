@@ -277,3 +277,19 @@ def test_ensure_videos_refuses_a_folder_rendered_with_other_parameters(tmp_path)
         ensure_videos(tmp_path, "A", 3, duration=8.0, fps=2.0, width=320, height=240, progress=False)
     with pytest.raises(QSRKError, match="object_set: expected one of"):
         ensure_videos(tmp_path, "C", 3)
+
+
+def test_every_table_is_a_command_and_every_default_row_is_registered():
+    from experiments.cli import TABLE_NAMES
+    from experiments.estimators import ESTIMATORS
+    from experiments.estimators.observation_models import calculi_spec, factored_spec
+    from experiments.tables import TABLES
+
+    assert TABLE_NAMES == tuple(TABLES)
+    assert all(r in ESTIMATORS for t in TABLES.values() for r in t.rows)
+    # the factored spec observes each calculus through its own metric and keeps qsrnet's dynamics
+    spec = factored_spec()
+    assert [(g.metrics, g.given) for g in spec.observations] == [
+        (("m1",), ("R",)), (("m2",), ("D",)), (("m3", "m4", "m5"), ("Q",))]
+    assert [v.parents for v in spec.variables] == [("R", "Q"), ("Q",), ("D", "Q")]
+    assert calculi_spec().name == "qsrnet-calculi"

@@ -45,6 +45,8 @@ ESTIMATORS: dict[str, str] = {
     "QSRNet, exact metrics": "experiments.estimators.oracles:exact_metrics_estimator",
     "QSRNet, true masks": "experiments.estimators.oracles:true_masks_estimator",
     "Thresholds, exact metrics": "experiments.estimators.oracles:exact_thresholds_estimator",
+    "QSRNet, factored observations": "experiments.estimators.observation_models:factored_estimator",
+    "QSRNet, calculi observations": "experiments.estimators.observation_models:calculi_estimator",
 }
 
 

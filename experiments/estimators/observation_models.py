@@ -1,0 +1,37 @@
+"""QSRNet with other observation models (issue #10, beyond the paper; issue #11): the same kinematic DBN and
+fitting, only the observation groups differ.
+  "QSRNet, factored observations"  m1 | R, m2 | D, (m3, m4, m5) | Q: one Gaussian per variable's label, each
+                                   calculus observed through the metric that defines it;
+  "QSRNet, calculi observations"   `qsrnet(observations="calculi")`: noisy thresholds of m1, m2 and each QTC
+                                   symbol's rate, with the contact group over m1..m5 (the choice docs/spec.md
+                                   measures best on perceived metrics)."""
+
+from __future__ import annotations
+
+from .qsrnet import DBNEstimator
+
+
+def factored_spec():
+    """qsrnet()'s variables and dynamics; observations m1 | R, m2 | D, (m3, m4, m5) | Q (full covariances)."""
+    from qsr_kinematics.spec import ModelSpec, ObservationGroup, qsrnet
+
+    base = qsrnet()
+    groups = (ObservationGroup("contact", ("m1",), ("R",), "full"),
+              ObservationGroup("distance", ("m2",), ("D",), "full"),
+              ObservationGroup("rates", ("m3", "m4", "m5"), ("Q",), "full"))
+    return ModelSpec("qsrnet-factored", base.variables, groups, initial="joint")
+
+
+def calculi_spec():
+    from qsr_kinematics.calculi import METRICS
+    from qsr_kinematics.spec import qsrnet
+
+    return qsrnet(observations="calculi", contact_metrics=METRICS)
+
+
+def factored_estimator() -> DBNEstimator:
+    return DBNEstimator("QSRNet, factored observations", factored_spec)
+
+
+def calculi_estimator() -> DBNEstimator:
+    return DBNEstimator("QSRNet, calculi observations", calculi_spec)
