@@ -11,7 +11,7 @@ qsrnet plus a 3-label contact variable C with kinematic edges R' | R, Q, C and C
 one Gaussian over m1..m5 per joint state so that dynamax's dense GaussianHMM is the same model. Per spec:
 filter (per-variable marginals), smoother, one EM iteration, ours and dynamax's dense model.
 length: qsrnet, one recording of T steps with 30 % of the steps' metrics missing: filter, smoother and the
-log-likelihood (finite?), ours only (dynamax has no missing data).
+log-likelihood (finite?), ours only (dynamax has no missing data); the smoother up to MAX_SMOOTH_STEPS.
 batch: qsrnet, T = 120, B sequences: filter.
 Each measurement runs in its own subprocess (peak memory = its VmHWM) under --timeout seconds; a run that
 times out or dies (e.g. out of memory) is recorded as such, not dropped. Each result is one JSON line appended
@@ -40,6 +40,10 @@ QTC_C81 = tuple(",".join(s) for s in itertools.product("-0+", repeat=4))
 SPECS = ("qsrnet", "rcc8", "rcc8-qtcc", "contact")
 OPS = ("filter", "smooth", "em")
 MISSING_SHARE = 0.3
+TILE = 10_000  # longer recordings repeat a sampled TILE-step one
+# The smoother keeps O(T K) messages (measured about 65 kB per step for qsrnet at B = 1, docs/performance.md):
+# longer single recordings would exhaust this machine's 24 GiB, so the length part skips them (said, not dropped).
+MAX_SMOOTH_STEPS = 200_000
 
 
 def build_spec(name: str):
@@ -113,9 +117,9 @@ def _data(spec, batch: int, steps: int, missing: float):
     from qsr_kinematics.sampling import random_params, sample
 
     params = random_params(spec, seed=0)
-    if batch * steps > 2_000_000:  # long recordings: sample a short one and tile it (the cost is the same)
-        _, short, _ = sample(spec, params, batch, 10_000, seed=1)
-        metrics = np.tile(short, (1, -(-steps // 10_000), 1))[:, :steps]
+    if steps > TILE:  # long recordings: sample TILE steps and tile them (same cost; the sampler's memory stays
+        _, short, _ = sample(spec, params, batch, TILE, seed=1)  # out of the engine's peak)
+        metrics = np.tile(short, (1, -(-steps // TILE), 1))[:, :steps]
     else:
         _, metrics, _ = sample(spec, params, batch, steps, seed=1)
     if missing:
@@ -145,7 +149,7 @@ def measure(job: dict) -> dict:
 
     spec = build_spec(job["spec"])
     params, metrics = _data(spec, job["batch"], job["steps"], job["missing"])
-    out = {**job, "states": spec.num_states}
+    out = {**job, "states": spec.num_states, "data_peak_rss_mb": _peak_rss_mb()}
     if job["engine"] == "ours":
         from qsr_kinematics.inference import engine_for
 
@@ -210,7 +214,8 @@ def jobs_for(args) -> list[dict]:
                  "missing": 0.0} for s in args.specs for op in OPS for e in engines]
     if args.part == "length":
         return [{**base, "part": "length", "spec": "qsrnet", "engine": "ours", "op": op, "batch": 1, "steps": t,
-                 "missing": MISSING_SHARE} for t in args.lengths for op in ("loglik", "filter", "smooth")]
+                 "missing": MISSING_SHARE} for t in args.lengths for op in ("loglik", "filter", "smooth")
+                if op != "smooth" or t <= MAX_SMOOTH_STEPS]
     return [{**base, "part": "batch", "spec": "qsrnet", "engine": "ours", "op": "filter", "batch": b,
              "steps": args.steps, "missing": 0.0} for b in args.batches]
 
@@ -220,7 +225,8 @@ def describe(r: dict) -> str:
     if r["status"] != "ok":
         return f"{what} {r['status']}"
     extra = "" if "log_likelihood_finite" not in r else f" loglik finite={r['log_likelihood_finite']}"
-    return f"{what} K={r['states']:<5} {r['seconds'] * 1e3:10.1f} ms  peak {r['peak_rss_mb']:7.0f} MB{extra}"
+    return (f"{what} K={r['states']:<5} {r['seconds'] * 1e3:10.1f} ms  peak {r['peak_rss_mb']:7.0f} MB "
+            f"(data {r['data_peak_rss_mb']:.0f} MB){extra}")
 
 
 def plot(results_path: str, out_dir: str) -> list[Path]:
