@@ -41,7 +41,7 @@ SPECS = ("qsrnet", "rcc8", "rcc8-qtcc", "contact")
 OPS = ("filter", "smooth", "em")
 MISSING_SHARE = 0.3
 TILE = 10_000  # longer recordings repeat a sampled TILE-step one
-# The smoother keeps O(T K) messages (measured about 65 kB per step for qsrnet at B = 1, docs/performance.md):
+# The smoother keeps O(T K) messages (measured about 55 kB per step for qsrnet at B = 1, docs/performance.md):
 # longer single recordings would exhaust this machine's 24 GiB, so the length part skips them (said, not dropped).
 MAX_SMOOTH_STEPS = 200_000
 
