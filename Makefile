@@ -18,7 +18,7 @@ demo: $(STAMP)
 	OPENBLAS_NUM_THREADS=1 $(PY) -m experiments.demo
 
 test: $(STAMP)
-	OPENBLAS_NUM_THREADS=1 $(PY) -m pytest -n 2 --dist loadfile  # two workers, one test file each at a time
+	OPENBLAS_NUM_THREADS=1 $(PY) -m pytest
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .

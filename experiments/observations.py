@@ -25,9 +25,6 @@ from __future__ import annotations
 import functools
 import hashlib
 import json
-import os
-import shutil
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -150,21 +147,15 @@ def observe_video(folder, source: str, cache_dir, samples: int = 256) -> Path:
     recorder = ObjectRecorder(views, pairs, samples=samples)
     segmenter = _segmenter() if source == "segmenter" else None
     metrics = perceive_video(folder, pairs, segmenter, views=views, observer=recorder)
-    cache.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(dir=cache.parent, prefix=f".{cache.name}.", suffix=".partial"))
-    try:
+    from qsr_kinematics.outputs import atomic_folder
+
+    with atomic_folder(cache) as tmp:  # a stale cache of an earlier rendering is replaced whole
         metrics.to_parquet(tmp / "metrics.parquet", index=False)
         recorder.table().to_parquet(tmp / "objects.parquet", index=False)
         write_points(tmp / "points.npz", recorder.points())
         meta = {"source": source, "source_key": cache.parent.name, "video": str(folder), "samples": samples,
                 "frames": int(metrics["frame"].nunique()), "fingerprint": video_fingerprint(folder)}
         (tmp / "meta.json").write_text(json.dumps(meta, indent=1))
-        if cache.exists():  # a stale cache of an earlier rendering
-            shutil.rmtree(cache)
-        os.replace(tmp, cache)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return cache
 
 
