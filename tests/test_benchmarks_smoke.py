@@ -22,6 +22,7 @@ TIMES = {
     "qsrlib_speed.py": ["vectorised_s", "loop_s", "ratio", "min_ratio", "strings_ratio"],
     "qsrlib_cli.py": ["slowest_s"],
     "startup.py": [],
+    "scaling.py": [],  # its parts and its dense peer: tests/test_scaling_smoke.py
     "perception.py": ["segmentation_fps", "segmentation_ms_per_frame", "metrics_fps", "metrics_ms_per_frame"],
     "segmenter.py": [f"{name}_{unit}" for name in ("class_logits_decode", "class_logits_floor", "yolo_seg_decode",
                                                    "simkitchen_decode", "simkitchen_class_maps", "onnxruntime",
