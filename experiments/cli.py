@@ -8,10 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
-
-from qsr_kinematics.errors import QSRKError
 
 TABLE_NAMES = ("table2", "table3", "table4", "observations")  # tables.TABLES (not imported here: pandas)
 
@@ -55,24 +52,11 @@ def run(args) -> int:
     rows = None if args.estimators is None else [r.strip() for r in args.estimators]
     out = Path(args.out) if args.out else Path("out/experiments") / args.table
     result = run_table(args.table, out, videos=args.videos, folds=args.folds, seed=args.seed, jobs=args.jobs,
-                       scheduler=args.scheduler, cache=args.cache, data=args.data, rows=rows, duration=args.duration, fps=args.fps,
-                       width=args.width, height=args.height, progress=not args.no_progress)
+                       scheduler=args.scheduler, cache=args.cache, data=args.data, rows=rows,
+                       duration=args.duration, fps=args.fps, width=args.width, height=args.height,
+                       progress=not args.no_progress)
     print(result["text"])
     print("wall seconds per stage: " + json.dumps(result["timings"]))
     print(f"-> {result['out']}")
     return 0
 
-
-def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m experiments.cli")
-    register(parser.add_subparsers(dest="command", required=True))
-    args = parser.parse_args(argv)
-    try:
-        return args.func(args)
-    except QSRKError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -19,6 +19,8 @@ import numpy as np
 import pandas as pd
 from matplotlib.figure import Figure
 
+from experiments.estimators.tracks import check_columns
+from experiments.protocol import PREDICTION_TABLE_COLUMNS
 from perception.pairs import PAPER_PAIRS
 from qsr_kinematics.calculi import QDC_LABELS, QTC27, RCC5
 from qsr_kinematics.errors import QSRKError
@@ -28,18 +30,11 @@ CALCULI = ("rcc", "qtc", "qdc")
 TITLES = {"rcc": "RCC-5", "qtc": "QTC", "qdc": "QDC"}
 LABELS = {"rcc": RCC5, "qtc": QTC27, "qdc": QDC_LABELS}
 NONE = "(none)"   # the confusion column of steps without a prediction (an object unseen)
-PREDICTION_COLUMNS = ("estimator", "mode", "fold", "sequence", "frame", "subject", "object", *CALCULI,
-                      *(f"{c}_true" for c in CALCULI), "both_seen")
+PREDICTION_COLUMNS = PREDICTION_TABLE_COLUMNS  # what the harness writes as predictions.parquet
 
 
 def check_predictions(predictions: pd.DataFrame) -> pd.DataFrame:
-    if not isinstance(predictions, pd.DataFrame):
-        raise QSRKError(f"predictions: expected a table (DataFrame), got {type(predictions).__name__}")
-    missing = [c for c in PREDICTION_COLUMNS if c not in predictions.columns]
-    if missing:
-        raise QSRKError(f"predictions: missing column {missing[0]!r} (expected {list(PREDICTION_COLUMNS)}; have "
-                        f"{list(predictions.columns)})")
-    return predictions
+    return check_columns(predictions, PREDICTION_COLUMNS, "predictions")
 
 
 def _filtered(predictions: pd.DataFrame, mode: str = "filter") -> pd.DataFrame:
