@@ -1,7 +1,7 @@
 """The `experiment` command: the paper's Tables II-IV (experiments/tables.py).
 
-qsrk experiment table2|table3|table4|observations [--videos N] [--folds K] [--seed S] [--out DIR] [--jobs J]
-    [--scheduler local|ADDRESS] [--cache DIR] [--data DIR] [--estimators NAME ...] [--duration SEC] [--fps HZ] [--width W] [--height H] [--no-progress]
+qsrk experiment table2|table3|table4|observations|cameras|framerate|noise [--videos N] [--folds K] [--seed S] [--out DIR] [--jobs J]
+    [--scheduler local|ADDRESS] [--cache DIR] [--data DIR] [--estimators NAME ...] [--duration SEC] [--fps HZ] [--width W] [--height H] [--cameras 1|2] [--depth-noise X] [--no-progress]
 """
 
 from __future__ import annotations
@@ -10,7 +10,8 @@ import argparse
 import json
 from pathlib import Path
 
-TABLE_NAMES = ("table2", "table3", "table4", "observations")  # tables.TABLES (not imported here: pandas)
+TABLE_NAMES = ("table2", "table3", "table4", "observations", "cameras", "framerate", "noise")  # tables.TABLES
+# (not imported here: pandas)
 
 
 def register(subparsers) -> argparse.ArgumentParser:
@@ -22,7 +23,9 @@ def register(subparsers) -> argparse.ArgumentParser:
                                           "seen / unseen split (experiments/tables.py).")
     p.add_argument("table", choices=TABLE_NAMES, help="table2 (set A), table3 (train A, test B), table4 "
                                                       "(QSRNet vs the comparison model), observations (QSRNet's "
-                                                      "observation models)")
+                                                      "observation models); beyond the paper, sweeps over the "
+                                                      "rendering: cameras (1 vs 2), framerate (2/4/8/15 Hz), "
+                                                      "noise (0.5x-4x depth noise)")
     p.add_argument("--videos", type=int, default=20, help="videos per object set (default 20)")
     p.add_argument("--folds", type=int, default=5, help="folds over videos (default 5)")
     p.add_argument("--seed", type=int, default=0, help="seed of the videos and of the folds (default 0; the "
@@ -40,6 +43,10 @@ def register(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--fps", type=float, default=4.0, help="frame rate in Hz (default 4, the paper's)")
     p.add_argument("--width", type=int, default=640, help="image width (default 640)")
     p.add_argument("--height", type=int, default=480, help="image height (default 480)")
+    p.add_argument("--cameras", type=int, default=1, help="calibrated cameras per video, 1 or 2 (default 1; the "
+                                                          "cameras table sweeps it)")
+    p.add_argument("--depth-noise", type=float, default=1.0, help="factor on the depth sensor's noise sigma "
+                                                                  "(default 1; the noise table sweeps it)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars (on stderr)")
     p.set_defaults(func=run)
     return p
@@ -54,7 +61,7 @@ def run(args) -> int:
     result = run_table(args.table, out, videos=args.videos, folds=args.folds, seed=args.seed, jobs=args.jobs,
                        scheduler=args.scheduler, cache=args.cache, data=args.data, rows=rows,
                        duration=args.duration, fps=args.fps, width=args.width, height=args.height,
-                       progress=not args.no_progress)
+                       cameras=args.cameras, depth_noise=args.depth_noise, progress=not args.no_progress)
     print(result["text"])
     print("wall seconds per stage: " + json.dumps(result["timings"]))
     print(f"-> {result['out']}")

@@ -240,3 +240,45 @@ def kinematic_cpt(model, path: str | os.PathLike) -> pd.DataFrame:
     fig.colorbar(im, ax=axes, shrink=0.7, label="probability")
     _save(fig, path)
     return table
+
+
+def sweep_accuracy(summary: pd.DataFrame, title: str, path: str | os.PathLike) -> dict[str, pd.DataFrame]:
+    """A sweep's accuracies against its conditions, one panel per calculus: per estimator (filtered) a line
+    over all steps and a dashed one over the steps where both objects are seen, and the seen share in a fourth
+    panel. summary: experiments.tables' sweep summary (condition, estimator, mode, subset, share, rcc, qtc, qdc).
+    Returns calculus -> accuracy [conditions x estimators] of all steps, and "seen_share" [conditions]."""
+    check_columns(summary, ("condition", "estimator", "mode", "subset", "share", *CALCULI), "summary")
+    rows = summary[summary["mode"] == "filter"]
+    conditions = list(dict.fromkeys(rows["condition"]))
+    estimators = list(dict.fromkeys(rows["estimator"]))
+
+    def table(subset, column):
+        part = rows[rows["subset"] == subset]
+        return part.pivot(index="condition", columns="estimator", values=column).reindex(
+            index=conditions, columns=estimators)
+
+    fig = Figure(figsize=(15, 3.8), layout="constrained")
+    axes = fig.subplots(1, 4)
+    x = np.arange(len(conditions))
+    out = {}
+    for ax, c in zip(axes, CALCULI, strict=False):
+        every, seen = table("all", c), table("seen", c)
+        for i, est in enumerate(estimators):
+            colour = f"C{i}"
+            ax.plot(x, every[est], "o-", color=colour, label=est)
+            ax.plot(x, seen[est], "s--", color=colour, alpha=0.6, label=f"{est} (seen)")
+        ax.set_title(TITLES[c])
+        ax.set_xticks(x, conditions)
+        ax.set_ylabel("accuracy (%)")
+        ax.grid(alpha=0.3)
+        out[c] = every
+    share = table("seen", "share").iloc[:, 0] * 100
+    axes[3].bar(x, share, color="0.6")
+    axes[3].set_xticks(x, conditions)
+    axes[3].set_ylim(0, 100)
+    axes[3].set_title("steps with both objects seen (%)")
+    axes[0].legend(fontsize=7, loc="lower left")
+    fig.suptitle(title + " (solid: all steps; dashed: both objects seen)")
+    _save(fig, path)
+    out["seen_share"] = share
+    return out

@@ -7,7 +7,7 @@ One pass with a `perception.objects.ObjectRecorder` yields both the metric table
 and the per-object boxes, rectangles and points (what the box and mesh baselines read), so the three tables
 share one perception of each video. Layout:
 
-  <cache_dir>/<source key>/<video name>/
+  <cache_dir>/<source key>/<set folder>/<video name>/
       metrics.parquet   the perceive_video table (exact labels, since_seen_* columns included)
       objects.parquet   ObjectRecorder.table()
       points.npz        ObjectRecorder.points() flat: points [N, 3] float32, frame [K], object [K], start [K + 1]
@@ -15,9 +15,10 @@ share one perception of each video. Layout:
       meta.json         source, model, samples and the fingerprint of the video folder it was made from
 
 The source key is "true-masks", or "segmenter-<first 10 hex digits of the model file's SHA-256>" so that another
-model gets another cache. A cache folder is written under a temporary name and renamed into place when complete:
-an interrupted run leaves no half cache. A cache whose fingerprint (a hash of the video's camera.json,
-objects.json and tracks.parquet) no longer matches its video folder is made again.
+model gets another cache; the set folder is the video folder's parent's name (experiments.videos names it by
+every rendering parameter), so one video rendered at two rates, noise levels or camera counts has two caches. A cache folder is written under a temporary name and renamed into place when complete:
+an interrupted run leaves no half cache. A cache whose fingerprint (a hash of the video's camera.json
+files, objects.json and tracks.parquet) no longer matches its video folder is made again.
 """
 
 from __future__ import annotations
@@ -35,7 +36,7 @@ from qsr_kinematics.errors import QSRKError
 
 SOURCES = ("segmenter", "true-masks")
 CACHE_FILES = ("metrics.parquet", "objects.parquet", "points.npz", "meta.json")
-FINGERPRINT_FILES = ("camera.json", "objects.json", "tracks.parquet")
+FINGERPRINT_FILES = ("objects.json", "tracks.parquet")  # after the camera.json files
 
 
 @dataclass(frozen=True)
@@ -84,9 +85,13 @@ def source_key(source: str) -> str:
 
 
 def video_fingerprint(folder: Path) -> str:
-    """A hash of the files that define what perception of the video folder means (camera, objects, truth)."""
+    """A hash of the files that define what perception of the video folder means (cameras, objects, truth):
+    camera.json, or cam*/camera.json of a multi-camera folder, then FINGERPRINT_FILES."""
+    folder = Path(folder)
+    cameras = (["camera.json"] if (folder / "camera.json").is_file()
+               else sorted(p.relative_to(folder).as_posix() for p in folder.glob("*/camera.json")))
     h = hashlib.sha256()
-    for name in FINGERPRINT_FILES:
+    for name in (*(cameras or ["camera.json"]), *FINGERPRINT_FILES):
         p = Path(folder) / name
         h.update(name.encode())
         h.update(file_hash(p).encode() if p.is_file() else b"-")
@@ -94,7 +99,8 @@ def video_fingerprint(folder: Path) -> str:
 
 
 def cache_folder(folder, source: str, cache_dir) -> Path:
-    return Path(cache_dir) / source_key(source) / Path(folder).name
+    folder = Path(folder).absolute()
+    return Path(cache_dir) / source_key(source) / folder.parent.name / folder.name
 
 
 def _cache_valid(cache: Path, folder: Path) -> bool:

@@ -4,11 +4,15 @@
   table3  new shapes: fold i trains on set A's training videos of fold i, tests on every set-B video
   table4  set A, k-fold: QSRNet against the comparison model (independent HMMs)
   observations  set A, k-fold: QSRNet's one joint Gaussian against factored and calculi observation models
+  cameras / framerate / noise   beyond the paper, set A, k-fold, once per rendering condition: one camera against
+                 two calibrated cameras (the paper's multi-camera remark), 2 / 4 / 8 / 15 Hz, and 0.5x / 1x / 2x / 4x
+                 the depth sensor's noise (the same scripts and folds under every condition)
 
 Files under the output folder:
   table.md             the paper's layout (estimator | RCC | QTC | QDC, mean ± spread over folds), smoothed rows
                        beside the filtered ones, and the visibility split
-  table.csv            estimator,rcc,qtc,qdc: mean accuracy (percent) over folds, filtered
+  table.csv            estimator,rcc,qtc,qdc: mean accuracy (percent) over folds, filtered (a sweep's tables
+                       start with a condition column: condition,estimator,rcc,qtc,qdc; so do its other csv files)
   table_smoothed.csv   the same for the estimators with a temporal model, smoothed
   visibility.csv       estimator, subset (all / seen / unseen), share, rcc, qtc, qdc (filtered)
   folds.csv            every fold's scores (estimator, mode, fold, subset, share, rcc, qtc, qdc)
@@ -16,6 +20,7 @@ Files under the output folder:
   qsrnet_fold0.npz     the QSRNet model fitted on fold 0 (qsr_kinematics.model_io)
   timings.json         wall seconds per stage (render, perceive per source, fit and predict per estimator)
   *.png                the figures (experiments.figures): pair_accuracy, confusion, marginals, kinematic_cpt
+                       (a sweep: sweep.png, accuracy against the condition, and the figures of its first condition)
 """
 
 from __future__ import annotations
@@ -42,11 +47,26 @@ FULL_ROWS = ("QSRNet", "Mesh model", "2-D bounding box", "QSRlib", "Thresholds",
 
 
 @dataclass(frozen=True)
+class Condition:
+    """One rendering condition of a sweep: its label in the tables and the rendering parameters it sets."""
+
+    label: str
+    render: dict
+
+
+@dataclass(frozen=True)
 class TableSpec:
     title: str
     train_set: str
     test_set: str | None   # None: k-fold within the training set
     rows: tuple[str, ...]
+    conditions: tuple[Condition, ...] = ()  # a sweep: the whole protocol once per condition
+    swept: str | None = None                # the rendering parameter the conditions set (its flag must be left)
+
+
+# The rows of the sweeps: the point-cloud estimators that every condition changes (the box and mesh baselines
+# read the first camera only; add them with --estimators), with the segmenter and with the true masks.
+SWEEP_ROWS = ("QSRNet", "Thresholds", "Hold last", "QSRNet, true masks")
 
 
 TABLES = {
@@ -58,7 +78,14 @@ TABLES = {
     "observations": TableSpec("Observation models: the joint Gaussian against factored and calculi observations",
                               "A", None, ("QSRNet", "QSRNet, factored observations", "QSRNet, calculi observations",
                                           "Thresholds")),
+    "cameras": TableSpec("Occlusion: one camera against two calibrated cameras", "A", None, SWEEP_ROWS,
+                         (Condition("1 camera", {"cameras": 1}), Condition("2 cameras", {"cameras": 2})), "cameras"),
+    "framerate": TableSpec("Frame rate", "A", None, SWEEP_ROWS,
+                           tuple(Condition(f"{f} Hz", {"fps": float(f)}) for f in (2, 4, 8, 15)), "fps"),
+    "noise": TableSpec("Depth noise (a factor on the sensor's sigma, 1 mm + 1.5 mm z^2)", "A", None, SWEEP_ROWS,
+                       tuple(Condition(f"{x:g}x", {"depth_noise": x}) for x in (0.5, 1.0, 2.0, 4.0)), "depth_noise"),
 }
+SWEPT_FLAGS = {"cameras": "--cameras", "fps": "--fps", "depth_noise": "--depth-noise"}
 OUTPUT_FILES = {"table.csv": "table", "table_smoothed.csv": "table", "visibility.csv": "table",
                 "folds.csv": "table", "predictions.parquet": "table", "qsrnet_fold0.npz": "model"}
 SMOOTHED = " (smoothed)"
@@ -79,10 +106,15 @@ def _write_csv(df: pd.DataFrame, path: Path) -> None:
         df.to_csv(tmp, index=False, float_format="%.4f")
 
 
+def _lead(summary: pd.DataFrame) -> list[str]:
+    """The columns before estimator: ["condition"] in a sweep's tables, else none."""
+    return ["condition"] if "condition" in summary.columns else []
+
+
 def accuracy_rows(summary: pd.DataFrame, mode: str, suffix: str = "") -> pd.DataFrame:
-    """estimator, rcc, qtc, qdc (+ _std) of one mode's "all" rows, in the summary's estimator order."""
+    """[condition,] estimator, rcc, qtc, qdc (+ _std) of one mode's "all" rows, in the summary's order."""
     rows = summary[(summary["mode"] == mode) & (summary["subset"] == "all")]
-    out = rows[["estimator", *LABELS, *(f"{c}_std" for c in LABELS)]].copy()
+    out = rows[[*_lead(summary), "estimator", *LABELS, *(f"{c}_std" for c in LABELS)]].copy()
     out["estimator"] = out["estimator"] + suffix
     return out.reset_index(drop=True)
 
@@ -94,18 +126,25 @@ def _cell(mean: float, std: float) -> str:
 
 
 def markdown(title: str, caption: str, summary: pd.DataFrame) -> str:
-    """table.md: the accuracies (filtered rows, each followed by its smoothed row), then the visibility split."""
+    """table.md: the accuracies (filtered rows, each followed by its smoothed row), then the visibility split;
+    a sweep's summary (with a condition column) gets a Condition column in both."""
+    lead = _lead(summary)
+    head = "".join(f"{c.capitalize()} | " for c in lead)
+    bar = "---|" * len(lead)
     filtered, smoothed = accuracy_rows(summary, "filter"), accuracy_rows(summary, "smooth", SMOOTHED)
-    lines = [f"# {title}", "", caption, "", "| Estimator | RCC | QTC | QDC |", "|---|---|---|---|"]
+    lines = [f"# {title}", "", caption, "", f"| {head}Estimator | RCC | QTC | QDC |", f"|{bar}---|---|---|---|"]
     for _, row in filtered.iterrows():
-        for r in (row, *[s for _, s in smoothed.iterrows() if s["estimator"] == row["estimator"] + SMOOTHED]):
-            lines.append(f"| {r['estimator']} | " + " | ".join(_cell(r[c], r[f"{c}_std"]) for c in LABELS) + " |")
+        twins = [s for _, s in smoothed.iterrows() if s["estimator"] == row["estimator"] + SMOOTHED
+                 and all(s[c] == row[c] for c in lead)]
+        for r in (row, *twins):
+            lines.append("| " + "".join(f"{r[c]} | " for c in lead) + f"{r['estimator']} | "
+                         + " | ".join(_cell(r[c], r[f"{c}_std"]) for c in LABELS) + " |")
     lines += ["", "Steps where both objects of the pair are seen, and the others (filtered):", "",
-              "| Estimator | steps | share | RCC | QTC | QDC |", "|---|---|---|---|---|---|"]
+              f"| {head}Estimator | steps | share | RCC | QTC | QDC |", f"|{bar}---|---|---|---|---|---|"]
     vis = summary[summary["mode"] == "filter"]
     for _, r in vis.iterrows():
-        lines.append(f"| {r['estimator']} | {r['subset']} | {100 * r['share']:.1f} % | "
-                     + " | ".join(_cell(r[c], r[f"{c}_std"]) for c in LABELS) + " |")
+        lines.append("| " + "".join(f"{r[c]} | " for c in lead) + f"{r['estimator']} | {r['subset']} | "
+                     f"{100 * r['share']:.1f} % | " + " | ".join(_cell(r[c], r[f"{c}_std"]) for c in LABELS) + " |")
     return "\n".join(lines) + "\n"
 
 
@@ -143,13 +182,18 @@ def check_table_args(table: str, videos: int, folds: int, jobs: int, rows: list[
         raise QSRKError(f"--estimators: expected names of {list(ESTIMATORS)}, got {rows!r}")
 
 
+RENDER_DEFAULTS = {"cameras": 1, "fps": 4.0, "depth_noise": 1.0}
+
+
 def run_table(table: str, out, videos: int = 20, folds: int = 5, seed: int = 0, jobs: int = 1, cache=None,
               data=None, rows: list[str] | None = None, duration: float = 30.0, fps: float = 4.0,
-              width: int = 640, height: int = 480, progress: bool = True, scheduler=None) -> dict:
+              width: int = 640, height: int = 480, cameras: int = 1, depth_noise: float = 1.0,
+              progress: bool = True, scheduler=None) -> dict:
     """Run one table (see the module docstring) and write its files under `out`; returns a summary dict
     (summary DataFrame, timings, paths). cache / data: the perception cache and the rendered videos (default
-    <out>/../cache and <out>/../videos, shared by the three tables); scheduler: perceive on a Dask scheduler
-    (perception.parallel.map_videos: "local" or an address) instead of `jobs` local processes."""
+    <out>/../cache and <out>/../videos, shared by the tables); scheduler: perceive on a Dask scheduler
+    (perception.parallel.map_videos: "local" or an address) instead of `jobs` local processes. A sweep sets its
+    swept parameter per condition, so that argument must be left at its default."""
     from experiments.simkitchen.dataset import check_params
 
     rows = default_rows(table) if rows is None else list(rows)
@@ -157,21 +201,86 @@ def run_table(table: str, out, videos: int = 20, folds: int = 5, seed: int = 0, 
     from perception.parallel import check_parallel
 
     check_parallel(jobs, scheduler, ("--jobs", "--scheduler"))
-    check_params(videos, seed, "A", fps, width, height, duration)
+    check_params(videos, seed, "A", fps, width, height, duration, cameras, depth_noise)
     spec = TABLES[table]
+    base = {"duration": duration, "fps": fps, "width": width, "height": height, "cameras": cameras,
+            "depth_noise": depth_noise}
+    if spec.swept is not None and base[spec.swept] != RENDER_DEFAULTS[spec.swept]:
+        raise QSRKError(f"{SWEPT_FLAGS[spec.swept]}: the {table} table sets it per condition "
+                        f"({', '.join(c.label for c in spec.conditions)}); expected the default "
+                        f"{RENDER_DEFAULTS[spec.swept]:g}, got {base[spec.swept]!r}")
     out = Path(out)
     cache = Path(cache) if cache is not None else out.parent / "cache"
     data = Path(data) if data is not None else out.parent / "videos"
     check_table_outputs(out, {"--cache": cache, "--data": data})
     estimators = [make_estimator(r) for r in rows]
-    timings: dict = {"render": {}, "perceive": {}}
     t_start = time.perf_counter()
+    runs = [(c.label, _evaluate(spec, estimators, {**base, **c.render}, videos, folds, seed, jobs, scheduler, cache,
+                                data, progress)) for c in (spec.conditions or (Condition("", {}),))]
 
+    if spec.conditions:
+        predictions = pd.concat([r["predictions"].assign(condition=label) for label, r in runs], ignore_index=True)
+        scores = pd.concat([fold_scores(r["predictions"]).assign(condition=label) for label, r in runs],
+                           ignore_index=True)
+        summary = pd.concat([summarize(fold_scores(r["predictions"])).assign(condition=label) for label, r in runs],
+                            ignore_index=True)
+        predictions, scores, summary = (df[["condition", *df.columns.drop("condition")]]
+                                        for df in (predictions, scores, summary))
+        timings = {label: r["timings"] for label, r in runs}
+        conditions = "; conditions: " + ", ".join(label for label, _ in runs)
+    else:
+        predictions, scores = runs[0][1]["predictions"], fold_scores(runs[0][1]["predictions"])
+        summary, timings, conditions = summarize(scores), runs[0][1]["timings"], ""
+    first = runs[0][1]
+    reference = first["reference"]
+    shown = {k: v for k, v in base.items() if k != spec.swept}
+    caption = (f"SimKitchen, {_split_text(spec, videos, folds)}, seed {seed}; {videos} videos of "
+               f"{shown.get('duration', duration):g} s" + (f" at {shown['fps']:g} Hz" if "fps" in shown else "")
+               + f", {width} x {height}" + (f", {cameras} camera(s)" if "cameras" in shown else "")
+               + (f", depth noise {depth_noise:g}x" if "depth_noise" in shown else "") + conditions
+               + f". Mean ± sample std over {folds} folds of the mean over pairs of per-pair accuracy; filtered "
+               f"(online) unless marked smoothed. Seen: both objects of the pair seen by the {reference} perception "
+               f"in that frame.")
+    text = markdown(spec.title, caption, summary)
+    with atomic_output(out / "predictions.parquet") as tmp:
+        predictions.to_parquet(tmp, index=False)
+    lead = _lead(summary)
+    _write_csv(scores, out / "folds.csv")
+    _write_csv(accuracy_rows(summary, "filter")[[*lead, "estimator", *LABELS]], out / "table.csv")
+    _write_csv(accuracy_rows(summary, "smooth", SMOOTHED)[[*lead, "estimator", *LABELS]], out / "table_smoothed.csv")
+    vis = summary[summary["mode"] == "filter"][[*lead, "estimator", "subset", "share", *LABELS]]
+    _write_csv(vis, out / "visibility.csv")
+    if "QSRNet" in first["fitted0"]:
+        from qsr_kinematics.model_io import save_model
+
+        save_model(first["fitted0"]["QSRNet"], out / "qsrnet_fold0.npz")
+    with atomic_output(out / "table.md") as tmp:
+        tmp.write_text(text)
+    figures = _figures(out, first["predictions"], first["fitted0"].get("QSRNet"), first["perceived"], first["splits"])
+    if spec.conditions:
+        from experiments.figures import sweep_accuracy
+
+        sweep_accuracy(summary, spec.title, out / "sweep.png")
+        figures.append(str(out / "sweep.png"))
+    timings["total"] = time.perf_counter() - t_start
+    timings = _rounded(timings)
+    with atomic_output(out / "timings.json") as tmp:
+        tmp.write_text(json.dumps(timings, indent=1))
+    return {"summary": summary, "text": text, "timings": timings, "figures": figures, "out": str(out),
+            "reference": reference, "splits": first["splits"]}
+
+
+def _evaluate(spec: TableSpec, estimators, render: dict, videos: int, folds: int, seed: int, jobs: int, scheduler,
+              cache: Path, data: Path, progress: bool) -> dict:
+    """The protocol under one rendering: render the sets (experiments.videos), perceive them (cached), run the
+    folds. Returns predictions, fitted0 ({estimator: fitted on fold 0}), perceived (the reference perception's
+    {name: VideoData}), splits, reference and timings (render, perceive, fit, predict; seconds)."""
+    timings: dict = {"render": {}, "perceive": {}}
     sets = {}
     for object_set in dict.fromkeys([spec.train_set] + ([spec.test_set] if spec.test_set else [])):
         t0 = time.perf_counter()
-        sets[object_set] = ensure_videos(data, object_set, videos, seed=seed, duration=duration, fps=fps,
-                                         width=width, height=height, progress=progress, workers=jobs)
+        sets[object_set] = ensure_videos(data, object_set, videos, seed=seed, progress=progress, workers=jobs,
+                                         **render)
         timings["render"][object_set] = time.perf_counter() - t0
     folders = [f for fs in sets.values() for f in fs]
 
@@ -190,34 +299,8 @@ def run_table(table: str, out, videos: int = 20, folds: int = 5, seed: int = 0, 
         splits = [(train, test_names) for train, _ in splits]
     predictions, fitted0, seconds = run_folds(estimators, splits, lambda s, n: perceived[s][n], reference, progress)
     timings.update(seconds)
-
-    scores = fold_scores(predictions)
-    summary = summarize(scores)
-    caption = (f"SimKitchen, {_split_text(spec, videos, folds)}, seed {seed}; {videos} videos of {duration:g} s at "
-               f"{fps:g} Hz, {width} x {height}. Mean ± sample std over {folds} folds of the mean over pairs of "
-               f"per-pair accuracy; filtered (online) unless marked smoothed. Seen: both objects of the pair seen "
-               f"by the {reference} perception in that frame.")
-    text = markdown(spec.title, caption, summary)
-    with atomic_output(out / "predictions.parquet") as tmp:
-        predictions.to_parquet(tmp, index=False)
-    _write_csv(scores, out / "folds.csv")
-    _write_csv(accuracy_rows(summary, "filter")[["estimator", *LABELS]], out / "table.csv")
-    _write_csv(accuracy_rows(summary, "smooth", SMOOTHED)[["estimator", *LABELS]], out / "table_smoothed.csv")
-    vis = summary[summary["mode"] == "filter"][["estimator", "subset", "share", *LABELS]]
-    _write_csv(vis, out / "visibility.csv")
-    if "QSRNet" in fitted0:
-        from qsr_kinematics.model_io import save_model
-
-        save_model(fitted0["QSRNet"], out / "qsrnet_fold0.npz")
-    with atomic_output(out / "table.md") as tmp:
-        tmp.write_text(text)
-    figures = _figures(out, predictions, fitted0.get("QSRNet"), perceived[reference], splits)
-    timings["total"] = time.perf_counter() - t_start
-    timings = _rounded(timings)
-    with atomic_output(out / "timings.json") as tmp:
-        tmp.write_text(json.dumps(timings, indent=1))
-    return {"summary": summary, "text": text, "timings": timings, "figures": figures, "out": str(out),
-            "reference": reference, "splits": splits}
+    return {"predictions": predictions, "fitted0": fitted0, "perceived": perceived[reference], "splits": splits,
+            "reference": reference, "timings": timings}
 
 
 def _split_text(spec: TableSpec, videos: int, folds: int) -> str:

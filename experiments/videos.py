@@ -16,12 +16,20 @@ from pathlib import Path
 from qsr_kinematics.errors import QSRKError
 
 # The dataset.json fields that must agree with the request for a rendered set to be reused.
-RENDER_FIELDS = ("object_set", "seed", "fps", "width", "height", "duration")
+RENDER_FIELDS = ("object_set", "seed", "fps", "width", "height", "duration", "cameras", "depth_noise")
+DEFAULTS = {"cameras": 1, "depth_noise": 1.0}  # of sets rendered before these fields existed
 
 
-def set_folder_name(object_set: str, seed: int, duration: float, fps: float, width: int, height: int) -> str:
-    """e.g. 'A_s0_640x480_4hz_30s': one folder per set and rendering parameters."""
-    return f"{object_set}_s{seed}_{width}x{height}_{fps:g}hz_{duration:g}s"
+def set_folder_name(object_set: str, seed: int, duration: float, fps: float, width: int, height: int,
+                    cameras: int = 1, depth_noise: float = 1.0) -> str:
+    """e.g. 'A_s0_640x480_4hz_30s', 'A_s0_640x480_4hz_30s_2cam', 'A_s0_640x480_4hz_30s_noise2x': one folder per
+    set and rendering parameters (the default camera count and noise leave the name as it was)."""
+    name = f"{object_set}_s{seed}_{width}x{height}_{fps:g}hz_{duration:g}s"
+    if cameras != 1:
+        name += f"_{cameras}cam"
+    if depth_noise != 1.0:
+        name += f"_noise{depth_noise:g}x"
+    return name
 
 
 def _reusable(folder: Path, wanted: dict, videos: int) -> bool:
@@ -32,26 +40,28 @@ def _reusable(folder: Path, wanted: dict, videos: int) -> bool:
         return False
     summary = json.loads(summary_path.read_text())
     for field in RENDER_FIELDS:
-        if summary.get(field) != wanted[field]:
+        found = summary.get(field, DEFAULTS.get(field))
+        if found != wanted[field]:
             raise QSRKError(f"{summary_path}: {field}: expected {wanted[field]!r} for this video set, got "
-                            f"{summary.get(field)!r}; remove the folder or choose another data folder")
+                            f"{found!r}; remove the folder or choose another data folder")
     return int(summary.get("videos", 0)) >= videos
 
 
 def ensure_videos(root, object_set: str, videos: int, seed: int = 0, duration: float = 30.0, fps: float = 4.0,
-                  width: int = 640, height: int = 480, progress: bool = True, workers: int | None = None
-                  ) -> list[Path]:
+                  width: int = 640, height: int = 480, cameras: int = 1, depth_noise: float = 1.0,
+                  progress: bool = True, workers: int | None = None) -> list[Path]:
     """The folders of videos 0..videos-1 of one SimKitchen set under root (see the module docstring), rendered
     by `experiments.simkitchen.generate_dataset` unless a finished rendering of at least that many videos with
     these parameters is there. Video i does not depend on how many are rendered (its own seed sequence), so a
     larger set extends a smaller one. workers: rendering processes (None = all cores)."""
     from experiments.simkitchen.dataset import check_params, generate_dataset, video_name
 
-    check_params(videos, seed, object_set, fps, width, height, duration)
-    folder = Path(root) / set_folder_name(object_set, seed, duration, fps, width, height)
+    check_params(videos, seed, object_set, fps, width, height, duration, cameras, depth_noise)
+    folder = Path(root) / set_folder_name(object_set, seed, duration, fps, width, height, cameras, depth_noise)
     wanted = {"object_set": object_set, "seed": seed, "fps": float(fps), "width": width, "height": height,
-              "duration": float(duration)}
+              "duration": float(duration), "cameras": cameras, "depth_noise": float(depth_noise)}
     if not _reusable(folder, wanted, videos):
         generate_dataset(folder, videos=videos, seed=seed, object_set=object_set, fps=fps, width=width,
-                         height=height, duration=duration, progress=progress, workers=workers)
+                         height=height, duration=duration, cameras=cameras, depth_noise=depth_noise,
+                         progress=progress, workers=workers)
     return [folder / video_name(object_set, seed, i) for i in range(videos)]

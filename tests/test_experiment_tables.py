@@ -248,7 +248,9 @@ def test_points_round_trip_an_interrupted_cache_leaves_nothing_and_a_pool_agrees
     monkeypatch.setattr(observations, "write_points", broken)
     with pytest.raises(KeyboardInterrupt):
         observe_video(video, "true-masks", tmp_path / "cache")
-    assert list((tmp_path / "cache" / "true-masks").iterdir()) == []  # no half cache, no temporary folder
+    # no half cache, no temporary folder: the set's folder under the source key is empty
+    assert [p.name for p in (tmp_path / "cache" / "true-masks").iterdir()] == ["v"]
+    assert list((tmp_path / "cache" / "true-masks" / "v").iterdir()) == []
     monkeypatch.undo()
     cache = observe_video(video, "true-masks", tmp_path / "cache")
     assert sorted(p.name for p in cache.iterdir()) == ["meta.json", "metrics.parquet", "objects.parquet", "points.npz"]

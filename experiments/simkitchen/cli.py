@@ -1,5 +1,5 @@
 """The `simulate` command: `qsrk simulate --out DIR --videos N --seed S --object-set A|B --fps F
-[--width W --height H] [--duration SEC] [--workers K] [--no-progress]`.
+[--width W --height H] [--duration SEC] [--cameras 1|2] [--depth-noise X] [--workers K] [--no-progress]`.
 
 The main CLI calls register(subparsers); `python -m experiments.simkitchen.cli simulate ...` runs it alone.
 """
@@ -26,6 +26,10 @@ def register(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--width", type=int, default=640, help="image width (default 640)")
     p.add_argument("--height", type=int, default=480, help="image height (default 480)")
     p.add_argument("--duration", type=float, default=30.0, help="seconds per video (default 30)")
+    p.add_argument("--cameras", type=int, default=1, help="calibrated cameras per video, 1 or 2 (default 1; 2 writes "
+                                                          "cam0/ and cam1/ per video)")
+    p.add_argument("--depth-noise", type=float, default=1.0, help="factor on the depth sensor's noise sigma "
+                                                                  "(default 1)")
     p.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
@@ -38,7 +42,7 @@ def run(args) -> int:
 
     summary = generate_dataset(args.out, videos=args.videos, seed=args.seed, object_set=args.object_set,
                                fps=args.fps, width=args.width, height=args.height, duration=args.duration,
-                               progress=not args.no_progress, workers=args.workers)
+                               cameras=args.cameras, depth_noise=args.depth_noise, progress=not args.no_progress, workers=args.workers)
     summary.pop("names", None)
     print(json.dumps(summary))
     return 0

@@ -11,6 +11,9 @@
   <video>/activities.json          the activity script (start / end times)
   <video>/poses.parquet            exact per-frame poses and centroids, visible pixel counts
   <video>/tracks.parquet           this video's tracks
+With cameras = 2, rgb/, depth/, masks/ and camera.json are in <video>/cam0/ and <video>/cam1/ instead (the
+multi-camera layout perception reads, docs/perception.md); cam0 is the one-camera video's front camera, frame for
+frame the same images. poses.parquet's pixels then count both cameras' masks and in_view is "in either view".
 Video i is generated from SeedSequence(seed, spawn_key=(i,)): the same whatever the number of videos or workers.
 """
 
@@ -40,7 +43,8 @@ LABEL_SETS = {"rcc": RCC5, "qtc": QTC27, "qdc": QDC_LABELS}
 PNG = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_SUB]  # fast, ~same size as default
 
 
-def check_params(videos=20, seed=0, object_set="A", fps=4.0, width=640, height=480, duration=30.0) -> None:
+def check_params(videos=20, seed=0, object_set="A", fps=4.0, width=640, height=480, duration=30.0, cameras=1,
+                 depth_noise=1.0) -> None:
     """Raise QSRKError naming the field, the expected and the actual value."""
     def is_int(v):
         return isinstance(v, (int, np.integer)) and not isinstance(v, bool)
@@ -60,6 +64,10 @@ def check_params(videos=20, seed=0, object_set="A", fps=4.0, width=640, height=4
         raise QSRKError(f"duration: expected seconds > 0, got {duration!r}")
     if int(round(duration * fps)) < 2:
         raise QSRKError(f"duration * fps: expected at least 2 frames, got {duration} s * {fps} Hz")
+    if not is_int(cameras) or not 1 <= cameras <= len(S.CAMERA_POSES):
+        raise QSRKError(f"cameras: expected an integer in [1, {len(S.CAMERA_POSES)}], got {cameras!r}")
+    if not isinstance(depth_noise, (int, float)) or not math.isfinite(depth_noise) or depth_noise < 0:
+        raise QSRKError(f"depth_noise: expected a factor >= 0 on the sensor's depth noise, got {depth_noise!r}")
 
 
 def video_name(object_set: str, seed: int, index: int) -> str:
@@ -71,6 +79,12 @@ def video_rngs(seed: int, index: int) -> tuple[np.random.Generator, np.random.Ge
     ss = np.random.SeedSequence(seed, spawn_key=(index,))
     a, b = ss.spawn(2)
     return np.random.default_rng(a), np.random.default_rng(b)
+
+
+def sensor_rng(seed: int, index: int, camera: int) -> np.random.Generator:
+    """The rendering rng of camera `camera` >= 1 of video `index` (camera 0's is video_rngs' second): its own
+    stream, so adding a camera leaves the first camera's images as they were."""
+    return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(index,)).spawn(2 + camera)[1 + camera])
 
 
 def simulate_video(seed: int, index: int, object_set: str = "A", fps: float = 4.0, duration: float = 30.0):
@@ -128,36 +142,46 @@ def _in_view(cen: np.ndarray, cam: S.Camera) -> np.ndarray:
 
 
 def generate_video(out_dir, index: int, seed: int = 0, object_set: str = "A", fps: float = 4.0, width: int = 640,
-                   height: int = 480, duration: float = 30.0, progress=None) -> dict:
+                   height: int = 480, duration: float = 30.0, cameras: int = 1, depth_noise: float = 1.0,
+                   progress=None) -> dict:
     """Render and write one video; returns {"name", "frames", "tracks" (DataFrame)}.
 
-    progress: optional callable(n_frames_done) for a progress bar."""
+    cameras: 1 or 2 calibrated cameras (see the module docstring); depth_noise: a factor on the depth sensor's
+    noise sigma (1 = the default sensor). progress: optional callable(n_frames_done) for a progress bar."""
     name = video_name(object_set, seed, index)
     vdir = Path(out_dir) / name
-    for sub in ("rgb", "depth", "masks"):
-        (vdir / sub).mkdir(parents=True, exist_ok=True)
+    cam_dirs = [vdir] if cameras == 1 else [vdir / f"cam{c}" for c in range(cameras)]
+    for cdir in cam_dirs:
+        for sub in ("rgb", "depth", "masks"):
+            (cdir / sub).mkdir(parents=True, exist_ok=True)
     script, t, states = simulate_video(seed, index, object_set, fps, duration)
     _, rng_render = video_rngs(seed, index)
-    renderer = VideoRenderer(width, height, rng_render)
-    cam = renderer.cam
+    first = VideoRenderer(width, height, rng_render, depth_noise=depth_noise)
+    renderers = [first] + [VideoRenderer(width, height, sensor_rng(seed, index, c), camera=c,
+                                         look=(first.materials, first.light), depth_noise=depth_noise)
+                           for c in range(1, cameras)]
     T = len(t)
     pixels = np.zeros((T, 16), np.int64)
     for k in range(T):
-        fr = renderer.render_state(states, k, script.parts)
-        stem = f"{k:06d}.png"
-        cv2.imwrite(str(vdir / "rgb" / stem), cv2.cvtColor(fr.rgb, cv2.COLOR_RGB2BGR), PNG)
-        cv2.imwrite(str(vdir / "depth" / stem), fr.depth, PNG)
-        cv2.imwrite(str(vdir / "masks" / stem), fr.mask, PNG)
-        pixels[k] = np.bincount(fr.mask.ravel(), minlength=16)[:16]
+        for renderer, cdir in zip(renderers, cam_dirs, strict=True):
+            fr = renderer.render_state(states, k, script.parts)
+            stem = f"{k:06d}.png"
+            cv2.imwrite(str(cdir / "rgb" / stem), cv2.cvtColor(fr.rgb, cv2.COLOR_RGB2BGR), PNG)
+            cv2.imwrite(str(cdir / "depth" / stem), fr.depth, PNG)
+            cv2.imwrite(str(cdir / "masks" / stem), fr.mask, PNG)
+            pixels[k] += np.bincount(fr.mask.ravel(), minlength=16)[:16]
         if progress is not None:
             progress(1)
     tracks = tracks_table(name, states, script.parts)
     validate_tracks(tracks, label_sets=LABEL_SETS, source=name)
     write_tracks(tracks, vdir / "tracks.parquet")
-    in_view = {k: _in_view(c, cam) for k, c in centres(states, script.parts).items()}
+    in_view = {k: np.any([_in_view(c, r.cam) for r in renderers], axis=0)
+               for k, c in centres(states, script.parts).items()}
     write_tracks(_poses_table(states, script.parts, pixels, in_view), vdir / "poses.parquet")
-    cam_json = {**cam.to_dict(), "fps": float(fps), "frames": T, "duration": float(duration)}
-    (vdir / "camera.json").write_text(json.dumps(cam_json, indent=1))
+    for renderer, cdir in zip(renderers, cam_dirs, strict=True):
+        cam_json = {**renderer.cam.to_dict(), "fps": float(fps), "frames": T, "duration": float(duration),
+                    "depth_noise": float(depth_noise)}
+        (cdir / "camera.json").write_text(json.dumps(cam_json, indent=1))
     (vdir / "objects.json").write_text(json.dumps(_objects_json(object_set, script.parts), indent=1))
     (vdir / "activities.json").write_text(json.dumps([a.to_dict() for a in script.activities], indent=1))
     return {"name": name, "frames": T, "tracks": tracks}
@@ -201,13 +225,13 @@ def _run_pool(jobs: list[dict], workers: int, bar) -> list[dict]:
 
 
 def generate_dataset(out_dir, videos: int = 20, seed: int = 0, object_set: str = "A", fps: float = 4.0,
-                     width: int = 640, height: int = 480, duration: float = 30.0, progress: bool = True,
-                     workers: int | None = None) -> dict:
+                     width: int = 640, height: int = 480, duration: float = 30.0, cameras: int = 1,
+                     depth_noise: float = 1.0, progress: bool = True, workers: int | None = None) -> dict:
     """Generate `videos` videos into out_dir (see the module docstring) and return a summary dict:
     out_dir, names, frames, rows, seconds, tracks (path), and the parameters.
 
     workers: processes (None = min(cpu count, videos)); the output does not depend on it."""
-    check_params(videos, seed, object_set, fps, width, height, duration)
+    check_params(videos, seed, object_set, fps, width, height, duration, cameras, depth_noise)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     n_frames = int(round(duration * fps))
@@ -215,12 +239,14 @@ def generate_dataset(out_dir, videos: int = 20, seed: int = 0, object_set: str =
     if workers < 1:
         raise QSRKError(f"workers: expected an integer >= 1, got {workers}")
     jobs = [dict(out_dir=str(out), index=i, seed=seed, object_set=object_set, fps=float(fps), width=width,
-                 height=height, duration=float(duration)) for i in range(videos)]
+                 height=height, duration=float(duration), cameras=cameras, depth_noise=float(depth_noise))
+            for i in range(videos)]
     bar = None
     if progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=videos * n_frames, unit="frame", desc=f"simkitchen {object_set}")
+        bar = tqdm(total=videos * n_frames, unit="frame", desc=f"simkitchen {object_set}"
+                   + (f" ({cameras} cameras)" if cameras > 1 else ""))
     t0 = time.perf_counter()
     results = []
     if workers == 1:
@@ -236,7 +262,8 @@ def generate_dataset(out_dir, videos: int = 20, seed: int = 0, object_set: str =
     seconds = time.perf_counter() - t0
     summary = {"out_dir": str(out), "names": [r["name"] for r in results], "videos": videos, "seed": seed,
                "object_set": object_set, "fps": float(fps), "width": width, "height": height,
-               "duration": float(duration), "frames": int(sum(r["frames"] for r in results)), "rows": len(tracks),
+               "duration": float(duration), "cameras": cameras, "depth_noise": float(depth_noise),
+               "frames": int(sum(r["frames"] for r in results)), "rows": len(tracks),
                "tracks": str(out / "tracks.parquet"), "seconds": round(seconds, 2), "workers": workers}
     (out / "dataset.json").write_text(json.dumps(summary, indent=1))
     return summary

@@ -33,9 +33,9 @@ class Frame(NamedTuple):
 
 
 @lru_cache(maxsize=4)
-def _static(width: int, height: int) -> tuple[S.Camera, np.ndarray, Layer, list, list]:
+def _static(width: int, height: int, camera: int) -> tuple[S.Camera, np.ndarray, Layer, list, list]:
     """Camera, rays [H, W, 3] and the z-buffer of the static primitives (shared by all videos of a size)."""
-    cam = S.default_camera(width, height)
+    cam = S.camera(width, height, camera)
     rays = camera_rays(cam)
     prims = static_prims()
     layer, rects = cast(prims, cam, rays)
@@ -43,13 +43,18 @@ def _static(width: int, height: int) -> tuple[S.Camera, np.ndarray, Layer, list,
 
 
 class VideoRenderer:
-    """Renders frames of one video with its own colours, light and sensor noise (all from rng)."""
+    """Renders frames of one video with its own colours, light and sensor noise (all from rng).
 
-    def __init__(self, width: int, height: int, rng: np.random.Generator):
-        self.cam, self.rays, self.static, sprims, srects = _static(width, height)
+    camera: an index of scene.CAMERA_POSES; look: (materials, light) of the video's first camera, so that a
+    second camera sees the same scene (rng then only draws its sensor noise); depth_noise: a factor on the
+    depth sensor's noise sigma (render.depth_sigma), 1 = the default sensor."""
+
+    def __init__(self, width: int, height: int, rng: np.random.Generator, camera: int = 0, look=None,
+                 depth_noise: float = 1.0):
+        self.cam, self.rays, self.static, sprims, srects = _static(width, height, camera)
         self.rng = rng
-        self.materials = video_materials(rng)
-        self.light = video_lighting(rng)
+        self.depth_noise = depth_noise
+        self.materials, self.light = look if look is not None else (video_materials(rng), video_lighting(rng))
         H, W = height, width
         self.rgb0 = np.zeros((H, W, 3), np.float32)
         self.inst0 = np.zeros((H, W), np.uint8)
@@ -69,7 +74,7 @@ class VideoRenderer:
         gain = np.float32(self.rng.uniform(0.985, 1.015))
         img = rgb * (255.0 * gain) + self.noise[dv:dv + H, du:du + W]
         img = np.clip(img, 0, 255).astype(np.uint8)
-        depth = sensor_depth(layer.t, cosv, self.rng, self.cam.depth_scale)
+        depth = sensor_depth(layer.t, cosv, self.rng, self.cam.depth_scale, self.depth_noise)
         return Frame(img, depth, inst, layer.t)
 
     def render_state(self, states: dict, k: int, parts: dict) -> Frame:

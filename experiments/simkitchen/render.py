@@ -382,11 +382,13 @@ def depth_sigma(z) -> np.ndarray:
     return 0.001 + 0.0015 * np.asarray(z) ** 2
 
 
-def sensor_depth(t: np.ndarray, cosv: np.ndarray, rng: np.random.Generator, scale: float = 1000.0) -> np.ndarray:
-    """Noisy uint16 depth [H, W] from exact depth t [H, W] (m): Gaussian noise, dropped readings (0) out of
+def sensor_depth(t: np.ndarray, cosv: np.ndarray, rng: np.random.Generator, scale: float = 1000.0,
+                 noise: float = 1.0) -> np.ndarray:
+    """Noisy uint16 depth [H, W] from exact depth t [H, W] (m): Gaussian noise (noise x depth_sigma; the same
+    draws at every noise factor, so factors differ only in amplitude), dropped readings (0) out of
     range (0.4-5 m), at grazing angles (|cos| < 0.12), on the far side of depth edges (jump > 3 cm + 2 % z,
     p = 0.7: the Kinect's shadow band) and at random (0.2 %)."""
-    z = t + rng.standard_normal(t.shape, dtype=np.float32) * depth_sigma(t).astype(np.float32)
+    z = t + rng.standard_normal(t.shape, dtype=np.float32) * (noise * depth_sigma(t)).astype(np.float32)
     bad = ~np.isfinite(t) | (t < 0.4) | (t > 5.0) | (cosv < 0.12)
     tt = np.where(np.isfinite(t), t, 10.0)
     thr = 0.03 + 0.02 * tt

@@ -63,6 +63,10 @@ class Camera:
 
 CAMERA_EYE = (0.45, -0.95, 2.05)
 CAMERA_TARGET = (0.38, 2.05, 0.85)
+# The calibrated cameras, (eye, target) each: 0 is the front camera of every video; 1, high on the left wall,
+# is the second camera of two-camera videos (issue #10's occlusion table): the fridge door hinges on the right,
+# so it sees into the open fridge, and it sees the right hand from the side where the body hides it from 0.
+CAMERA_POSES = ((CAMERA_EYE, CAMERA_TARGET), ((-1.50, -0.60, 2.40), (0.60, 2.30, 0.90)))
 
 
 def look_at(eye, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
@@ -76,12 +80,20 @@ def look_at(eye, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
     return np.stack([x, y, z], axis=1)
 
 
-def default_camera(width: int = 640, height: int = 480) -> Camera:
-    """The static camera: 640 x 480 gives fx = fy = 525, cx = 319.5, cy = 239.5; other sizes scale fx, fy
-    with width / 640 (same field of view) and put the principal point at the image centre."""
+def camera(width: int = 640, height: int = 480, index: int = 0) -> Camera:
+    """Camera `index` of CAMERA_POSES: 640 x 480 gives fx = fy = 525, cx = 319.5, cy = 239.5; other sizes scale
+    fx, fy with width / 640 (same field of view) and put the principal point at the image centre."""
+    if not 0 <= index < len(CAMERA_POSES):
+        raise QSRKError(f"camera: expected an index in [0, {len(CAMERA_POSES) - 1}], got {index!r}")
+    eye, target = CAMERA_POSES[index]
     s = width / 640.0
     return Camera(width, height, 525.0 * s, 525.0 * s, (width - 1) / 2.0, (height - 1) / 2.0,
-                  look_at(CAMERA_EYE, CAMERA_TARGET), np.asarray(CAMERA_EYE, dtype=float))
+                  look_at(eye, target), np.asarray(eye, dtype=float))
+
+
+def default_camera(width: int = 640, height: int = 480) -> Camera:
+    """The front camera (`camera(width, height, 0)`), the only one of one-camera videos."""
+    return camera(width, height, 0)
 
 
 # --- instances ------------------------------------------------------------------------------------------------
