@@ -325,8 +325,10 @@ def _figures(out: Path, predictions: pd.DataFrame, model, videos: dict, splits) 
     from experiments import figures
 
     paths = []
+    names = list(dict.fromkeys(predictions["estimator"]))
+    shown = "QSRNet" if "QSRNet" in names else names[0]  # the confusion matrices' estimator
     for name, call in (("pair_accuracy.png", lambda p: figures.pair_accuracy_bars(predictions, p)),
-                       ("confusion.png", lambda p: figures.confusion_matrices(predictions, p))):
+                       ("confusion.png", lambda p: figures.confusion_matrices(predictions, p, shown))):
         call(out / name)
         paths.append(str(out / name))
     if model is not None:

@@ -133,6 +133,39 @@ def test_a_second_run_reuses_the_videos_and_the_perception_cache(runs):
     pd.testing.assert_frame_equal(pd.read_csv(first / "table.csv"), pd.read_csv(second / "table.csv"))
 
 
+def test_a_sweep_runs_the_protocol_per_condition_and_its_default_condition_is_the_plain_table(runs, capsys):
+    first = runs[0]
+    root = first.parent
+    out = root / "cameras"
+    rows = ["Thresholds", "Hold last"]
+    assert main(["experiment", "cameras", *TINY, "--out", str(out), "--data", str(root / "videos"),
+                 "--cache", str(root / "cache"), "--estimators", *rows]) == 0
+    capsys.readouterr()
+    table = pd.read_csv(out / "table.csv")
+    assert list(table.columns) == ["condition", "estimator", "rcc", "qtc", "qdc"]
+    assert list(table["condition"]) == ["1 camera"] * 2 + ["2 cameras"] * 2
+    # the one-camera condition is table2 on the same videos and perception cache, number for number
+    plain = pd.read_csv(first / "table.csv").set_index("estimator").loc[rows].reset_index()
+    one = table[table["condition"] == "1 camera"].drop(columns="condition").reset_index(drop=True)
+    pd.testing.assert_frame_equal(one, plain)
+    # the two-camera videos are their own set (and cache), with both cameras' folders
+    two = sorted((root / "videos").glob("A_*_2cam"))
+    assert len(two) == 1 and all((v / "cam1" / "camera.json").is_file() for v in two[0].glob("simkitchen_*"))
+    caches = {p.name for p in next((root / "cache").glob("segmenter-*")).iterdir()}
+    assert caches == {two[0].name, two[0].name.removesuffix("_2cam")}
+    vis = pd.read_csv(out / "visibility.csv")
+    for (_, _), part in vis.groupby(["condition", "estimator"]):
+        share = part.set_index("subset")["share"]
+        assert share["all"] == 1.0 and abs(share["seen"] + share["unseen"] - 1.0) < 1e-4
+    assert (out / "sweep.png").stat().st_size > 10_000
+    assert "| Condition | Estimator | RCC | QTC | QDC |" in (out / "table.md").read_text()
+    # the swept parameter's own flag is refused before any work
+    assert main(["experiment", "framerate", *TINY, "--out", str(root / "fr"), "--data", str(root / "videos"),
+                 "--cache", str(root / "cache")]) == 2
+    assert "--fps: the framerate table sets it per condition (2 Hz, 4 Hz, 8 Hz, 15 Hz)" in capsys.readouterr().err
+    assert not (root / "fr").exists()
+
+
 def test_bad_arguments_are_refused_before_any_work(tmp_path, capsys):
     args = ["experiment", "table2", "--videos", "3", "--folds", "4", "--out", str(tmp_path / "o"),
             "--data", str(tmp_path / "videos"), "--cache", str(tmp_path / "cache")]

@@ -330,3 +330,56 @@ def test_cli_simulate(tmp_path, capsys):
     with pytest.raises(QSRKError, match="object_set"):
         bad.func(bad)
     assert cli.main(["simulate", "--out", str(tmp_path / "q"), "--fps", "-1"]) == 2
+
+
+# --- a second camera and the depth-noise factor (issue #10's sweeps) -----------------------------------------
+def test_a_second_camera_leaves_the_first_as_it_was_and_perception_stitches_both(tmp_path):
+    import json
+
+    import cv2
+
+    from perception.perceive import camera_views
+
+    kw = dict(seed=2, object_set="A", fps=1.0, width=96, height=72, duration=4.0)
+    one = D.generate_video(tmp_path / "one", 0, **kw)
+    two = D.generate_video(tmp_path / "two", 0, cameras=2, **kw)
+    pd.testing.assert_frame_equal(one["tracks"], two["tracks"])  # the truth does not depend on the cameras
+    v1, v2 = tmp_path / "one" / one["name"], tmp_path / "two" / two["name"]
+    assert not (v2 / "rgb").exists() and {p.name for p in v2.iterdir()} >= {"cam0", "cam1", "tracks.parquet"}
+    for sub in ("rgb", "depth", "masks"):
+        for k in range(one["frames"]):
+            a = cv2.imread(str(v1 / sub / f"{k:06d}.png"), cv2.IMREAD_UNCHANGED)
+            b = cv2.imread(str(v2 / "cam0" / sub / f"{k:06d}.png"), cv2.IMREAD_UNCHANGED)
+            np.testing.assert_array_equal(a, b)
+    other = cv2.imread(str(v2 / "cam1" / "masks" / "000002.png"), cv2.IMREAD_UNCHANGED)
+    assert not np.array_equal(other, cv2.imread(str(v1 / "masks" / "000002.png"), cv2.IMREAD_UNCHANGED))
+    cams = [json.loads((v2 / f"cam{c}" / "camera.json").read_text()) for c in (0, 1)]
+    centres = [np.asarray(c["camera_to_world"])[:3, 3] for c in cams]
+    np.testing.assert_allclose(centres[0], S.CAMERA_POSES[0][0])
+    np.testing.assert_allclose(centres[1], S.CAMERA_POSES[1][0])
+    assert [v.path.name for v in camera_views(v2)] == ["cam0", "cam1"]
+    # pixels count both cameras' masks
+    p1, p2 = (pd.read_parquet(v / "poses.parquet") for v in (v1, v2))
+    assert (p2["pixels"].to_numpy() >= p1["pixels"].to_numpy()).all() and (p2["pixels"] > p1["pixels"]).any()
+    with pytest.raises(QSRKError, match=r"cameras: expected an integer in \[1, 2\], got 3"):
+        D.check_params(cameras=3)
+
+
+def test_the_depth_noise_factor_scales_the_same_noise_draws():
+    states = D.simulate_video(1, 0, "A", 1.0, 3.0)
+    script, _, states = states
+    depth = {}
+    for factor in (0.0, 1.0, 2.0):
+        renderer = VideoRenderer(96, 72, D.video_rngs(1, 0)[1], depth_noise=factor)
+        frame = renderer.render_state(states, 1, script.parts)
+        depth[factor] = frame.depth.astype(float) / 1000.0
+        exact = frame.exact_depth
+    valid = (depth[0.0] > 0) & (depth[1.0] > 0) & (depth[2.0] > 0)
+    assert valid.mean() > 0.5
+    # noise-free readings are the exact depth in whole millimetres; 2x the factor gives twice the deviation
+    np.testing.assert_allclose(depth[0.0][valid], exact[valid], atol=0.0005 + 1e-6)
+    dev1, dev2 = depth[1.0][valid] - depth[0.0][valid], depth[2.0][valid] - depth[0.0][valid]
+    np.testing.assert_allclose(dev2, 2 * dev1, atol=0.0021)
+    assert np.std(dev1) > 0.002  # the default sensor's noise is there (sigma >= 2.4 mm beyond 1 m)
+    with pytest.raises(QSRKError, match="depth_noise: expected a factor >= 0"):
+        D.check_params(depth_noise=-1.0)
