@@ -72,7 +72,7 @@ def camera_views(path) -> list[VideoFolder]:
         if not path.is_dir():
             raise QSRKError(f"{path}: video folder not found")
         raise QSRKError(f"{path}: not a video folder (expected rgb/, depth/ and camera.json, or camera subfolders)")
-    views = [VideoFolder(p) for p in subs]
+    views = [VideoFolder(p, shared=path) for p in subs]
     n = {len(v) for v in views}
     if len(n) > 1:
         raise QSRKError(f"{path}: camera subfolders have different frame counts {[len(v) for v in views]}")

@@ -4,7 +4,8 @@
 <video>/depth/000000.png ...     uint16 depth, value / depth_scale = metres along the optical axis, 0 = no reading
 <video>/camera.json              intrinsics (fx, fy, cx, cy), depth_scale, camera_to_world, optional fps / times
 <video>/masks/000000.png ...     optional: uint8/uint16 instance ids, 0 = background (masks computed elsewhere)
-<video>/objects.json             optional: instance ids -> names ({"instances": [{"id": 1, "name": ...}]})
+<video>/objects.json             optional: instance ids -> names ({"instances": [{"id": 1, "name": ...}]});
+                                 a camera subfolder of a multi-camera video without its own reads the video's
 <video>/tracks.parquet           optional: ground-truth tracks, whose label columns are carried over
 Frame times: camera.json "times" (seconds, one per frame), else frame / "fps", else frame / 30.
 """
@@ -43,8 +44,11 @@ def _frames(folder: Path) -> list[Path]:
 class VideoFolder:
     """One RGB-D video folder (layout in the module docstring). Frames are matched by file name."""
 
-    def __init__(self, path):
+    def __init__(self, path, shared=None):
+        """shared: the multi-camera video folder this camera folder is in (perceive.camera_views), whose
+        objects.json serves a camera folder that has none."""
         self.path = Path(path)
+        self.shared = None if shared is None else Path(shared)
         if not self.path.is_dir():
             raise QSRKError(f"{self.path}: video folder not found")
         for sub in ("rgb", "depth"):
@@ -70,8 +74,8 @@ class VideoFolder:
     def __len__(self) -> int:
         return len(self.rgb_files)
 
-    def _json(self, name: str, required: bool = False):
-        p = self.path / name
+    def _json(self, name: str, required: bool = False, folder: Path | None = None):
+        p = (self.path if folder is None else folder) / name
         if not p.is_file():
             if required:
                 raise QSRKError(f"{p}: not found")
@@ -97,8 +101,11 @@ class VideoFolder:
     @cached_property
     def instance_names(self) -> dict[int, str]:
         """Instance id -> name from objects.json (empty when absent)."""
-        where = self.path / "objects.json"
-        obj = self._json("objects.json") or {}
+        folder = self.path
+        if not (folder / "objects.json").is_file() and self.shared is not None:
+            folder = self.shared
+        where = folder / "objects.json"
+        obj = self._json("objects.json", folder=folder) or {}
         instances = obj.get("instances", []) if isinstance(obj, dict) else None
         if not isinstance(instances, list):
             raise QSRKError(f"{where}: expected {{\"instances\": [{{\"id\": ID, \"name\": NAME}}, ...]}}, got "

@@ -358,6 +358,12 @@ def test_a_second_camera_leaves_the_first_as_it_was_and_perception_stitches_both
     np.testing.assert_allclose(centres[0], S.CAMERA_POSES[0][0])
     np.testing.assert_allclose(centres[1], S.CAMERA_POSES[1][0])
     assert [v.path.name for v in camera_views(v2)] == ["cam0", "cam1"]
+    # the true masks of both cameras (objects.json is the video folder's) see every pair-step camera 0 sees
+    from perception.pairs import pair_set
+    from perception.perceive import perceive_video
+
+    seen1, seen2 = (perceive_video(v, pair_set())["m1"].notna() for v in (v1, v2))
+    assert seen1.any() and (seen2 | ~seen1).all() and seen2.sum() > seen1.sum()
     # pixels count both cameras' masks
     p1, p2 = (pd.read_parquet(v / "poses.parquet") for v in (v1, v2))
     assert (p2["pixels"].to_numpy() >= p1["pixels"].to_numpy()).all() and (p2["pixels"] > p1["pixels"]).any()
