@@ -140,12 +140,16 @@ def run_folds(estimators: Sequence, splits: Sequence[tuple[Sequence[str], Sequen
 
     videos(source, name) -> the VideoData of a video as perceived by source ("exact" reads VideoData.exact, so
     any perception's VideoData serves it); reference: the perception whose metric table defines the steps,
-    the truth and the visibility of every row. Returns (predictions table, {estimator: fitted of fold 0},
+    the truth and the visibility of every row. An estimator whose fit returns None predicts each test set once.
+    Returns (predictions table, {estimator: fitted of fold 0},
     {"fit": {estimator: seconds}, "predict": {estimator: seconds}} summed over folds)."""
     from tqdm import tqdm
 
     tables, fitted0 = [], {}
     seconds = {"fit": {}, "predict": {}}
+    # fit() returning None means nothing was learned, so the predictions depend on the test videos alone: made
+    # once per test set (Table III tests every fold on the same set-B videos)
+    untrained: dict[tuple, pd.DataFrame] = {}
     bar = tqdm(total=len(splits) * len(estimators), unit="fit", desc="folds x estimators", disable=not progress)
     try:
         for fold, (train, test) in enumerate(splits):
@@ -156,7 +160,13 @@ def run_folds(estimators: Sequence, splits: Sequence[tuple[Sequence[str], Sequen
                 fitted = est.fit([videos(source, n) for n in train])
                 t1 = time.perf_counter()
                 for mode in getattr(est, "modes", ("filter",)):
-                    pred = est.predict(fitted, [videos(source, n) for n in test], mode)
+                    key = (est.name, mode, tuple(test))
+                    if fitted is None and key in untrained:
+                        pred = untrained[key]
+                    else:
+                        pred = est.predict(fitted, [videos(source, n) for n in test], mode)
+                        if fitted is None:
+                            untrained[key] = pred
                     tables.append(prediction_rows(est.name, mode, fold, pred, reference_table))
                 t2 = time.perf_counter()
                 seconds["fit"][est.name] = seconds["fit"].get(est.name, 0.0) + t1 - t0

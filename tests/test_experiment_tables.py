@@ -328,3 +328,35 @@ def test_every_table_is_a_command_and_every_default_row_is_registered():
         (("m1",), ("R",)), (("m2",), ("D",)), (("m3", "m4", "m5"), ("Q",))]
     assert [v.parents for v in spec.variables] == [("R", "Q"), ("Q",), ("D", "Q")]
     assert calculi_spec().name == "qsrnet-calculi"
+
+
+def test_run_folds_predicts_an_untrained_estimator_once_per_test_set():
+    from types import SimpleNamespace
+
+    from experiments.protocol import run_folds
+
+    def metrics(name):
+        return pd.DataFrame({"sequence": name, "frame": [0, 1], "subject": "hand", "object": "bottle",
+                             "rcc": "DC", "qtc": "0,0,0", "qdc": "close", "since_seen_subject": 0.0,
+                             "since_seen_object": 0.0})
+
+    data = {n: SimpleNamespace(metrics=metrics(n)) for n in ("a", "b", "c")}
+
+    class Counting:
+        source = "segmenter"
+
+        def __init__(self, name, learns):
+            self.name, self.learns, self.calls = name, learns, 0
+
+        def fit(self, train):
+            return len(train) if self.learns else None
+
+        def predict(self, fitted, test, mode="filter"):
+            self.calls += 1
+            return pd.concat([v.metrics for v in test], ignore_index=True)
+
+    fixed, learned = Counting("Thresholds", False), Counting("QSRNet", True)
+    splits = [(["a"], ["c"]), (["b"], ["c"]), (["a", "b"], ["c"])]  # Table III: one test set in every fold
+    table, _, _ = run_folds([fixed, learned], splits, lambda s, n: data[n], "segmenter", progress=False)
+    assert fixed.calls == 1 and learned.calls == 3
+    assert (table.groupby(["estimator", "fold"]).size() == 2).all() and len(table) == 12

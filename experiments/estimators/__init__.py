@@ -4,7 +4,8 @@ An estimator is a table row of the paper's Tables II-IV. `fit(train)` returns wh
 fitted Model, None, ...); `predict(fitted, test, mode)` returns one row per (sequence, frame, subject, object)
 of each test video's metric table, columns PREDICTION_COLUMNS, "" where it gives no label. mode "filter" is
 online (p(z_t | m_1:t), the paper's), "smooth" offline; estimators without a temporal model ignore it. An
-estimator lists the modes worth reporting in `modes` (default ("filter",)).
+estimator lists the modes worth reporting in `modes` (default ("filter",)). fit returning None says that nothing
+is learned: predict must then depend on the test videos alone (the protocol makes it once per test set).
 
 `ESTIMATORS` maps each row name to "module:factory" (a zero-argument callable returning the estimator),
 imported only when asked for, so a registry entry costs nothing until used and new ones are one line.
