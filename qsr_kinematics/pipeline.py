@@ -44,6 +44,7 @@ def predict(model: Model, tracks: pd.DataFrame, mode: str = "filter", source: st
     if mode not in MODES:
         raise QSRKError(f"mode: expected one of {list(MODES)}, got {mode!r}")
     from .inference import engine_for
+    from .inference.devices import gather, on_devices
 
     spec = model.spec
     validate_tracks(tracks, spec.metric_columns, None, source)
@@ -53,8 +54,10 @@ def predict(model: Model, tracks: pd.DataFrame, mode: str = "filter", source: st
     rows = batch.rows[valid]
     out = tracks.loc[:, ["sequence", "t", "subject", "object"]].copy()
     cols = label_columns(spec)
+    # several devices: each takes a share of the sequences (inference/devices.py); outputs are cut back to [:b]
+    metrics, lengths, labels, b = on_devices(batch.metrics, batch.lengths, clamp)
     if mode == "viterbi":
-        path = np.asarray(engine.viterbi(model.params, batch.metrics, batch.lengths, clamp).states)
+        path = np.asarray(gather(engine.viterbi(model.params, metrics, lengths, labels).states))[:b]
         path = np.asarray(engine.unravel(path))
         for v, var in enumerate(spec.variables):
             lab = np.empty(len(tracks), dtype=object)
@@ -62,11 +65,11 @@ def predict(model: Model, tracks: pd.DataFrame, mode: str = "filter", source: st
             out[cols[v]] = lab
         return out
     run = engine.filter if mode == "filter" else engine.smooth
-    marginals = run(model.params, batch.metrics, batch.lengths, clamp).marginals
+    marginals = run(model.params, metrics, lengths, labels).marginals
     for v, var in enumerate(spec.variables):
-        marg = marginals[var.name]
+        marg = np.asarray(gather(marginals[var.name]))[:b]
         p = np.zeros((len(tracks), len(var.labels)), dtype=np.float32)
-        p[rows] = np.asarray(marg)[valid]
+        p[rows] = marg[valid]
         lab = np.asarray(var.labels, dtype=object)[p.argmax(-1)]
         out[cols[v]] = lab
         for i, name in enumerate(var.labels):

@@ -26,6 +26,7 @@ from tqdm.auto import tqdm
 
 from ..errors import QSRKError
 from ..inference import Engine, check_inputs, emissions, engine_for
+from ..inference.devices import batch_mesh, batch_sharding, gather, pad_batch, place
 from ..params import Params, full_covariance, group_config_shape
 from ..spec import ModelSpec
 from .densities import fit_group, floors_for
@@ -118,40 +119,6 @@ def array_source(metrics, lengths=None, labels=None, batch_size: int = 256) -> C
     return chunks
 
 
-# ---- devices ----------------------------------------------------------------------------------------------
-def _mesh(shard: bool):
-    devices = jax.devices()
-    if not shard or len(devices) == 1:
-        return None
-    return jax.sharding.Mesh(np.array(devices), ("batch",))
-
-
-def _shard(a, sharding):
-    """`a`, the whole batch (the same in every process), split over the mesh's devices. Each process places only
-    its own devices' slices, so this also serves a mesh over several jax.distributed processes, where
-    jax.device_put would first compare the values across processes and fail on NaN (a missing metric)."""
-    if a is None:
-        return None
-    host = np.asarray(a)
-    return jax.make_array_from_callback(host.shape, sharding, lambda index: host[index])
-
-
-def _pad_batch(chunk: Chunk, multiple: int):
-    """Pad the batch to a multiple of `multiple` with length-1, all-NaN, weight-0 sequences (labels -1)."""
-    b, t_len, m = chunk.metrics.shape
-    pad = (-b) % multiple
-    labels = chunk.labels
-    weights = np.ones(b + pad, np.float32)
-    if pad:
-        weights[b:] = 0.0
-        metrics = np.concatenate([chunk.metrics, np.full((pad, t_len, m), np.nan, np.float32)])
-        lengths = np.concatenate([chunk.lengths, np.ones(pad, np.int32)])
-        if labels is not None:
-            labels = np.concatenate([labels, np.full((pad,) + np.shape(labels)[1:], -1, np.int32)])
-        return Chunk(metrics, lengths, labels), weights
-    return Chunk(chunk.metrics, chunk.lengths, labels), weights
-
-
 # ---- the E-step -------------------------------------------------------------------------------------------
 @functools.lru_cache(maxsize=16)
 def _estep_jit(engine: Engine):
@@ -159,17 +126,7 @@ def _estep_jit(engine: Engine):
 
 
 def _as_host(tree):
-    return jax.tree.map(lambda a: np.asarray(_addressable(a), dtype=np.float64), tree)
-
-
-def _addressable(a):
-    """`a` as an array this process can read: a batch-sharded result of a multi-process run (jax.distributed;
-    docs/distributed.md) spans other processes' devices, so it is gathered first; sums are replicated already."""
-    if isinstance(a, jax.Array) and not a.is_fully_addressable and not a.is_fully_replicated:
-        from jax.experimental import multihost_utils
-
-        return multihost_utils.process_allgather(a, tiled=True)
-    return a
+    return jax.tree.map(lambda a: np.asarray(gather(a), dtype=np.float64), tree)
 
 
 def estep(spec: ModelSpec, params: Params, source: Callable[[], Iterable[Chunk]], centres, shard: bool = True,
@@ -177,7 +134,7 @@ def estep(spec: ModelSpec, params: Params, source: Callable[[], Iterable[Chunk]]
     """Expected sufficient statistics summed over all chunks of `source` (memory: one chunk at a time)."""
     engine = engine or engine_for(spec)
     fn = _estep_jit(engine)
-    mesh = _mesh(shard)
+    mesh = batch_mesh(shard)
     ndev = 1 if mesh is None else mesh.size
     total = None
     ll_total, seqs, steps = 0.0, 0, 0
@@ -186,7 +143,8 @@ def estep(spec: ModelSpec, params: Params, source: Callable[[], Iterable[Chunk]]
     rows = [[] for _ in spec.observations]
     for chunk in source():
         n_real = len(chunk.lengths)
-        chunk, weights = _pad_batch(chunk, ndev)
+        *padded, weights = pad_batch(chunk.metrics, chunk.lengths, chunk.labels, ndev)
+        chunk = Chunk(*padded)
         m, lengths, labels = check_inputs(engine, chunk.metrics, chunk.lengths, chunk.labels)
         host = np.asarray(m).copy()
         host_lengths = np.asarray(lengths)  # host copies: sharded over several processes, m and lengths are not
@@ -200,8 +158,7 @@ def estep(spec: ModelSpec, params: Params, source: Callable[[], Iterable[Chunk]]
             labels = None  # nothing clamped: skip the clamping potentials
         w = jnp.asarray(weights)
         if mesh is not None:
-            sh = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("batch"))
-            m, lengths, labels, w = (_shard(a, sh) for a in (m, lengths, labels, w))
+            m, lengths, labels, w = (place(a, batch_sharding(mesh)) for a in (m, lengths, labels, w))
         out = fn(params, m, lengths, labels, w, centres, patterns=patterns, robust=False)
         if bool(out[-1]):
             out = fn(params, m, lengths, labels, w, centres, patterns=patterns, robust=True)
