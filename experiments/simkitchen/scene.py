@@ -63,9 +63,10 @@ class Camera:
 
 CAMERA_EYE = (0.45, -0.95, 2.05)
 CAMERA_TARGET = (0.38, 2.05, 0.85)
-# The calibrated cameras, (eye, target) each: 0 is the front camera of every video; 1, high on the left wall,
-# is the second camera of two-camera videos (issue #10's occlusion table): the fridge door hinges on the right,
-# so it sees into the open fridge, and it sees the right hand from the side where the body hides it from 0.
+# The calibrated cameras, (eye, target) each: 0 is the front camera of every video; 1, high in the front-left
+# corner, is the second camera of two-camera videos (issue #10's occlusion table). The door hinges on the right,
+# so 1 sees into the open fridge; it sees the hand where the body hides it from 0 (true masks, 8 set-A videos:
+# the hand is seen in 84 % of frames by either camera, 75 % by camera 0), but nothing sees into the closed fridge.
 CAMERA_POSES = ((CAMERA_EYE, CAMERA_TARGET), ((-1.50, -0.60, 2.40), (0.60, 2.30, 0.90)))
 
 
