@@ -2,7 +2,9 @@
 
 Every estimator of the experiments reads one of two perceptions of a video (or its exact metrics):
   "segmenter"   the shipped ONNX segmenter (`perception.load_default()`);
-  "true-masks"  the rendered instance masks (masks/), which separates segmentation error from depth error.
+  "true-masks"  the rendered instance masks (masks/), which separates segmentation error from depth error;
+  "segmenter-carry"  the segmenter with occlusion carry-forward (perception.occlusion, the default CarryOptions:
+                a vanished object's last cloud carried while nothing that moves touches it; issue #11).
 One pass with a `perception.objects.ObjectRecorder` yields both the metric table (m1..m5, what the DBNs read)
 and the per-object boxes, rectangles and points (what the box and mesh baselines read), so the three tables
 share one perception of each video. Layout:
@@ -14,8 +16,8 @@ share one perception of each video. Layout:
                         (the points of entry k are points[start[k]:start[k + 1]])
       meta.json         source, model, samples and the fingerprint of the video folder it was made from
 
-The source key is "true-masks", or "segmenter-<first 10 hex digits of the model file's SHA-256>" so that another
-model gets another cache; the set folder is the video folder's parent's name (experiments.videos names it by
+The source key is "true-masks", or "segmenter-<first 10 hex digits of the model file's SHA-256>" (with "-carry"
+for "segmenter-carry") so that another model gets another cache; the set folder is the video folder's parent's name (experiments.videos names it by
 every rendering parameter), so one video rendered at two rates, noise levels or camera counts has two caches. A cache folder is written under a temporary name and renamed into place when complete:
 an interrupted run leaves no half cache. A cache whose fingerprint (a hash of the video's camera.json
 files, objects.json and tracks.parquet) no longer matches its video folder is made again.
@@ -34,7 +36,7 @@ import pandas as pd
 
 from qsr_kinematics.errors import QSRKError
 
-SOURCES = ("segmenter", "true-masks")
+SOURCES = ("segmenter", "true-masks", "segmenter-carry")
 CACHE_FILES = ("metrics.parquet", "objects.parquet", "points.npz", "meta.json")
 FINGERPRINT_FILES = ("objects.json", "tracks.parquet")  # after the camera.json files
 
@@ -45,7 +47,7 @@ class VideoData:
 
     name: str                      # sequence id = the video folder's name
     folder: Path                   # rendered folder: rgb/, depth/, masks/, camera.json, tracks.parquet, poses.parquet
-    source: str                    # "segmenter" | "true-masks"
+    source: str                    # one of SOURCES
     metrics: pd.DataFrame          # perceive_video table: sequence, frame, t, subject, object, m1..m5,
                                    # since_seen_subject/object, rcc, qtc, qdc (exact labels)
     objects: pd.DataFrame          # ObjectRecorder.table()
@@ -81,7 +83,8 @@ def source_key(source: str) -> str:
         return source
     from perception.segmenter import default_model_path
 
-    return f"segmenter-{file_hash(default_model_path())[:10]}"
+    key = f"segmenter-{file_hash(default_model_path())[:10]}"
+    return key + "-carry" if source == "segmenter-carry" else key
 
 
 def video_fingerprint(folder: Path) -> str:
@@ -151,8 +154,14 @@ def observe_video(folder, source: str, cache_dir, samples: int = 256) -> Path:
     views = camera_views(folder)
     pairs = pair_set()
     recorder = ObjectRecorder(views, pairs, samples=samples)
-    segmenter = _segmenter() if source == "segmenter" else None
-    metrics = perceive_video(folder, pairs, segmenter, views=views, observer=recorder)
+    segmenter = _segmenter() if source.startswith("segmenter") else None
+    options = None
+    if source == "segmenter-carry":
+        from perception.occlusion import CarryOptions
+        from perception.perceive import PerceptionOptions
+
+        options = PerceptionOptions(carry=CarryOptions())
+    metrics = perceive_video(folder, pairs, segmenter, options, views=views, observer=recorder)
     from qsr_kinematics.outputs import atomic_folder
 
     with atomic_folder(cache) as tmp:  # a stale cache of an earlier rendering is replaced whole

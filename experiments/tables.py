@@ -3,7 +3,8 @@
   table2  set A, k-fold over videos: every estimator (the paper's Table II, with baselines and oracle rows)
   table3  new shapes: fold i trains on set A's training videos of fold i, tests on every set-B video
   table4  set A, k-fold: QSRNet against the comparison model (independent HMMs)
-  observations  set A, k-fold: QSRNet's one joint Gaussian against factored and calculi observation models
+  observations  set A, k-fold: QSRNet's one joint Gaussian against factored and calculi observation models, the
+                 observed visibility variable and occlusion carry-forward (issue #11)
   cameras / framerate / noise   beyond the paper, set A, k-fold, once per rendering condition: one camera against
                  two calibrated cameras (the paper's multi-camera remark), 2 / 4 / 8 / 15 Hz, and 0.5x / 1x / 2x / 4x
                  the depth sensor's noise (the same scripts and folds under every condition)
@@ -75,9 +76,12 @@ TABLES = {
     "table4": TableSpec("Table IV: accuracy comparisons with the comparison model", "A", None,
                         ("QSRNet", "Comparison model")),
     # beyond the paper: the one joint Gaussian against observation models that follow the calculi (issue #11)
-    "observations": TableSpec("Observation models: the joint Gaussian against factored and calculi observations",
+    "observations": TableSpec("Observation models and occlusion: the joint Gaussian against factored and calculi "
+                              "observations, the visibility variable and carry-forward",
                               "A", None, ("QSRNet", "QSRNet, factored observations", "QSRNet, calculi observations",
-                                          "Thresholds")),
+                                          "QSRNet, visibility", "QSRNet, calculi observations, visibility",
+                                          "QSRNet, carry-forward",
+                                          "QSRNet, carry-forward, calculi observations, visibility", "Thresholds")),
     "cameras": TableSpec("Occlusion: one camera against two calibrated cameras", "A", None, SWEEP_ROWS,
                          (Condition("1 camera", {"cameras": 1}), Condition("2 cameras", {"cameras": 2})), "cameras"),
     "framerate": TableSpec("Frame rate", "A", None, SWEEP_ROWS,
@@ -98,7 +102,7 @@ def default_rows(table: str) -> list[str]:
 def reference_source(estimators) -> str:
     """The perception whose steps, truth and visibility every row is scored on: the segmenter's when any
     estimator reads it (the paper's setting), else the true masks'."""
-    return "segmenter" if any(e.source == "segmenter" for e in estimators) else "true-masks"
+    return "segmenter" if any(e.source.startswith("segmenter") for e in estimators) else "true-masks"
 
 
 def _write_csv(df: pd.DataFrame, path: Path) -> None:

@@ -360,3 +360,19 @@ def test_run_folds_predicts_an_untrained_estimator_once_per_test_set():
     table, _, _ = run_folds([fixed, learned], splits, lambda s, n: data[n], "segmenter", progress=False)
     assert fixed.calls == 1 and learned.calls == 3
     assert (table.groupby(["estimator", "fold"]).size() == 2).all() and len(table) == 12
+
+
+def test_a_visibility_spec_reads_the_visibility_column_derived_from_since_seen():
+    from types import SimpleNamespace
+
+    from experiments.estimators import make_estimator
+
+    est = make_estimator("QSRNet, calculi observations, visibility")
+    table = pd.DataFrame({"sequence": "v", "frame": [0, 1, 2], "subject": "hand", "object": "bottle",
+                          "since_seen_subject": [np.nan, 0.0, 0.0], "since_seen_object": [0.0, 0.0, 2.0]})
+    got = est._inputs(est.spec(), [SimpleNamespace(metrics=table)])
+    assert list(got["visibility"]) == ["never_seen", "seen", "unseen"]
+    assert "visibility" not in table.columns  # the video's table is not changed
+    exact = make_estimator("QSRNet, carry-forward")
+    assert exact.source == "segmenter-carry" and "visibility" not in exact._inputs(exact.spec(), [
+        SimpleNamespace(metrics=table)]).columns

@@ -23,7 +23,7 @@ from qsr_kinematics.errors import QSRKError
 
 PREDICTION_COLUMNS = ("sequence", "frame", "subject", "object", "rcc", "qtc", "qdc")
 LABELS = ("rcc", "qtc", "qdc")
-READS = ("segmenter", "true-masks", "exact")
+READS = ("segmenter", "true-masks", "segmenter-carry", "exact")
 
 
 class Estimator(Protocol):
@@ -48,6 +48,12 @@ ESTIMATORS: dict[str, str] = {
     "Thresholds, exact metrics": "experiments.estimators.oracles:exact_thresholds_estimator",
     "QSRNet, factored observations": "experiments.estimators.observation_models:factored_estimator",
     "QSRNet, calculi observations": "experiments.estimators.observation_models:calculi_estimator",
+    "QSRNet, visibility": "experiments.estimators.observation_models:visibility_estimator",
+    "QSRNet, calculi observations, visibility":
+        "experiments.estimators.observation_models:calculi_visibility_estimator",
+    "QSRNet, carry-forward": "experiments.estimators.observation_models:carry_estimator",
+    "QSRNet, carry-forward, calculi observations, visibility":
+        "experiments.estimators.observation_models:carry_calculi_visibility_estimator",
 }
 
 

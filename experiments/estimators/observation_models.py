@@ -4,7 +4,11 @@ fitting, only the observation groups differ.
                                    calculus observed through the metric that defines it;
   "QSRNet, calculi observations"   `qsrnet(observations="calculi")`: noisy thresholds of m1, m2 and each QTC
                                    symbol's rate, with the contact group over m1..m5 (the choice docs/spec.md
-                                   measures best on perceived metrics)."""
+                                   measures best on perceived metrics);
+  "..., visibility"                the same with the observed visibility variable V (seen / unseen /
+                                   never_seen: `qsrnet(visibility=True)`): being out of sight is evidence;
+  "QSRNet, carry-forward, ..."     the segmenter's metrics with occlusion carry-forward (observations.py's
+                                   "segmenter-carry"), scored on the same steps (issue #11, part 4)."""
 
 from __future__ import annotations
 
@@ -35,3 +39,31 @@ def factored_estimator() -> DBNEstimator:
 
 def calculi_estimator() -> DBNEstimator:
     return DBNEstimator("QSRNet, calculi observations", calculi_spec)
+
+
+def visibility_estimator() -> DBNEstimator:
+    from qsr_kinematics.spec import qsrnet
+
+    return DBNEstimator("QSRNet, visibility", lambda: qsrnet(visibility=True))
+
+
+def calculi_visibility_spec():
+    from qsr_kinematics.calculi import METRICS
+    from qsr_kinematics.spec import qsrnet
+
+    return qsrnet(observations="calculi", contact_metrics=METRICS, visibility=True)
+
+
+def calculi_visibility_estimator() -> DBNEstimator:
+    return DBNEstimator("QSRNet, calculi observations, visibility", calculi_visibility_spec)
+
+
+def carry_estimator() -> DBNEstimator:
+    from qsr_kinematics.spec import qsrnet
+
+    return DBNEstimator("QSRNet, carry-forward", qsrnet, source="segmenter-carry")
+
+
+def carry_calculi_visibility_estimator() -> DBNEstimator:
+    return DBNEstimator("QSRNet, carry-forward, calculi observations, visibility", calculi_visibility_spec,
+                        source="segmenter-carry")

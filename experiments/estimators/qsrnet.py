@@ -16,7 +16,9 @@ from . import as_predictions, input_tables
 @dataclass(frozen=True)
 class DBNEstimator:
     """name: the table row; spec: a zero-argument spec factory (e.g. qsr_kinematics.spec.qsrnet);
-    source: the perception it reads ("segmenter", "true-masks" or "exact")."""
+    source: the perception it reads (estimators.READS). A spec with the observed visibility variable
+    (`qsrnet(visibility=True)`) reads the "visibility" column, derived here from each table's since_seen columns
+    (perception.visibility; exact metrics are always seen)."""
 
     name: str
     spec: Callable
@@ -29,14 +31,27 @@ class DBNEstimator:
         missing observations."""
         from qsr_kinematics.learning import fit
 
-        return fit(self.spec(), input_tables(train, self.source), source=f"{self.name} training videos")
+        spec = self.spec()
+        return fit(spec, self._inputs(spec, train), source=f"{self.name} training videos")
 
     def predict(self, fitted, test: list, mode: str = "filter") -> pd.DataFrame:
         """The MAP label of each variable's marginal per step: p(z_t | m_1:t) (filter) or p(z_t | m_1:T)."""
         from qsr_kinematics.pipeline import predict
 
-        table = input_tables(test, self.source)
+        table = self._inputs(fitted.spec, test)
         return as_predictions(table, predict(fitted, table, mode, source=f"{self.name} test videos"))
+
+    def _inputs(self, spec, videos: list) -> pd.DataFrame:
+        table = input_tables(videos, self.source)
+        if "visibility" in spec.label_sets:
+            from perception.occlusion import visibility
+
+            table = table.copy()
+            if "since_seen_subject" in table.columns:
+                table["visibility"] = visibility(table["since_seen_subject"], table["since_seen_object"])
+            else:
+                table["visibility"] = "seen"
+        return table
 
 
 def qsrnet_estimator() -> DBNEstimator:
