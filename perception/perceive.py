@@ -7,7 +7,9 @@ last frame: m2..m5 from the centroid tracks (`metrics.pair_rates`, causal). An o
 min_points points in a frame is unseen there: its pairs' metrics are NaN (nothing is invented), unless the
 carry-forward option (`PerceptionOptions.carry`, perception.occlusion) measures it at its last cloud while nothing
 that moves touches it. Columns since_seen_subject / since_seen_object: frames since each object of the pair was
-last seen (0 = seen in this frame, NaN = not seen yet), with or without carrying.
+last seen (0 = seen in this frame, NaN = not seen yet), with or without carrying; visibility: the pair's
+seen / unseen / never_seen from them (perception.occlusion.visibility), the observed column of the visibility
+presets (`qsrk fit --spec qsrnet-calculi-visibility` reads it straight from this table).
 
 A video folder is one camera (rgb/, depth/, camera.json; see perception.video) or several synchronised calibrated
 cameras as subfolders (cam0/, cam1/, ... each laid out as one camera; frames matched by index, times from the
@@ -32,7 +34,14 @@ from .camera import stitch
 from .clouds import CloudOptions, check_cloud_options, frame_clouds
 from .decoders import Detection
 from .metrics import CloudIndex, RateOptions, check_rate_options, pair_rates, savgol_velocity
-from .occlusion import CarryOptions, carry_step, check_carry_options, initial_carry_state, steps_since_seen
+from .occlusion import (
+    CarryOptions,
+    carry_step,
+    check_carry_options,
+    initial_carry_state,
+    steps_since_seen,
+    visibility,
+)
 from .pairs import PAPER_PAIRS, PairSet, pair_set
 from .parallel import check_parallel, map_videos
 from .tracking import Tracker, TrackerOptions
@@ -209,6 +218,7 @@ def perceive_video(path, pairs: PairSet, segmenter=None, options: PerceptionOpti
         "since_seen_subject": np.stack([since[s] for s, _ in pairs.pairs], axis=1).reshape(-1),
         "since_seen_object": np.stack([since[o] for _, o in pairs.pairs], axis=1).reshape(-1),
     })
+    df["visibility"] = visibility(df["since_seen_subject"], df["since_seen_object"])
     found = _labels(path)
     if found is not None:
         key, labels = found

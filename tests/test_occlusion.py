@@ -211,7 +211,10 @@ def test_default_is_todays_output(handmade_video):
     for i in range(4):
         np.testing.assert_array_equal(df[f"m{i + 2}"].to_numpy(), rates[:, :, i].reshape(-1))
     assert list(df.columns) == ["sequence", "frame", "t", "subject", "object", "m1", "m2", "m3", "m4", "m5",
-                                "since_seen_subject", "since_seen_object"]
+                                "since_seen_subject", "since_seen_object", "visibility"]
+    seen = (df["since_seen_subject"] == 0) & (df["since_seen_object"] == 0)
+    never = df["since_seen_subject"].isna() | df["since_seen_object"].isna()
+    assert (df["visibility"] == np.where(never, "never_seen", np.where(seen, "seen", "unseen"))).all()
 
 
 def test_cli_carry_occluded_and_extra_columns_pass_fit_and_filter(handmade_video, tmp_path, capsys):
@@ -260,3 +263,26 @@ def test_fit_and_filter_ignore_the_since_seen_columns(handmade_video, tmp_path, 
     capsys.readouterr()
     pd.testing.assert_frame_equal(preds[0], preds[1])
     assert len(preds[0]) == 16 and (preds[0]["rcc"].astype(str) != "").all()
+
+
+def test_a_visibility_preset_filters_the_perceived_table_as_written(handmade_video, tmp_path, capsys):
+    from qsr_kinematics.cli import main
+
+    plain, train = tmp_path / "plain.csv", tmp_path / "train.csv"
+    assert main(["sample", "--spec", "qsrnet", "--seed", "2", "--sequences", "20", "--steps", "20",
+                 "--out", str(plain)]) == 0
+    df = pd.read_csv(plain)
+    df["visibility"] = np.where(np.arange(len(df)) % 4 == 0, "unseen", "seen")
+    df.loc[df["t"] == 0, "visibility"] = "never_seen"
+    df.to_csv(train, index=False)
+    model = tmp_path / "vis.npz"
+    assert main(["fit", "--spec", "qsrnet-calculi-visibility", "--tracks", str(train), "--out", str(model)]) == 0
+    perceived = tmp_path / "perceived.csv"
+    table(handmade_video, OPT).to_csv(perceived, index=False)  # perceive's table, its visibility column as written
+    pred = tmp_path / "pred.csv"
+    assert main(["filter", "--model", str(model), "--tracks", str(perceived), "--out", str(pred)]) == 0
+    capsys.readouterr()
+    out = pd.read_csv(pred)
+    assert len(out) == 16 and (out["rcc"].astype(str) != "").all()
+    assert main(["filter", "--model", str(model), "--tracks", str(plain), "--out", str(tmp_path / "x.csv")]) == 2
+    assert "visibility" in capsys.readouterr().err  # without the column the preset says what it misses
