@@ -151,22 +151,22 @@ def _filter(engine: Engine, params, metrics, lengths, labels, joint: bool):
     return FilterResult(marg, ll, under)
 
 
-@functools.partial(jax.jit, static_argnames=("engine", "joint"))
-def _smooth(engine: Engine, params, metrics, lengths, labels, joint: bool):
+@functools.partial(jax.jit, static_argnames=("engine", "joint", "chunk"))
+def _smooth(engine: Engine, params, metrics, lengths, labels, joint: bool, chunk: int | None = None):
+    """chunk: steps per checkpoint chunk (messages.smooth_pass); None: messages.smooth_chunk_length."""
     tables = engine.tables(params)
     x, valid, lab = _time_major(metrics, lengths, labels)
     keep = "joint" if joint else "variables"
+    t_len, b = x.shape[:2]
+    c = chunk or messages.smooth_chunk_length(t_len, b, engine.num_states)
 
     def log_pass():
-        log_alphas, logc, le = messages.forward_log(engine, tables, x, valid, lab, "joint")
-        kept = messages.smooth_log(engine, tables, log_alphas, le, valid, keep)
+        kept, logc, _ = messages.smooth_pass(engine, tables, x, valid, lab, keep, True, c)
         marg = kept.reshape(kept.shape[:2] + (-1,)).swapaxes(0, 1) if joint else _variables_bt(engine, kept)
         return marg, jnp.sum(logc, axis=0)
 
-    alphas, logc, under_f, le = messages.forward_linear(engine, tables, x, valid, lab, "joint")
-    kept, under_b = messages.smooth_linear(engine, tables, alphas, le, valid, keep)
+    kept, logc, under = messages.smooth_pass(engine, tables, x, valid, lab, keep, False, c)
     fast = (engine.carry_to_joint(kept) if joint else _variables_bt(engine, kept), jnp.sum(logc, axis=0))
-    under = under_f | under_b
     marg, ll = jax.lax.cond(under, log_pass, lambda: fast)
     return SmoothResult(marg, ll, under)
 

@@ -13,6 +13,8 @@ does not grow with T x K (only what a pass keeps, e.g. the smoother's alphas, do
 
 from __future__ import annotations
 
+import math
+
 import jax
 import jax.numpy as jnp
 
@@ -54,10 +56,8 @@ def scan_chunks(engine: Engine, tables: Tables, step, carry, metrics_tb, valid_t
     scan, and returned as well. Returns (carry, outs [T, ...]) or (carry, (outs, evidence [T, ...])).
     """
     if keep_evidence:
-        le = engine.evidence(tables, metrics_tb, labels_tb)
-        # the barrier keeps XLA from fusing the emission product into the scan's consumers (10-20% slower)
-        le = jax.lax.optimization_barrier(engine.from_carry(le, lead=1) if log_space else le)
-        carry, outs = jax.lax.scan(step, carry, (le, _shifts(engine, le, log_space), valid_tb))
+        le, shift = _evidence(engine, tables, metrics_tb, labels_tb, log_space)
+        carry, outs = jax.lax.scan(step, carry, (le, shift, valid_tb))
         return carry, (outs, le)
     t_len, b = metrics_tb.shape[:2]
     c = chunk_length(t_len, b, engine.num_states)
@@ -131,25 +131,28 @@ def lost_mass(engine: Engine, s, pred, support=None):
     return (s < UNDERFLOW) | (jnp.max(jnp.where(pred < UNDERFLOW, support, 0.0), axis=engine.state_axes) > 0)
 
 
-# ---- forward -------------------------------------------------------------------------------------------
-def forward_linear(engine: Engine, tables: Tables, metrics_tb, valid_tb, labels_tb, keep: str):
-    """Filter in linear space. keep: "none", "variables" or "joint" (the alphas [T, *carry]).
-
-    Returns (kept, log c [T, B], lost [], evidence [T, *carry] if keep == "joint" else None). `lost`: some
-    step may have dropped mass that matters, i.e. its normaliser fell below UNDERFLOW, or a state the chain
-    can reach got a predicted probability below UNDERFLOW (flushed to 0 in float32, it would stay lost
-    even if later data favoured it: renormalising every step hides such a loss from the normalisers).
-    Reachable = allowed by the state zeros when no CPT entry is an exact zero; otherwise the exact support
-    is propagated with the indicator factors (a second, cheap predict, only then).
-    """
-    per_seq = engine.per_sequence
-    b = metrics_tb.shape[1]
+# ---- the steps of each pass (one definition each, shared by the filters and the smoother) ---------------
+def _linear_start(engine: Engine, tables: Tables, b: int, track_support: bool):
+    """The linear filter's carry before step 0: (prior, alpha_prev, support), each [*carry] (support [] when
+    not tracked). alpha_prev = prior = p(z_1): what a step without data keeps."""
     init = jnp.broadcast_to(tables.initial, tables.initial.shape[:engine.batch_axis] + (b,)
                             + tables.initial.shape[engine.batch_axis + 1:])
+    if not track_support:
+        return init, init, jnp.zeros((), init.dtype)
     allowed = jnp.ones_like(init) if engine.state_mask is None else \
         jnp.broadcast_to(engine.states_in_carry(engine.state_mask), init.shape)
+    return init, init, jnp.where(init > 0, allowed, 0.0)
 
-    def step(carry, xs, track_support: bool):
+
+def _linear_step(engine: Engine, tables: Tables, keep: str, track_support: bool):
+    """One filter step in linear space: (carry, (e_t, shift_t, valid_t)) -> (carry, (kept, log c_t [B], lost [])).
+
+    alpha_t = prior_t exp(e_t - shift_t) / s_t, log c_t = log s_t + shift_t; prior_t+1 = predict(alpha_t).
+    Padding steps (valid false) keep the previous alpha and add 0 to log c.
+    """
+    per_seq = engine.per_sequence
+
+    def step(carry, xs):
         prior, alpha_prev, support = carry
         le, shift, valid = xs
         u = prior * jnp.exp(le - per_seq(shift))
@@ -163,29 +166,23 @@ def forward_linear(engine: Engine, tables: Tables, metrics_tb, valid_tb, labels_
         kept = {"none": None, "variables": variables_in_carry(engine, alpha), "joint": alpha}[keep]
         return (pred, alpha, support), (kept, logc, jnp.any(lost & valid))
 
-    def run(track_support: bool):
-        support0 = jnp.where(init > 0, allowed, 0.0) if track_support else jnp.zeros((), init.dtype)
-        _, outs = scan_chunks(engine, tables, lambda c, x: step(c, x, track_support), (init, init, support0),
-                              metrics_tb, valid_tb, labels_tb, False, keep_evidence=keep == "joint")
-        return outs
-
-    # The exact support is tracked only when some CPT entry is an exact zero: one scan or the other, chosen
-    # once per call, so the common case pays for no second predict and no per-step branch.
-    outs = jax.lax.cond(tables.has_zeros, lambda: run(True), lambda: run(False))
-    (kept, logc, lost), le = outs if keep == "joint" else (outs, None)
-    return kept, logc, jnp.any(lost), le
+    return step
 
 
-def forward_log(engine: Engine, tables: Tables, metrics_tb, valid_tb, labels_tb, keep: str):
-    """Filter in log space. keep: "none", "variables" or "joint" (log alphas [T, B, *sizes]).
-
-    Returns (kept, log c [T, B], evidence [T, B, *sizes] if keep == "joint" else None). A step no state
-    can explain has log c = -inf (the log-likelihood is -inf) and keeps the previous belief.
-    """
-    b = metrics_tb.shape[1]
-    log_mask, log_inv_norm = engine.log_mask(), engine.log_inv_norm(tables)
+def _log_start(engine: Engine, tables: Tables, b: int):
+    """The log-space filter's carry before step 0: (log prior, log alpha_prev), canonical [B, *sizes]."""
     init = jnp.broadcast_to(engine.from_carry(safe_log(tables.initial)), (b,) + engine.sizes)
-    flat_axes = tuple(range(1, 1 + len(engine.sizes)))
+    return init, init
+
+
+def _log_step(engine: Engine, tables: Tables, b: int, keep: str):
+    """One filter step in log space: (carry, (e_t, _, valid_t)) -> (carry, (kept, log c_t [B], False)).
+
+    log alpha_t = log prior_t + e_t - log c_t with log c_t = logsumexp(log prior_t + e_t); a step no state
+    can explain (log c_t = -inf) keeps the previous belief.
+    """
+    log_mask, log_inv_norm = engine.log_mask(), engine.log_inv_norm(tables)
+    ones = (b,) + (1,) * len(engine.sizes)
 
     def step(carry, xs):
         lprior, la_prev = carry
@@ -193,29 +190,26 @@ def forward_log(engine: Engine, tables: Tables, metrics_tb, valid_tb, labels_tb,
         lu = lprior + le
         logc = safe_logsumexp(lu.reshape(b, -1), axis=-1)
         ok = jnp.isfinite(logc) & valid
-        la = jnp.where(ok.reshape((b,) + (1,) * len(flat_axes)),
-                       lu - jnp.where(ok, logc, 0.0).reshape((b,) + (1,) * len(flat_axes)), la_prev)
+        la = jnp.where(ok.reshape(ones), lu - jnp.where(ok, logc, 0.0).reshape(ones), la_prev)
         logc = jnp.where(valid, logc, 0.0)
         kept = {"none": None, "variables": variables_from_log(engine, la), "joint": la}[keep]
         lprior = log_sum_product(engine.forward_plan, tables.log_factors, la + log_inv_norm) + log_mask
-        return (lprior, la), (kept, logc)
+        return (lprior, la), (kept, logc, jnp.zeros((), bool))
 
-    _, outs = scan_chunks(engine, tables, step, (init, init), metrics_tb, valid_tb, labels_tb, True,
-                          keep_evidence=keep == "joint")
-    (kept, logc), le = outs if keep == "joint" else (outs, None)
-    return kept, logc, le
+    return step
 
 
-# ---- backward (smoother) -------------------------------------------------------------------------------
-def smooth_linear(engine: Engine, tables: Tables, alphas, le, valid_tb, keep: str):
-    """Smoothed marginals from the linear filter's alphas [T, *carry] and evidence [T, *carry].
+def _linear_back_step(engine: Engine, tables: Tables, keep: str, shape: tuple):
+    """One smoother step in linear space: (beta_t+1, (alpha_t, e_t+1, shift_t+1, valid_t+1, valid_t)) ->
+    (beta_t, (kept gamma_t, underflowed [])). shape: the carry's [*carry].
 
-    beta_t is normalised to sum 1 over states; the test for lost precision is on the sums that matter:
-    sum_z' beta_t+1 e_t+1 and sum_z alpha_t beta_t (gamma's normaliser). Returns (kept [T, ...], underflowed).
+    beta_t = back_predict(beta_t+1 exp(e_t+1 - shift_t+1) / s_v), normalised to sum 1 over states (uniform
+    after a sequence's last step); gamma_t = alpha_t beta_t / z. The test for lost precision is on the sums
+    that matter: s_v = sum_z' beta_t+1 e_t+1 and z = sum_z alpha_t beta_t (gamma's normaliser).
     """
     per_seq = engine.per_sequence
     mask = 1.0 if engine.state_mask is None else engine.states_in_carry(engine.state_mask)
-    uniform = jnp.full(le.shape[1:], 1.0 / engine.num_states, le.dtype)
+    uniform = jnp.full(shape, 1.0 / engine.num_states, jnp.float32)
 
     def step(beta_next, xs):
         alpha_t, le_n, shift_n, valid_n, valid_t = xs
@@ -231,40 +225,167 @@ def smooth_linear(engine: Engine, tables: Tables, alphas, le, valid_tb, keep: st
         kept = variables_in_carry(engine, gamma) if keep == "variables" else gamma
         return beta, (kept, under)
 
-    xs = (alphas[:-1], le[1:], _max_states(engine, le[1:], lead=1), valid_tb[1:], valid_tb[:-1])
-    _, (kept, under) = jax.lax.scan(step, uniform, xs, reverse=True)
-    last = variables_in_carry(engine, alphas[-1]) if keep == "variables" else alphas[-1]
-    kept = jax.tree.map(lambda rest, x: jnp.concatenate([rest, x[None]], axis=0), kept, last)
-    return kept, jnp.any(under)
+    return step, uniform
 
 
-def smooth_log(engine: Engine, tables: Tables, log_alphas, le, valid_tb, keep: str):
-    """Smoothed marginals in log space from log alphas [T, B, *sizes] and evidence [T, B, *sizes].
-
-    Returns kept: per variable [T, B, n_v] or the joint probabilities [T, B, *sizes].
-    """
-    b = le.shape[1]
+def _log_back_step(engine: Engine, tables: Tables, keep: str, b: int):
+    """One smoother step in log space: (log beta_t+1, (log alpha_t, e_t+1, _, valid_t+1, _)) -> (log beta_t,
+    (kept, False)); kept: per variable [B, n_v] or the joint probabilities [B, *sizes] of gamma_t."""
     log_mask, log_inv_norm = engine.log_mask(), engine.log_inv_norm(tables)
-    log_uniform = jnp.full(le.shape[1:], -jnp.log(float(engine.num_states)), le.dtype)
+    log_uniform = jnp.full((b,) + engine.sizes, -jnp.log(float(engine.num_states)), jnp.float32)
     ones = (b,) + (1,) * len(engine.sizes)
 
     def normalised(x):
         z = safe_logsumexp(x.reshape(b, -1), axis=-1)
         return x - jnp.where(jnp.isfinite(z), z, 0.0).reshape(ones)
 
-    def output(lg):
-        lg = normalised(lg)
-        return variables_from_log(engine, lg) if keep == "variables" else jnp.exp(lg)
-
     def step(lb_next, xs):
-        la_t, le_n, valid_n = xs
+        la_t, le_n, _, valid_n, _ = xs
         lb = log_sum_product(engine.backward_plan, tables.log_back_factors, lb_next + le_n + log_mask)
         lb = jnp.where(valid_n.reshape(ones), normalised(lb + log_inv_norm), log_uniform)
-        return lb, output(la_t + lb)
+        lg = normalised(la_t + lb)
+        kept = variables_from_log(engine, lg) if keep == "variables" else jnp.exp(lg)
+        return lb, (kept, jnp.zeros((), bool))
 
-    _, kept = jax.lax.scan(step, log_uniform, (log_alphas[:-1], le[1:], valid_tb[1:]), reverse=True)
-    last = output(log_alphas[-1])
-    return jax.tree.map(lambda rest, x: jnp.concatenate([rest, x[None]], axis=0), kept, last)
+    return step, log_uniform
+
+
+def _evidence(engine: Engine, tables: Tables, metrics_tb, labels_tb, log_space: bool):
+    """Evidence of a stretch of time [T, *carry] (canonical [T, B, *sizes] with log_space) and its shifts [T, B]."""
+    le = engine.evidence(tables, metrics_tb, labels_tb)
+    # the barrier keeps XLA from fusing the emission product into the scan's consumers (10-20% slower)
+    le = jax.lax.optimization_barrier(engine.from_carry(le, lead=1) if log_space else le)
+    return le, _shifts(engine, le, log_space)
+
+
+# ---- forward -------------------------------------------------------------------------------------------
+def forward_linear(engine: Engine, tables: Tables, metrics_tb, valid_tb, labels_tb, keep: str):
+    """Filter in linear space. keep: "none", "variables" or "joint" (the alphas [T, *carry]).
+
+    Returns (kept, log c [T, B], lost [], evidence [T, *carry] if keep == "joint" else None). `lost`: some
+    step may have dropped mass that matters, i.e. its normaliser fell below UNDERFLOW, or a state the chain
+    can reach got a predicted probability below UNDERFLOW (flushed to 0 in float32, it would stay lost
+    even if later data favoured it: renormalising every step hides such a loss from the normalisers).
+    Reachable = allowed by the state zeros when no CPT entry is an exact zero; otherwise the exact support
+    is propagated with the indicator factors (a second, cheap predict, only then).
+    """
+    b = metrics_tb.shape[1]
+
+    def run(track_support: bool):
+        return scan_chunks(engine, tables, _linear_step(engine, tables, keep, track_support),
+                           _linear_start(engine, tables, b, track_support), metrics_tb, valid_tb, labels_tb,
+                           False, keep_evidence=keep == "joint")[1]
+
+    # The exact support is tracked only when some CPT entry is an exact zero: one scan or the other, chosen
+    # once per call, so the common case pays for no second predict and no per-step branch.
+    outs = jax.lax.cond(tables.has_zeros, lambda: run(True), lambda: run(False))
+    (kept, logc, lost), le = outs if keep == "joint" else (outs, None)
+    return kept, logc, jnp.any(lost), le
+
+
+def forward_log(engine: Engine, tables: Tables, metrics_tb, valid_tb, labels_tb, keep: str):
+    """Filter in log space. keep: "none", "variables" or "joint" (log alphas [T, B, *sizes]).
+
+    Returns (kept, log c [T, B], evidence [T, B, *sizes] if keep == "joint" else None). A step no state
+    can explain has log c = -inf (the log-likelihood is -inf) and keeps the previous belief.
+    """
+    b = metrics_tb.shape[1]
+    _, outs = scan_chunks(engine, tables, _log_step(engine, tables, b, keep), _log_start(engine, tables, b),
+                          metrics_tb, valid_tb, labels_tb, True, keep_evidence=keep == "joint")
+    (kept, logc, _), le = outs if keep == "joint" else (outs, None)
+    return kept, logc, le
+
+
+# ---- the smoother: forward-backward, checkpointed ------------------------------------------------------
+SMOOTH_BYTES = 512 * 2**20  # one checkpoint chunk (nothing recomputed) while [T, B, K] float32 fits in this
+
+
+def smooth_chunk_length(t_len: int, batch: int, num_states: int) -> int:
+    """Steps per checkpoint chunk of `smooth_pass` (a static choice from the shapes).
+
+    T itself (one chunk: the forward pass is not repeated, the cost of a plain forward-backward) while one
+    [T, B, K] float32 array fits SMOOTH_BYTES; longer: about sqrt(T) (memory (T / C + C) B K is least near
+    there; the price is one more forward pass), at most CHUNK_BYTES of [C, B, K], evened out as in
+    `chunk_length` so that the padding is less than one step per chunk.
+    """
+    if t_len * batch * num_states * 4 <= SMOOTH_BYTES:
+        return t_len
+    most = max(1, min(math.isqrt(t_len - 1) + 1, CHUNK_BYTES // (4 * batch * num_states)))
+    chunks = -(-t_len // most)
+    return -(-t_len // chunks)
+
+
+def smooth_pass(engine: Engine, tables: Tables, metrics_tb, valid_tb, labels_tb, keep: str, log_space: bool,
+                chunk: int):
+    """Smoothed marginals p(z_t | m_1:T) by forward-backward with checkpoints every `chunk` steps.
+
+    metrics [T, B, M], valid [T, B], labels [T, B, V] or None; keep: "variables" (per variable [T, B, n_v])
+    or "joint" ([T, *carry], or the probabilities [T, B, *sizes] with log_space). Returns (kept, log c [T, B],
+    underflowed []: in linear space, some forward or backward step lost precision; False in log space).
+
+    With n = ceil(T / C) chunks: a forward scan over chunks 0..n-2 keeps only each chunk's entering filter
+    carry (O(n B K)); a reverse scan over the chunks then recomputes a chunk's evidence and alphas from its
+    carry ([C, B, K]: O(C B K)), runs the backward recursion through it, and emits the chunk's marginals and
+    its log c. The steps are those of the filter and of a plain forward-backward, so the result is the same to
+    rounding; the last chunk's forward runs once, so with one chunk (C = T) nothing is recomputed. Beyond the
+    last step the chain is padded with invalid steps (beta uniform, as after any sequence's last step).
+    """
+    t_len, b = metrics_tb.shape[:2]
+    if log_space:
+        return _smooth_chunks(engine, tables, metrics_tb, valid_tb, labels_tb, keep, True, chunk, False)
+    # the exact support is tracked only when some CPT entry is an exact zero (as in forward_linear)
+    return jax.lax.cond(tables.has_zeros,
+                        lambda: _smooth_chunks(engine, tables, metrics_tb, valid_tb, labels_tb, keep, False, chunk,
+                                               True),
+                        lambda: _smooth_chunks(engine, tables, metrics_tb, valid_tb, labels_tb, keep, False, chunk,
+                                               False))
+
+
+def _smooth_chunks(engine: Engine, tables: Tables, metrics_tb, valid_tb, labels_tb, keep: str, log_space: bool,
+                   c: int, track_support: bool):
+    """smooth_pass in one space (and one choice of support tracking)."""
+    t_len, b = metrics_tb.shape[:2]
+    if log_space:
+        start, filter_none = _log_start(engine, tables, b), _log_step(engine, tables, b, "none")
+        filter_joint = _log_step(engine, tables, b, "joint")
+        back, beta_last = _log_back_step(engine, tables, keep, b)
+    else:
+        start = _linear_start(engine, tables, b, track_support)
+        filter_none = _linear_step(engine, tables, "none", track_support)
+        filter_joint = _linear_step(engine, tables, "joint", track_support)
+        back, beta_last = _linear_back_step(engine, tables, keep, start[0].shape)
+    xs = (_chunked(metrics_tb, c, jnp.nan), _chunked(valid_tb, c, False),
+          None if labels_tb is None else _chunked(labels_tb, c, -1))
+    n = xs[1].shape[0]
+
+    def forward(carry, xs_c):
+        m, v, lab = xs_c
+        le, shift = _evidence(engine, tables, m, lab, log_space)
+        end, _ = jax.lax.scan(filter_none, carry, (le, shift, v))
+        return end, carry
+
+    if n > 1:
+        last, starts = jax.lax.scan(forward, start, jax.tree.map(lambda x: x[:-1], xs))
+        starts = jax.tree.map(lambda s, x: jnp.concatenate([s, x[None]], axis=0), starts, last)
+    else:
+        starts = jax.tree.map(lambda x: x[None], start)
+
+    def backward(after, xs_c):
+        # after: beta and the evidence, shift and valid of the step after this chunk (the next chunk's first)
+        (m, v, lab), carry = xs_c
+        beta_next, le_next, shift_next, valid_next = after
+        le, shift = _evidence(engine, tables, m, lab, log_space)
+        _, (alphas, logc, lost) = jax.lax.scan(filter_joint, carry, (le, shift, v))
+        ahead = jax.tree.map(lambda x, y: jnp.concatenate([x[1:], y[None]], axis=0),
+                             (le, shift, v), (le_next, shift_next, valid_next))
+        beta, (kept, under) = jax.lax.scan(back, beta_next, (alphas,) + ahead + (v,), reverse=True)
+        return (beta, le[0], shift[0], v[0]), (kept, logc, jnp.any(lost) | jnp.any(under))
+
+    le_shape = (b,) + engine.sizes if log_space else start[0].shape
+    after = (beta_last, jnp.zeros(le_shape, jnp.float32), jnp.zeros((b,), jnp.float32), jnp.zeros((b,), bool))
+    _, (kept, logc, under) = jax.lax.scan(backward, after, (xs, starts), reverse=True)
+    kept, logc = _unchunk((kept, logc), t_len)
+    return kept, logc, jnp.any(under)
 
 
 # ---- Viterbi -------------------------------------------------------------------------------------------
