@@ -78,6 +78,26 @@ def test_emissions_match_reference_with_missing_patterns():
         np.testing.assert_allclose(le[b, :n], expect, rtol=1e-4, atol=2e-3)
 
 
+def test_emissions_of_one_sequence_equal_a_batch_and_keep_no_broadcast_weights():
+    """At B < F (features) the batch-last Gaussian scores transpose phi @ W instead of broadcasting W over T
+    (the filter's and smoother's peak at B = 1 was 22x the emission output, issue #14): both forms agree, and
+    the B = 1 program's temporaries stay near its output size."""
+    import jax
+    import jax.numpy as jnp
+
+    spec = qsrnet()
+    params, x, _ = _data(spec, 4, b=32, t=40)
+    engine = engine_for(spec)
+    batch = np.asarray(engine.emission_log_likelihoods(params, x))
+    for b in (0, 1, 3):
+        np.testing.assert_allclose(np.asarray(engine.emission_log_likelihoods(params, x[b:b + 1]))[0], batch[b],
+                                   rtol=1e-4, atol=2e-3)  # float32 quadratic forms, as above
+    compiled = jax.jit(lambda p, m: engine.emissions(engine.tables(p), m)).lower(
+        params, jax.ShapeDtypeStruct((4000, 1, 5), jnp.float32)).compile()
+    memory = compiled.memory_analysis()
+    assert memory.temp_size_in_bytes < 3 * memory.output_size_in_bytes  # was 22x
+
+
 def test_long_sequence_is_finite_and_correct():
     """T = 100000: normalised messages stay finite and agree with the float64 reference."""
     spec = ALL_SMALL[0]

@@ -108,6 +108,10 @@ def any_pattern(x: jnp.ndarray, centre: jnp.ndarray, weights_for, finish=None, b
     def product(w):  # w [F, S']
         if not batch_last:
             return phi @ w
+        if b < w.shape[0]:
+            # the batched product below materialises w broadcast over T ([T, S', F]: F / B times the output,
+            # 2.9 GB at B = 1 for a chunk of 50 000 steps of qsrnet); at B < F the transpose of phi @ w is less
+            return jnp.swapaxes(phi @ w, 1, 2)
         return jax.lax.dot_general(jnp.broadcast_to(w.T, (t,) + w.T.shape), phi, (((2,), (2,)), ((0,), (0,))))
 
     sel = pat[:, None, :] if batch_last else pat[..., None]
