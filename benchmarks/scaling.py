@@ -11,14 +11,15 @@ qsrnet plus a 3-label contact variable C with kinematic edges R' | R, Q, C and C
 one Gaussian over m1..m5 per joint state so that dynamax's dense GaussianHMM is the same model. Per spec:
 filter (per-variable marginals), smoother, one EM iteration, ours and dynamax's dense model.
 length: qsrnet, one recording of T steps with 30 % of the steps' metrics missing: filter, smoother and the
-log-likelihood (finite?), ours only (dynamax has no missing data); the smoother up to MAX_SMOOTH_STEPS.
+log-likelihood (finite?), ours only (dynamax has no missing data).
 batch: qsrnet, T = 120, B sequences: filter.
 Each measurement runs in its own subprocess (peak memory = its VmHWM) under --timeout seconds; a run that
 times out or dies (e.g. out of memory) is recorded as such, not dropped. Each result is one JSON line appended
 to --results (default out/bench/scaling.jsonl) and printed.
 Expected growth: the factored engine's step costs O(sum over variables of K * n_v * parents' size) (for qsrnet
 K (5 + 27 + 5)), the dense HMM's O(K^2); memory of the filter O(B K) per step plus the per-variable outputs
-[B, T, sum n_v], the smoother's O(B T K).
+[B, T, sum n_v]; the smoother's the same plus O(B T K) up to messages.SMOOTH_BYTES of [T, B, K], checkpointed
+beyond (O((T / C + C) B K), C about sqrt(T)).
 """
 
 from __future__ import annotations
@@ -41,9 +42,6 @@ SPECS = ("qsrnet", "rcc8", "rcc8-qtcc", "contact")
 OPS = ("filter", "smooth", "em")
 MISSING_SHARE = 0.3
 TILE = 10_000  # longer recordings repeat a sampled TILE-step one
-# The smoother keeps O(T K) messages (measured about 55 kB per step for qsrnet at B = 1, docs/performance.md):
-# longer single recordings would exhaust this machine's 24 GiB, so the length part skips them (said, not dropped).
-MAX_SMOOTH_STEPS = 200_000
 
 
 def build_spec(name: str):
@@ -214,8 +212,7 @@ def jobs_for(args) -> list[dict]:
                  "missing": 0.0} for s in args.specs for op in OPS for e in engines]
     if args.part == "length":
         return [{**base, "part": "length", "spec": "qsrnet", "engine": "ours", "op": op, "batch": 1, "steps": t,
-                 "missing": MISSING_SHARE} for t in args.lengths for op in ("loglik", "filter", "smooth")
-                if op != "smooth" or t <= MAX_SMOOTH_STEPS]
+                 "missing": MISSING_SHARE} for t in args.lengths for op in ("loglik", "filter", "smooth")]
     return [{**base, "part": "batch", "spec": "qsrnet", "engine": "ours", "op": "filter", "batch": b,
              "steps": args.steps, "missing": 0.0} for b in args.batches]
 

@@ -198,7 +198,11 @@ def filter(engine: Engine, params, metrics, lengths=None, labels=None, joint: bo
 
 
 def smooth(engine: Engine, params, metrics, lengths=None, labels=None, joint: bool = False) -> SmoothResult:
-    """Smoothed marginals p(v_t | m_1:T) per variable ({name: [B, T, n_v]}) or joint [B, T, K]."""
+    """Smoothed marginals p(v_t | m_1:T) per variable ({name: [B, T, n_v]}) or joint [B, T, K].
+
+    Memory: one forward-backward over all T while [T, B, K] float32 fits messages.SMOOTH_BYTES; longer
+    recordings are checkpointed every about sqrt(T) steps (messages.smooth_pass: O((T / C + C) B K) besides
+    the outputs, for one more forward pass), the same result to float32 rounding."""
     m, n, lab = check_inputs(engine, metrics, lengths, labels)
     return _smooth(engine, params, m, n, lab, joint)
 

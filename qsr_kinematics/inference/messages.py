@@ -8,7 +8,8 @@ The linear pass reports whether any step lost precision (a per-step normaliser, 
 below UNDERFLOW); the caller then uses the log-space pass (`functional.py`, inside `lax.cond`).
 
 Emissions are computed per chunk of time inside the outer scan, so memory of the filter and the likelihood
-does not grow with T x K (only what a pass keeps, e.g. the smoother's alphas, does).
+does not grow with T x K. The smoother (`smooth_pass`) keeps the forward messages of one chunk of time at a
+time and only the filter's carry at each chunk boundary: O((T / C + C) B K), recomputing the alphas once.
 """
 
 from __future__ import annotations
@@ -251,8 +252,19 @@ def _log_back_step(engine: Engine, tables: Tables, keep: str, b: int):
 
 
 def _evidence(engine: Engine, tables: Tables, metrics_tb, labels_tb, log_space: bool):
-    """Evidence of a stretch of time [T, *carry] (canonical [T, B, *sizes] with log_space) and its shifts [T, B]."""
-    le = engine.evidence(tables, metrics_tb, labels_tb)
+    """Evidence of a stretch of time [T, *carry] (canonical [T, B, *sizes] with log_space) and its shifts [T, B].
+
+    Computed in pieces of `chunk_length` steps when T is longer: with missing metrics the emissions' transient
+    (coefficients gathered per step and state, about 21 floats per entry of [T, B, K] for five metrics) is what
+    CHUNK_BYTES bounds, not the [T, B, K] result.
+    """
+    t_len, b = metrics_tb.shape[:2]
+    c = chunk_length(t_len, b, engine.num_states)
+    if c < t_len:
+        pieces = (_chunked(metrics_tb, c, jnp.nan), None if labels_tb is None else _chunked(labels_tb, c, -1))
+        le = _unchunk(jax.lax.map(lambda x: engine.evidence(tables, *x), pieces), t_len)
+    else:
+        le = engine.evidence(tables, metrics_tb, labels_tb)
     # the barrier keeps XLA from fusing the emission product into the scan's consumers (10-20% slower)
     le = jax.lax.optimization_barrier(engine.from_carry(le, lead=1) if log_space else le)
     return le, _shifts(engine, le, log_space)
@@ -301,12 +313,14 @@ SMOOTH_BYTES = 512 * 2**20  # one checkpoint chunk (nothing recomputed) while [T
 
 
 def smooth_chunk_length(t_len: int, batch: int, num_states: int) -> int:
-    """Steps per checkpoint chunk of `smooth_pass` (a static choice from the shapes).
+    """Steps per checkpoint chunk of `smooth_pass`: a static choice from the shapes.
 
-    T itself (one chunk: the forward pass is not repeated, the cost of a plain forward-backward) while one
-    [T, B, K] float32 array fits SMOOTH_BYTES; longer: about sqrt(T) (memory (T / C + C) B K is least near
-    there; the price is one more forward pass), at most CHUNK_BYTES of [C, B, K], evened out as in
-    `chunk_length` so that the padding is less than one step per chunk.
+    T itself while one [T, B, K] float32 array fits SMOOTH_BYTES: one chunk, nothing recomputed, the speed of
+    a plain forward-backward (the short-sequence path, e.g. T = 120, B = 1000: 324 MB), its working set about
+    five such arrays (evidence, alphas, their transposes and temporaries). Longer: about sqrt(T) steps, where
+    the memory (T / C) B K (boundary carries) + C B K (one chunk's evidence and alphas) is least, at most
+    CHUNK_BYTES of [C, B, K], evened out as in `chunk_length` (padding < one step per chunk); the price is
+    one more forward pass (measured +40 % at T = 1e5, B = 1, against a 2.5x smaller peak).
     """
     if t_len * batch * num_states * 4 <= SMOOTH_BYTES:
         return t_len
@@ -319,26 +333,28 @@ def smooth_pass(engine: Engine, tables: Tables, metrics_tb, valid_tb, labels_tb,
                 chunk: int):
     """Smoothed marginals p(z_t | m_1:T) by forward-backward with checkpoints every `chunk` steps.
 
-    metrics [T, B, M], valid [T, B], labels [T, B, V] or None; keep: "variables" (per variable [T, B, n_v])
-    or "joint" ([T, *carry], or the probabilities [T, B, *sizes] with log_space). Returns (kept, log c [T, B],
-    underflowed []: in linear space, some forward or backward step lost precision; False in log space).
+    gamma_t = alpha_t beta_t / z_t with the filter's alpha_t = p(z_t | m_1:t) and beta_t proportional to
+    p(m_t+1:T | z_t) (normalised every step). metrics [T, B, M], valid [T, B], labels [T, B, V] or None; keep:
+    "variables" (per variable [T, B, n_v]) or "joint" ([T, *carry], or the probabilities [T, B, *sizes] with
+    log_space). Returns (kept, log c [T, B], underflowed []: in linear space, some forward or backward step
+    lost precision, the caller then redoes it with log_space; False in log space).
 
     With n = ceil(T / C) chunks: a forward scan over chunks 0..n-2 keeps only each chunk's entering filter
     carry (O(n B K)); a reverse scan over the chunks then recomputes a chunk's evidence and alphas from its
     carry ([C, B, K]: O(C B K)), runs the backward recursion through it, and emits the chunk's marginals and
-    its log c. The steps are those of the filter and of a plain forward-backward, so the result is the same to
-    rounding; the last chunk's forward runs once, so with one chunk (C = T) nothing is recomputed. Beyond the
-    last step the chain is padded with invalid steps (beta uniform, as after any sequence's last step).
+    log c. The steps are the filter's and a plain forward-backward's (`_linear_step`, `_log_step`,
+    `_linear_back_step`, `_log_back_step`), so the result is the same to rounding; the last chunk's forward
+    runs once, so with one chunk (C = T) nothing is recomputed. Past step T the chain is padded with invalid
+    steps (beta uniform there, as after any sequence's last step).
     """
-    t_len, b = metrics_tb.shape[:2]
     if log_space:
         return _smooth_chunks(engine, tables, metrics_tb, valid_tb, labels_tb, keep, True, chunk, False)
+
+    def run(track_support: bool):
+        return _smooth_chunks(engine, tables, metrics_tb, valid_tb, labels_tb, keep, False, chunk, track_support)
+
     # the exact support is tracked only when some CPT entry is an exact zero (as in forward_linear)
-    return jax.lax.cond(tables.has_zeros,
-                        lambda: _smooth_chunks(engine, tables, metrics_tb, valid_tb, labels_tb, keep, False, chunk,
-                                               True),
-                        lambda: _smooth_chunks(engine, tables, metrics_tb, valid_tb, labels_tb, keep, False, chunk,
-                                               False))
+    return jax.lax.cond(tables.has_zeros, lambda: run(True), lambda: run(False))
 
 
 def _smooth_chunks(engine: Engine, tables: Tables, metrics_tb, valid_tb, labels_tb, keep: str, log_space: bool,
