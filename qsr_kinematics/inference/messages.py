@@ -254,9 +254,9 @@ def _log_back_step(engine: Engine, tables: Tables, keep: str, b: int):
 def _evidence(engine: Engine, tables: Tables, metrics_tb, labels_tb, log_space: bool):
     """Evidence of a stretch of time [T, *carry] (canonical [T, B, *sizes] with log_space) and its shifts [T, B].
 
-    Computed in pieces of `chunk_length` steps when T is longer: with missing metrics the emissions' transient
-    (coefficients gathered per step and state, about 21 floats per entry of [T, B, K] for five metrics) is what
-    CHUNK_BYTES bounds, not the [T, B, K] result.
+    Computed in pieces of `chunk_length` steps when T is longer (the smoother's one-chunk path): the
+    emissions' temporaries (per missingness pattern present, a product and a select of [T, B, S] per group)
+    then stay within what CHUNK_BYTES allows the filter, only the [T, ...] result grows with T.
     """
     t_len, b = metrics_tb.shape[:2]
     c = chunk_length(t_len, b, engine.num_states)
