@@ -57,7 +57,7 @@ def scan_chunks(engine: Engine, tables: Tables, step, carry, metrics_tb, valid_t
     scan, and returned as well. Returns (carry, outs [T, ...]) or (carry, (outs, evidence [T, ...])).
     """
     if keep_evidence:
-        le, shift = _evidence(engine, tables, metrics_tb, labels_tb, log_space)
+        le, shift = _evidence(engine, tables, metrics_tb, labels_tb, log_space, pieces=False)
         carry, outs = jax.lax.scan(step, carry, (le, shift, valid_tb))
         return carry, (outs, le)
     t_len, b = metrics_tb.shape[:2]
@@ -251,16 +251,18 @@ def _log_back_step(engine: Engine, tables: Tables, keep: str, b: int):
     return step, log_uniform
 
 
-def _evidence(engine: Engine, tables: Tables, metrics_tb, labels_tb, log_space: bool):
+def _evidence(engine: Engine, tables: Tables, metrics_tb, labels_tb, log_space: bool, pieces: bool = True):
     """Evidence of a stretch of time [T, *carry] (canonical [T, B, *sizes] with log_space) and its shifts [T, B].
 
-    Computed in pieces of `chunk_length` steps when T is longer (the smoother's one-chunk path): the
-    emissions' temporaries (per missingness pattern present, a product and a select of [T, B, S] per group)
-    then stay within what CHUNK_BYTES allows the filter, only the [T, ...] result grows with T.
+    With pieces, computed in pieces of `chunk_length` steps when T is longer (the smoother's one-chunk path):
+    the emissions' temporaries (per missingness pattern present, a product and a select of [T, B, S] per group)
+    then stay within what CHUNK_BYTES allows the filter, only the [T, ...] result grows with T. Without (the
+    joint filter and the E-step, which keep [T, ...] messages as large anyway), one product: the pieces'
+    sequential map cost the joint filter 30 % at B = 1000, T = 120.
     """
     t_len, b = metrics_tb.shape[:2]
     c = chunk_length(t_len, b, engine.num_states)
-    if c < t_len:
+    if pieces and c < t_len:
         pieces = (_chunked(metrics_tb, c, jnp.nan), None if labels_tb is None else _chunked(labels_tb, c, -1))
         le = _unchunk(jax.lax.map(lambda x: engine.evidence(tables, *x), pieces), t_len)
     else:
