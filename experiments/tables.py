@@ -224,10 +224,9 @@ def run_table(table: str, out, videos: int = 20, folds: int = 5, seed: int = 0, 
 
     if spec.conditions:
         predictions = pd.concat([r["predictions"].assign(condition=label) for label, r in runs], ignore_index=True)
-        scores = pd.concat([fold_scores(r["predictions"]).assign(condition=label) for label, r in runs],
-                           ignore_index=True)
-        summary = pd.concat([summarize(fold_scores(r["predictions"])).assign(condition=label) for label, r in runs],
-                            ignore_index=True)
+        per_run = [(label, fold_scores(r["predictions"])) for label, r in runs]  # scored once per condition
+        scores = pd.concat([sc.assign(condition=label) for label, sc in per_run], ignore_index=True)
+        summary = pd.concat([summarize(sc).assign(condition=label) for label, sc in per_run], ignore_index=True)
         predictions, scores, summary = (df[["condition", *df.columns.drop("condition")]]
                                         for df in (predictions, scores, summary))
         timings = {label: r["timings"] for label, r in runs}
