@@ -103,29 +103,36 @@ def any_pattern(x: jnp.ndarray, centre: jnp.ndarray, weights_for, finish=None, b
     t, b, d = x.shape
     phi = features(x, centre)  # [T, B, F]
     pat = pattern_index(~jnp.isnan(x))  # [T, B]
-    finish = finish or (lambda q, aux, p: q)
 
-    def product(w):  # w [F, S']
+    def product(phi_p, w):  # phi_p [T, B, F], w [F, S']
         if not batch_last:
-            return phi @ w
+            return phi_p @ w
         if b < w.shape[0]:
             # the batched product below materialises w broadcast over T ([T, S', F]: F / B times the output,
             # 2.9 GB at B = 1 for a chunk of 50 000 steps of qsrnet); at B < F the transpose of phi @ w is less
-            return jnp.swapaxes(phi @ w, 1, 2)
-        return jax.lax.dot_general(jnp.broadcast_to(w.T, (t,) + w.T.shape), phi, (((2,), (2,)), ((0,), (0,))))
+            return jnp.swapaxes(phi_p @ w, 1, 2)
+        return jax.lax.dot_general(jnp.broadcast_to(w.T, (t,) + w.T.shape), phi_p, (((2,), (2,)), ((0,), (0,))))
 
     sel = pat[:, None, :] if batch_last else pat[..., None]
     full = 2**d - 1
 
+    def score(p, o):
+        w, aux = weights_for(p)
+        if finish is None:
+            # a quadratic form needs no select over [T, B, S]: rows of other patterns get zero features, so
+            # their product is exactly 0 (finite weights) and o + 0 = o; one pass over the output less
+            return o + product(phi * (pat == p)[..., None].astype(phi.dtype), w)
+        return jnp.where(sel == p, finish(product(phi, w), aux, p), o)
+
     def add_pattern(p, out):
-        def score(o):
-            w, aux = weights_for(p)
-            return jnp.where(sel == p, finish(product(w), aux, p), o)
-        return jax.lax.cond(jnp.any(pat == p), score, lambda o: o, out)
+        return jax.lax.cond(jnp.any(pat == p), lambda o: score(p, o), lambda o: o, out)
 
     # the fully observed pattern is the common case: scored for every row first, the others patched in
     w_full, aux_full = weights_for(full)
-    out = jnp.where(sel == full, finish(product(w_full), aux_full, full), 0.0)
+    if finish is None:
+        out = product(phi * (pat == full)[..., None].astype(phi.dtype), w_full)
+    else:
+        out = jnp.where(sel == full, finish(product(phi, w_full), aux_full, full), 0.0)
     return jax.lax.fori_loop(1, full, add_pattern, out)
 
 

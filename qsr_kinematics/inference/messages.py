@@ -57,7 +57,7 @@ def scan_chunks(engine: Engine, tables: Tables, step, carry, metrics_tb, valid_t
     scan, and returned as well. Returns (carry, outs [T, ...]) or (carry, (outs, evidence [T, ...])).
     """
     if keep_evidence:
-        le, shift = _evidence(engine, tables, metrics_tb, labels_tb, log_space, pieces=False)
+        le, shift = _evidence(engine, tables, metrics_tb, labels_tb, log_space)
         carry, outs = jax.lax.scan(step, carry, (le, shift, valid_tb))
         return carry, (outs, le)
     t_len, b = metrics_tb.shape[:2]
@@ -158,7 +158,10 @@ def _linear_step(engine: Engine, tables: Tables, keep: str, track_support: bool)
         le, shift, valid = xs
         u = prior * jnp.exp(le - per_seq(shift))
         s = engine.sum_states(u)
-        alpha = jnp.where(per_seq(valid), _divide(u, per_seq(_positive(s))), alpha_prev)
+        # the padding select on [B] scalars, not on [*carry]: u * 1/s + alpha_prev * 0 is exact, and a select
+        # over the whole message (a broadcast bool operand) ran 3x slower than this fused multiply-add
+        scale = jnp.where(valid, jnp.exp(-jnp.log(_positive(s))), 0.0)
+        alpha = u * per_seq(scale) + alpha_prev * per_seq((~valid).astype(u.dtype))
         logc = jnp.where(valid, jnp.log(_positive(s)) + shift, 0.0)
         pred = engine.predict(tables, alpha)
         if track_support:
@@ -217,13 +220,17 @@ def _linear_back_step(engine: Engine, tables: Tables, keep: str, shape: tuple):
         v = beta_next * jnp.exp(le_n - per_seq(shift_n)) * mask
         s_v = engine.sum_states(v)
         beta = engine.back_predict(tables, _divide(v, per_seq(_positive(s_v))))
-        beta = _divide(beta, per_seq(_positive(engine.sum_states(beta))))
-        beta = jnp.where(per_seq(valid_n), beta, uniform)
+        # beta / sum(beta), or uniform after the sequence's end: the select on [B] scalars (as in the filter)
+        scale = jnp.where(valid_n, jnp.exp(-jnp.log(_positive(engine.sum_states(beta)))), 0.0)
+        beta = beta * per_seq(scale) + per_seq((~valid_n).astype(beta.dtype) / engine.num_states)
         g = alpha_t * beta
         z = engine.sum_states(g)
         under = jnp.any(((s_v < UNDERFLOW) & valid_n) | ((z < UNDERFLOW) & valid_t))
-        gamma = _divide(g, per_seq(_positive(z)))
-        kept = variables_in_carry(engine, gamma) if keep == "variables" else gamma
+        inv_z = jnp.exp(-jnp.log(_positive(z)))
+        if keep == "variables":  # normalised after the reduction: [B, n_v] divides instead of [*carry]
+            kept = tuple(y * inv_z[:, None] for y in variables_in_carry(engine, g))
+        else:
+            kept = g * per_seq(inv_z)
         return beta, (kept, under)
 
     return step, uniform
@@ -251,22 +258,11 @@ def _log_back_step(engine: Engine, tables: Tables, keep: str, b: int):
     return step, log_uniform
 
 
-def _evidence(engine: Engine, tables: Tables, metrics_tb, labels_tb, log_space: bool, pieces: bool = True):
-    """Evidence of a stretch of time [T, *carry] (canonical [T, B, *sizes] with log_space) and its shifts [T, B].
-
-    With pieces, computed in pieces of `chunk_length` steps when T is longer (the smoother's one-chunk path):
-    the emissions' temporaries (per missingness pattern present, a product and a select of [T, B, S] per group)
-    then stay within what CHUNK_BYTES allows the filter, only the [T, ...] result grows with T. Without (the
-    joint filter and the E-step, which keep [T, ...] messages as large anyway), one product: the pieces'
-    sequential map cost the joint filter 30 % at B = 1000, T = 120.
-    """
-    t_len, b = metrics_tb.shape[:2]
-    c = chunk_length(t_len, b, engine.num_states)
-    if pieces and c < t_len:
-        pieces = (_chunked(metrics_tb, c, jnp.nan), None if labels_tb is None else _chunked(labels_tb, c, -1))
-        le = _unchunk(jax.lax.map(lambda x: engine.evidence(tables, *x), pieces), t_len)
-    else:
-        le = engine.evidence(tables, metrics_tb, labels_tb)
+def _evidence(engine: Engine, tables: Tables, metrics_tb, labels_tb, log_space: bool):
+    """Evidence of a stretch of time [T, *carry] (canonical [T, B, *sizes] with log_space) and its shifts [T, B],
+    in one product (the smoother and the joint passes keep [T, ...] messages as large anyway; computing it in
+    pieces of time cost the joint filter 30 % and the smoother a zeroed [T, ...] buffer and a copy)."""
+    le = engine.evidence(tables, metrics_tb, labels_tb)
     # the barrier keeps XLA from fusing the emission product into the scan's consumers (10-20% slower)
     le = jax.lax.optimization_barrier(engine.from_carry(le, lead=1) if log_space else le)
     return le, _shifts(engine, le, log_space)
@@ -388,20 +384,26 @@ def _smooth_chunks(engine: Engine, tables: Tables, metrics_tb, valid_tb, labels_
     else:
         starts = jax.tree.map(lambda x: x[None], start)
 
-    def backward(after, xs_c):
-        # after: beta and the evidence, shift and valid of the step after this chunk (the next chunk's first)
-        (m, v, lab), carry = xs_c
-        beta_next, le_next, shift_next, valid_next = after
-        le, shift = _evidence(engine, tables, m, lab, log_space)
-        _, (alphas, logc, lost) = jax.lax.scan(filter_joint, carry, (le, shift, v))
-        ahead = jax.tree.map(lambda x, y: jnp.concatenate([x[1:], y[None]], axis=0),
-                             (le, shift, v), (le_next, shift_next, valid_next))
-        beta, (kept, under) = jax.lax.scan(back, beta_next, (alphas,) + ahead + (v,), reverse=True)
-        return (beta, le[0], shift[0], v[0]), (kept, logc, jnp.any(lost) | jnp.any(under))
+    # Each chunk extended by the next chunk's first step (padding after the last chunk): the backward step at
+    # t needs the evidence of t + 1. Its evidence is computed with the chunk's, so no [C, ...] array is
+    # copied to shift it by one step; the scans read both by index.
+    def extended(x, fill):
+        first = jnp.concatenate([x[1:, :1], jnp.full_like(x[:1, :1], fill)], axis=0)
+        return jnp.concatenate([x, first], axis=1)
 
-    le_shape = (b,) + engine.sizes if log_space else start[0].shape
-    after = (beta_last, jnp.zeros(le_shape, jnp.float32), jnp.zeros((b,), jnp.float32), jnp.zeros((b,), bool))
-    _, (kept, logc, under) = jax.lax.scan(backward, after, (xs, starts), reverse=True)
+    xs_ext = (extended(xs[0], jnp.nan), extended(xs[1], False), None if xs[2] is None else extended(xs[2], -1))
+
+    def backward(beta_next, xs_c):
+        (m, v, lab), carry = xs_c  # m, v, lab: C + 1 steps
+        le, shift = _evidence(engine, tables, m, lab, log_space)
+        steps = jnp.arange(c)
+        _, (alphas, logc, lost) = jax.lax.scan(lambda a, t: filter_joint(a, (le[t], shift[t], v[t])), carry, steps)
+        beta, (kept, under) = jax.lax.scan(
+            lambda b_, t: back(b_, (alphas[t], le[t + 1], shift[t + 1], v[t + 1], v[t])), beta_next, steps,
+            reverse=True)
+        return beta, (kept, logc, jnp.any(lost) | jnp.any(under))
+
+    _, (kept, logc, under) = jax.lax.scan(backward, beta_last, (xs_ext, starts), reverse=True)
     kept, logc = _unchunk((kept, logc), t_len)
     return kept, logc, jnp.any(under)
 
