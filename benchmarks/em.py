@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import statistics
 import subprocess
 import sys
 import time
@@ -41,7 +42,7 @@ def _data(batch, steps):
     return spec, metrics, init
 
 
-def worker_ours(batch, steps, batch_size):
+def worker_ours(batch, steps, batch_size, repeats=3):
     import jax
 
     from qsr_kinematics.learning.em import EMOptions, array_source, estep, mstep, prepare_source
@@ -57,12 +58,16 @@ def worker_ours(batch, steps, batch_size):
         return mstep(spec, params, stats, prep.hyper, prep.centres, opt.prior), stats.log_likelihood
 
     t0 = time.perf_counter()
-    p1, ll_init = iteration(init)
+    p, ll_init = iteration(init)
     warm = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    p2, ll = iteration(p1)
-    jax.block_until_ready(p2)
-    return {"ours_em_iteration_s": time.perf_counter() - t0, "ours_first_iteration_s": warm,
+    times = []
+    for _ in range(repeats):  # the median of several iterations (one swings by up to 1.6x on this machine)
+        t0 = time.perf_counter()
+        p, ll = iteration(p)
+        jax.block_until_ready(p)
+        times.append(time.perf_counter() - t0)
+    return {"ours_em_iteration_s": statistics.median(times), "ours_em_iterations_s": times,
+            "ours_first_iteration_s": warm,
             "ours_peak_rss_mb": _peak_rss_mb(), "ours_data_rss_mb": rss_data, "ours_loglik": ll,
             "ours_loglik_at_init": float(ll_init),
             "ours_batch_size": batch_size}
@@ -96,7 +101,7 @@ def worker_dynamax(batch, steps):
 
 def _run_worker(args, which):
     cmd = [sys.executable, os.path.abspath(__file__), "--worker", which, "--batch", str(args.batch),
-           "--steps", str(args.steps), "--batch-size", str(args.batch_size)]
+           "--steps", str(args.steps), "--batch-size", str(args.batch_size), "--repeats", str(args.repeats)]
     env = dict(os.environ, OPENBLAS_NUM_THREADS="1")
     out = subprocess.run(cmd, capture_output=True, text=True, env=env,
                          cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
@@ -110,18 +115,20 @@ def main(argv=None):
     ap.add_argument("--batch", type=int, default=1000)
     ap.add_argument("--steps", type=int, default=120)
     ap.add_argument("--batch-size", type=int, default=256, help="sequences per E-step call (ours)")
+    ap.add_argument("--repeats", type=int, default=3, help="timed iterations of ours (median; dynamax: one)")
     ap.add_argument("--no-dynamax", action="store_true")
     ap.add_argument("--worker", choices=["ours", "dynamax"], help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.worker == "ours":
-        print(json.dumps(worker_ours(args.batch, args.steps, args.batch_size)))
+        print(json.dumps(worker_ours(args.batch, args.steps, args.batch_size, args.repeats)))
         return 0
     if args.worker == "dynamax":
         print(json.dumps(worker_dynamax(args.batch, args.steps)))
         return 0
     res = {"batch": args.batch, "steps": args.steps, "states": 675}
     res.update(_run_worker(args, "ours"))
-    print(f"ours   : one EM iteration {res['ours_em_iteration_s']:.3f} s, peak RSS {res['ours_peak_rss_mb']:.0f} MB")
+    print(f"ours   : one EM iteration {res['ours_em_iteration_s']:.3f} s (median of {args.repeats}), peak RSS "
+          f"{res['ours_peak_rss_mb']:.0f} MB")
     if not args.no_dynamax:
         res.update(_run_worker(args, "dynamax"))
         res["em_speedup_vs_dynamax"] = res["dynamax_em_iteration_s"] / res["ours_em_iteration_s"]

@@ -106,14 +106,17 @@ def main(argv=None):
     calculi_engine = engine_for(calculi)
     pair = timed_alternating({"gaussian": lambda: engine.filter(params, metrics),
                               "calculi": lambda: calculi_engine.filter(calculi_params, metrics)}, args.repeats)
-    res["filter_s"], res["filter_cpu_s"] = pair["gaussian"]
+    res["pair_gaussian_filter_s"], res["pair_gaussian_filter_cpu_s"] = pair["gaussian"]
     res["calculi_filter_s"], res["calculi_filter_cpu_s"] = pair["calculi"]
-    res["calculi_filter_cost_vs_gaussian"] = res["calculi_filter_s"] / res["filter_s"]
-    res["calculi_filter_cpu_vs_gaussian"] = res["calculi_filter_cpu_s"] / res["filter_cpu_s"]
-    print(f"filter: qsrnet {res['filter_s'] * 1e3:.1f} ms, qsrnet-calculi {res['calculi_filter_s'] * 1e3:.1f} ms "
-          f"-> {res['calculi_filter_cost_vs_gaussian']:.2f}x the Gaussian preset's cost (CPU time "
-          f"{res['filter_cpu_s'] * 1e3:.0f} / {res['calculi_filter_cpu_s'] * 1e3:.0f} ms: "
-          f"{res['calculi_filter_cpu_vs_gaussian']:.2f}x)")
+    res["calculi_filter_cost_vs_gaussian"] = res["calculi_filter_s"] / res["pair_gaussian_filter_s"]
+    res["calculi_filter_cpu_vs_gaussian"] = res["calculi_filter_cpu_s"] / res["pair_gaussian_filter_cpu_s"]
+    print(f"filter, in turn: qsrnet {res['pair_gaussian_filter_s'] * 1e3:.1f} ms, qsrnet-calculi "
+          f"{res['calculi_filter_s'] * 1e3:.1f} ms -> {res['calculi_filter_cost_vs_gaussian']:.2f}x the Gaussian "
+          f"preset's cost (CPU time {res['pair_gaussian_filter_cpu_s'] * 1e3:.0f} / "
+          f"{res['calculi_filter_cpu_s'] * 1e3:.0f} ms: {res['calculi_filter_cpu_vs_gaussian']:.2f}x)")
+    # against dynamax every row is timed the same way, repeats of one call after its warm-up (timed in turn
+    # with the calculi filter, as above, the Gaussian filter's wall time was seen up to 1.7x longer)
+    res["filter_s"] = timed(lambda: engine.filter(params, metrics), args.repeats)
     res["filter_joint_s"] = timed(lambda: engine.filter_joint(params, metrics), args.repeats)
     res["smooth_s"] = timed(lambda: engine.smooth(params, metrics), args.repeats)
     res["smooth_joint_s"] = timed(lambda: engine.smooth_joint(params, metrics), args.repeats)

@@ -152,20 +152,28 @@ def chunk_statistics(engine: Engine, params: Params, metrics, lengths, labels, w
         acc_g = jax.tree.map(jnp.add, acc_g, _group_sums(engine, gamma_next, feats_next))
         # r = alpha_t+1 / pred_t; 0 where the filter holds no mass (pred = 0: unreachable or masked states)
         r = jnp.where(alpha_next > 0, jnp.exp(le_next - per_seq(logc_next)), 0.0)
-        ct = jnp.where(per_seq(valid_next), r * beta_next * per_seq(weights / jnp.where(z > 0, z, 1.0)), 0.0)
+        # padding (and zero weights) by scalars per sequence, not selects over [*carry]: r beta is finite,
+        # so x * 0 + 1 is exact (a broadcast select ran about 3x slower than the fused multiply-add)
+        ct = r * beta_next * per_seq(jnp.where(valid_next, weights / jnp.where(z > 0, z, 1.0), 0.0))
         _, vjp = jax.vjp(predict, factors, alpha_t)
         d_f, d_alpha = vjp(ct)  # d_alpha = w_b beta_t, with alpha_t . beta_t = 1
         keep = valid_next & (weights > 0)
-        beta_t = jnp.where(per_seq(keep), d_alpha / per_seq(jnp.where(keep, weights, 1.0)), 1.0)
+        beta_t = d_alpha * per_seq(jnp.where(keep, 1.0 / jnp.where(keep, weights, 1.0), 0.0)) \
+            + per_seq((~keep).astype(d_alpha.dtype))
         return (beta_t, alpha_t, jax.tree.map(jnp.add, acc_f, d_f), acc_g), \
             _config_marginals(engine, gamma_next, weighted)
 
     zeros_f = jax.tree.map(jnp.zeros_like, factors)
     zeros_g = tuple(jnp.zeros(s.shape, s.dtype) for s in
                     jax.eval_shape(lambda: _group_sums(engine, ones, tuple(f[0] for f in feats))))
-    xs = (alphas[:-1], le[1:], logcs[1:], valid[1:]) + tuple(f[1:] for f in feats)
-    (beta0, alpha0, acc_f, acc_g), later = jax.lax.scan(step, (ones, alphas[-1], zeros_f, zeros_g), xs,
-                                                        reverse=True)
+    # pair (t, t + 1) read by index: slicing alphas[:-1] and le[1:] would copy two [T, B, K] arrays
+    small = (logcs, valid) + tuple(feats)
+
+    def step_at(carry, t):
+        return step(carry, (alphas[t], le[t + 1]) + tuple(x[t + 1] for x in small))
+
+    (beta0, alpha0, acc_f, acc_g), later = jax.lax.scan(step_at, (ones, alphas[-1], zeros_f, zeros_g),
+                                                        jnp.arange(alphas.shape[0] - 1), reverse=True)
     gamma0, _ = posterior(alpha0, beta0, valid[0])
     config_posteriors = tuple(jnp.concatenate([first[None], rest]) for first, rest in
                               zip(_config_marginals(engine, gamma0, weighted), later, strict=True))
