@@ -114,8 +114,7 @@ def main(argv=None):
           f"{res['calculi_filter_s'] * 1e3:.1f} ms -> {res['calculi_filter_cost_vs_gaussian']:.2f}x the Gaussian "
           f"preset's cost (CPU time {res['pair_gaussian_filter_cpu_s'] * 1e3:.0f} / "
           f"{res['calculi_filter_cpu_s'] * 1e3:.0f} ms: {res['calculi_filter_cpu_vs_gaussian']:.2f}x)")
-    # against dynamax every row is timed the same way, repeats of one call after its warm-up (timed in turn
-    # with the calculi filter, as above, the Gaussian filter's wall time was seen up to 1.7x longer)
+    # against dynamax every row is timed the same way: repeats of one call after its warm-up
     res["filter_s"] = timed(lambda: engine.filter(params, metrics), args.repeats)
     res["filter_joint_s"] = timed(lambda: engine.filter_joint(params, metrics), args.repeats)
     res["smooth_s"] = timed(lambda: engine.smooth(params, metrics), args.repeats)
