@@ -116,12 +116,15 @@ def any_pattern(x: jnp.ndarray, centre: jnp.ndarray, weights_for, finish=None, b
     sel = pat[:, None, :] if batch_last else pat[..., None]
     full = 2**d - 1
 
+    def only(p):
+        # a quadratic form needs no select over [T, B, S]: rows of other patterns get zero features, so their
+        # product is exactly 0 (finite weights) and o + 0 = o; one pass over the output less
+        return phi * (pat == p)[..., None].astype(phi.dtype)
+
     def score(p, o):
         w, aux = weights_for(p)
         if finish is None:
-            # a quadratic form needs no select over [T, B, S]: rows of other patterns get zero features, so
-            # their product is exactly 0 (finite weights) and o + 0 = o; one pass over the output less
-            return o + product(phi * (pat == p)[..., None].astype(phi.dtype), w)
+            return o + product(only(p), w)
         return jnp.where(sel == p, finish(product(phi, w), aux, p), o)
 
     def add_pattern(p, out):
@@ -130,7 +133,7 @@ def any_pattern(x: jnp.ndarray, centre: jnp.ndarray, weights_for, finish=None, b
     # the fully observed pattern is the common case: scored for every row first, the others patched in
     w_full, aux_full = weights_for(full)
     if finish is None:
-        out = product(phi * (pat == full)[..., None].astype(phi.dtype), w_full)
+        out = product(only(full), w_full)
     else:
         out = jnp.where(sel == full, finish(product(phi, w_full), aux_full, full), 0.0)
     return jax.lax.fori_loop(1, full, add_pattern, out)

@@ -121,6 +121,14 @@ def _divide(x, s):
     return x * jnp.exp(-jnp.log(s))
 
 
+def where_per_sequence(engine: Engine, on, x, scale, other):
+    """Per sequence b (on, scale [B]): x_b * scale_b where on_b, else `other` (an array like x, or a scalar),
+    as x * (scale or 0) + other * (0 or 1): exact for finite x and other, and no select over [*carry] (one
+    with a broadcast bool operand ran about 3x slower per step than this fused multiply-add)."""
+    per_seq = engine.per_sequence
+    return x * per_seq(jnp.where(on, scale, 0.0)) + other * per_seq((~on).astype(x.dtype))
+
+
 def lost_mass(engine: Engine, s, pred, support=None):
     """[B] bool: a step's normaliser s [B], or the prediction pred [*carry] of a state the chain can reach,
     fell below UNDERFLOW. support [*carry] in {0, 1}: the reachable states; None: every allowed state (no CPT
@@ -158,10 +166,7 @@ def _linear_step(engine: Engine, tables: Tables, keep: str, track_support: bool)
         le, shift, valid = xs
         u = prior * jnp.exp(le - per_seq(shift))
         s = engine.sum_states(u)
-        # the padding select on [B] scalars, not on [*carry]: u * 1/s + alpha_prev * 0 is exact, and a select
-        # over the whole message (a broadcast bool operand) ran 3x slower than this fused multiply-add
-        scale = jnp.where(valid, jnp.exp(-jnp.log(_positive(s))), 0.0)
-        alpha = u * per_seq(scale) + alpha_prev * per_seq((~valid).astype(u.dtype))
+        alpha = where_per_sequence(engine, valid, u, _divide(1.0, _positive(s)), alpha_prev)
         logc = jnp.where(valid, jnp.log(_positive(s)) + shift, 0.0)
         pred = engine.predict(tables, alpha)
         if track_support:
@@ -220,13 +225,13 @@ def _linear_back_step(engine: Engine, tables: Tables, keep: str, shape: tuple):
         v = beta_next * jnp.exp(le_n - per_seq(shift_n)) * mask
         s_v = engine.sum_states(v)
         beta = engine.back_predict(tables, _divide(v, per_seq(_positive(s_v))))
-        # beta / sum(beta), or uniform after the sequence's end: the select on [B] scalars (as in the filter)
-        scale = jnp.where(valid_n, jnp.exp(-jnp.log(_positive(engine.sum_states(beta)))), 0.0)
-        beta = beta * per_seq(scale) + per_seq((~valid_n).astype(beta.dtype) / engine.num_states)
+        # beta / sum(beta), or uniform after the sequence's end
+        beta = where_per_sequence(engine, valid_n, beta, _divide(1.0, _positive(engine.sum_states(beta))),
+                                  1.0 / engine.num_states)
         g = alpha_t * beta
         z = engine.sum_states(g)
         under = jnp.any(((s_v < UNDERFLOW) & valid_n) | ((z < UNDERFLOW) & valid_t))
-        inv_z = jnp.exp(-jnp.log(_positive(z)))
+        inv_z = _divide(1.0, _positive(z))
         if keep == "variables":  # normalised after the reduction: [B, n_v] divides instead of [*carry]
             kept = tuple(y * inv_z[:, None] for y in variables_in_carry(engine, g))
         else:

@@ -152,14 +152,13 @@ def chunk_statistics(engine: Engine, params: Params, metrics, lengths, labels, w
         acc_g = jax.tree.map(jnp.add, acc_g, _group_sums(engine, gamma_next, feats_next))
         # r = alpha_t+1 / pred_t; 0 where the filter holds no mass (pred = 0: unreachable or masked states)
         r = jnp.where(alpha_next > 0, jnp.exp(le_next - per_seq(logc_next)), 0.0)
-        # padding (and zero weights) by scalars per sequence, not selects over [*carry]: r beta is finite,
-        # so x * 0 + 1 is exact (a broadcast select ran about 3x slower than the fused multiply-add)
-        ct = r * beta_next * per_seq(jnp.where(valid_next, weights / jnp.where(z > 0, z, 1.0), 0.0))
+        # padding and zero weights chosen per sequence (messages.where_per_sequence), not over [*carry]
+        ct = messages.where_per_sequence(engine, valid_next, r * beta_next, weights / jnp.where(z > 0, z, 1.0),
+                                         0.0)
         _, vjp = jax.vjp(predict, factors, alpha_t)
         d_f, d_alpha = vjp(ct)  # d_alpha = w_b beta_t, with alpha_t . beta_t = 1
         keep = valid_next & (weights > 0)
-        beta_t = d_alpha * per_seq(jnp.where(keep, 1.0 / jnp.where(keep, weights, 1.0), 0.0)) \
-            + per_seq((~keep).astype(d_alpha.dtype))
+        beta_t = messages.where_per_sequence(engine, keep, d_alpha, 1.0 / jnp.where(keep, weights, 1.0), 1.0)
         return (beta_t, alpha_t, jax.tree.map(jnp.add, acc_f, d_f), acc_g), \
             _config_marginals(engine, gamma_next, weighted)
 
