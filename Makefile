@@ -1,6 +1,8 @@
 # Two commands on a fresh machine: `make demo` (main job end to end) and `make test`.
 PYTHON ?= python3
 VENV := .venv
+# Test processes (pytest-xdist); each test file runs whole in one of them (module fixtures stay shared).
+TEST_WORKERS ?= 2
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
@@ -18,7 +20,7 @@ demo: $(STAMP)
 	OPENBLAS_NUM_THREADS=1 $(PY) -m experiments.demo
 
 test: $(STAMP)
-	OPENBLAS_NUM_THREADS=1 $(PY) -m pytest
+	OPENBLAS_NUM_THREADS=1 $(PY) -m pytest -n $(TEST_WORKERS) --dist loadfile
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .
