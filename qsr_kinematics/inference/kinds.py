@@ -70,9 +70,7 @@ def group_loglik(spec, g: int, table: tuple, x, label_interval=None, batch_last:
     if kind == "gaussian":
         return emissions.loglik_any_pattern(x, *table, batch_last=batch_last)
     if kind == "threshold":
-        # clamped finite (only |m - b| / sigma > 1e19 reaches -inf) so that the product below stays exact
-        ll = threshold_loglik(x[..., 0], *table)
-        ll = jnp.maximum(ll, jnp.finfo(ll.dtype).min)  # [T, B, intervals]
+        ll = interval_loglik(x[..., 0], *table)  # [T, B, intervals]
         # labels from intervals by a product with the one-hot [S, intervals] (exact: one nonzero term per
         # label), not a gather: XLA fuses the normal CDFs into a gather and evaluates them once per label (9
         # times over for a QTC symbol's 27 labels), a product's operand once at the intervals' size
@@ -164,6 +162,13 @@ def threshold_loglik(m, boundaries, sigma, tails):
     parts.append(upper)
     ll = jnp.concatenate(parts, axis=-1)
     return jnp.where(observed[..., None], ll, 0.0)
+
+
+def interval_loglik(m, boundaries, sigma, tails):
+    """threshold_loglik clamped finite (only |m - b| / sigma > 1e19 reaches -inf there), so that weighting it
+    by labels (a product with their one-hot intervals, or fitting weights) stays exact: [..., n_b + 1]."""
+    ll = threshold_loglik(m, boundaries, sigma, tails)
+    return jnp.maximum(ll, jnp.finfo(ll.dtype).min)
 
 
 def label_intervals(spec, g: int) -> np.ndarray | None:

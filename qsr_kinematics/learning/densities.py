@@ -3,11 +3,12 @@
 One estimator serves supervised fitting and EM's generalised M-step: given rows x [N, d] (NaN = missing) and
 per-row configuration weights w [N, S] (one-hot labels, or EM's posterior marginals), maximise
     L(theta) = sum_n sum_s w_ns log p(x_n,observed | s; theta) / sum w
-with optax's L-BFGS over unconstrained parameters (`to_unconstrained` / `to_group`, shared with gradient
-fitting), starting from the current parameters; the result is kept only if it does not lower L (so EM stays
-monotone). Floors keep the fit away from degenerate optima: variances >= floor x the metric's variance,
-sigma >= 1e-5 x its standard deviation (noise-free metrics drive sigma to that floor: the thresholds' limit,
-which a larger floor would blur at every crossing of a boundary), tails >= the same, dof in [0.5, 1000], mixture weights >= 1e-6; there is no further prior on these kinds.
+with optax's L-BFGS (at most 100 steps, fewer once the gradient's norm is below GRADIENT_TOL) over unconstrained
+parameters (`to_unconstrained` / `to_group`, shared with gradient fitting), starting from the current parameters;
+the result is kept only if it does not lower L (so EM stays monotone). Floors keep the fit away from degenerate
+optima: variances >= floor x the metric's variance, sigma >= 1e-5 x its standard deviation (noise-free metrics
+drive sigma to that floor: the thresholds' limit, which a larger floor would blur at every crossing of a
+boundary), tails >= the same, dof in [0.5, 1000], mixture weights >= 1e-6; there is no further prior on these kinds.
 """
 
 from __future__ import annotations
@@ -19,12 +20,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+import optax.tree_utils as otu
 
 from ..inference import kinds
 from ..params import Gaussian, Mixture, StudentT, Threshold, component_shape, group_config_shape
 
 RELATIVE_FLOOR = 1e-4   # variance floor, relative to the metric's variance
 THRESHOLD_FLOOR = 1e-5  # sigma and tails floor, relative to the metric's standard deviation
+GRADIENT_TOL = 1e-5     # L-BFGS stops early once the objective's gradient norm is below this
 
 
 class Floors(NamedTuple):
@@ -117,16 +120,18 @@ def group_log_density(spec, g: int, gp, x):
     return kinds.group_loglik(spec, g, table, x[:, None, :], kinds.label_intervals(spec, g))[:, 0, :]
 
 
-@functools.lru_cache(maxsize=32)
-def _solver(spec_json: str, g: int, steps: int):
-    from ..spec import ModelSpec
+_SOLVERS: dict = {}  # compiled L-BFGS runs by objective (see fit_group)
 
-    spec = ModelSpec.from_json(spec_json)
-    group = spec.observations[g]
+
+def _solver(key, group, log_density, steps: int):
+    """The jitted L-BFGS run for the objective that `key` names: log_density(params, x) [N, S'] of group's
+    parameters (to_group) at rows x [N, d]."""
+    if (key, steps) in _SOLVERS:
+        return _SOLVERS[key, steps]
     opt = optax.lbfgs()
 
     def objective(u, fixed, floors, x, w):
-        ll = group_log_density(spec, g, to_group(group, u, floors, fixed), x)
+        ll = log_density(to_group(group, u, floors, fixed), x)
         return -jnp.sum(w * jnp.where(w > 0, ll, 0.0)) / jnp.maximum(jnp.sum(w), 1e-30)
 
     @jax.jit
@@ -134,15 +139,25 @@ def _solver(spec_json: str, g: int, steps: int):
         fun = functools.partial(objective, fixed=fixed, floors=floors, x=x, w=w)
         value_and_grad = optax.value_and_grad_from_state(fun)
 
-        def step(_, carry):
+        def step(carry):
             u, state = carry
             value, grad = value_and_grad(u, state=state)
             updates, state = opt.update(grad, state, u, value=value, grad=grad, value_fn=fun)
             return optax.apply_updates(u, updates), state
 
-        u, _ = jax.lax.fori_loop(0, steps, step, (u0, opt.init(u0)))
+        def going(carry):
+            # at most `steps` L-BFGS steps, fewer once the gradient of the (per-row mean) objective is at
+            # float32's noise level: EM's later M-steps start near the optimum and stop after a few
+            _, state = carry
+            count = otu.tree_get(state, "count")
+            return (count == 0) | ((count < steps) & (otu.tree_norm(otu.tree_get(state, "grad")) >= GRADIENT_TOL))
+
+        u, _ = jax.lax.while_loop(going, step, (u0, opt.init(u0)))
         return u, fun(u0), fun(u)
 
+    if len(_SOLVERS) >= 64:
+        _SOLVERS.clear()
+    _SOLVERS[key, steps] = run
     return run
 
 
@@ -154,10 +169,25 @@ def fit_group(spec, g: int, current, x: np.ndarray, weights: np.ndarray, floors:
     x, weights = np.asarray(x[keep], np.float32), np.asarray(weights[keep], np.float32)
     if len(x) == 0:
         return current, False
+    if group.kind == "threshold":
+        # a label's density depends only on its interval: the weights summed per interval give the same
+        # objective over n_b + 1 columns instead of S, and one compiled run serves every threshold group with
+        # as many intervals (the three QTC symbols)
+        interval = kinds.label_intervals(spec, g)
+        weights = weights @ np.eye(len(current.boundaries) + 1, dtype=np.float32)[interval]
+        key = ("threshold", len(current.boundaries), group.fit_boundaries)
+
+        def log_density(gp, rows):
+            return kinds.interval_loglik(rows[:, 0], *gp)
+    else:
+        key = (spec.to_json(indent=None), g)
+
+        def log_density(gp, rows):
+            return group_log_density(spec, g, gp, rows)
     floors = Floors(*(jnp.asarray(a, jnp.float32) for a in floors))
     current = type(current)(*(jnp.asarray(a, jnp.float32) for a in current))
     u0 = to_unconstrained(group, current, floors)
-    run = _solver(spec.to_json(indent=None), g, steps)
+    run = _solver(key, group, log_density, steps)
     u, before, after = run(u0, current, floors, jnp.asarray(x), jnp.asarray(weights))
     fitted = to_group(group, u, floors, current)
     finite = all(bool(jnp.all(jnp.isfinite(a))) for a in fitted)
