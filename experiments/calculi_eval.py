@@ -6,8 +6,8 @@ Perceived metrics (--perceived, the demo's part 3): 640 x 480 renders through th
 the point-cloud pipeline; both presets fitted on the perceived training videos (set A, seed 3), filtered on
 the perceived held-out videos (set A, seed 0), scored against the exact labels on all steps and split into
 steps where both objects are seen and steps where one is not (since_seen columns); both presets also with
-the visibility variable (qsrnet(visibility=True), the preset qsrnet-calculi-visibility; the visibility column
-from the since_seen columns, perception.visibility).
+the visibility variable (qsrnet(visibility=True), the preset qsrnet-calculi-visibility, and that preset with
+one-scale threshold noise; the visibility column from the since_seen columns, perception.visibility).
 
     python -m experiments.calculi_eval [--videos 12] [--seed 0] [--out out/calculi_eval]
     python -m experiments.calculi_eval --perceived [--perceived-videos 4] [--out out/calculi_eval]
@@ -24,7 +24,7 @@ import pandas as pd
 
 from qsr_kinematics.learning import fit
 from qsr_kinematics.pipeline import evaluate, predict, thresholds_predict
-from qsr_kinematics.spec import load_spec, qsrnet
+from qsr_kinematics.spec import METRICS, load_spec, qsrnet
 
 
 def main(argv=None) -> int:
@@ -88,7 +88,9 @@ def _perceived(args) -> int:
     models = {"qsrnet (one Gaussian)": fit(qsrnet(), train),
               "qsrnet-calculi": fit(qsrnet(observations="calculi"), train),
               "qsrnet + visibility": fit(qsrnet(visibility=True), train),
-              "qsrnet-calculi-visibility": fit(load_spec("qsrnet-calculi-visibility"), train)}
+              "qsrnet-calculi-visibility": fit(load_spec("qsrnet-calculi-visibility"), train),
+              "  the same, one-scale noise": fit(qsrnet(observations="calculi", visibility=True,
+                                                       contact_metrics=METRICS), train)}
     unseen = unseen_rows(test)
     print(f"\nSimKitchen perceived metrics, {test['sequence'].nunique()} held-out set-A videos "
           f"({100 * unseen.mean():.1f} % of pair-steps with an object unseen)")

@@ -59,6 +59,14 @@ def validate_model(model: Model, source: str = "model") -> None:
 ZIP_MAGIC = (b"PK\x03\x04", b"PK\x05\x06")  # a local file header, or an empty archive
 
 
+def _group_array(data, key: str, kind_type, field: str):
+    """A group's array from a model file; a field added to a kind later (Threshold's outlier fields) that an
+    older file lacks takes the kind's default."""
+    if key not in data and field in kind_type._field_defaults:
+        return np.asarray(kind_type._field_defaults[field])
+    return data[key]
+
+
 def load_model(path: str | os.PathLike) -> Model:
     """Read a model written by `save_model`; parameters come back bit-identical. Raises QSRKError for anything
     that is not a valid model file (never unpickles: model files hold plain arrays only)."""
@@ -99,8 +107,8 @@ def load_model(path: str | os.PathLike) -> Model:
         params = Params(
             tuple(data[f"initial.{i}"] for i in range(n_init)),
             tuple(data[f"transitions.{v}"] for v in range(len(spec.variables))),
-            tuple(GROUP_TYPES[group.kind](*(data[f"observations.{g}.{name}"]
-                                            for name in GROUP_TYPES[group.kind]._fields))
+            tuple(GROUP_TYPES[group.kind](*(_group_array(data, f"observations.{g}.{name}", GROUP_TYPES[group.kind],
+                                                         name) for name in GROUP_TYPES[group.kind]._fields))
                   for g, group in enumerate(spec.observations)),
         )
     except KeyError as exc:

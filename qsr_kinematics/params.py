@@ -7,7 +7,7 @@ observations: per group g, by the group's kind (cov by covariance kind: full [*c
               gaussian   Gaussian(mean [*given, d], cov)                       c = given sizes
               student_t  StudentT(mean [*given, d], cov, dof [*given])
               mixture    Mixture(weights [*given, K], mean [*given, K, d], cov)  c = given sizes + (K,)
-              threshold  Threshold(boundaries [n_b], sigma [], tails [2])
+              threshold  Threshold(boundaries [n_b], sigma [], tails [2], outlier_weight [], outlier_scale [])
 """
 
 from __future__ import annotations
@@ -52,11 +52,15 @@ class Mixture(NamedTuple):
 class Threshold(NamedTuple):
     """The noisy-threshold density of one metric given a variable (inference/kinds.py): the intervals'
     boundaries [n_b] (increasing), the metric's noise sigma [] (> 0) and the mean excess beyond the outer
-    boundaries of the noise-free metric on the two open intervals, tails [2] = (below b_1, above b_n), > 0."""
+    boundaries of the noise-free metric on the two open intervals, tails [2] = (below b_1, above b_n), > 0.
+    With outliers (the group's `outliers`): a share outlier_weight [] in [0, 1) of the steps has noise
+    outlier_scale [] >= 1 times wider (0 and 1, unused, without)."""
 
     boundaries: jnp.ndarray
     sigma: jnp.ndarray
     tails: jnp.ndarray
+    outlier_weight: jnp.ndarray = np.float32(0.0)
+    outlier_scale: jnp.ndarray = np.float32(1.0)
 
 
 GROUP_TYPES = {"gaussian": Gaussian, "student_t": StudentT, "mixture": Mixture, "threshold": Threshold}
@@ -103,7 +107,8 @@ def group_shapes(spec: ModelSpec, g: int) -> dict[str, tuple[int, ...]]:
     group = spec.observations[g]
     d, cfg = len(group.metrics), group_config_shape(spec, g)
     if group.kind == "threshold":
-        return {"boundaries": (len(group.rule.boundaries),), "sigma": (), "tails": (2,)}
+        return {"boundaries": (len(group.rule.boundaries),), "sigma": (), "tails": (2,), "outlier_weight": (),
+                "outlier_scale": ()}
     shapes = {"mean": component_shape(spec, g) + (d,), "cov": cov_shape(spec, g)}
     if group.kind == "student_t":
         shapes["dof"] = cfg
@@ -210,3 +215,8 @@ def validate_params(spec: ModelSpec, params: Params, source: str = "params") -> 
             if not sigma > 0 or np.any(tails <= 0):
                 raise QSRKError(f"{source}.{where}: expected sigma > 0 and tails > 0, got sigma {float(sigma):.6g}, "
                                 f"tails {list(tails)}")
+            w, r = float(arrays["outlier_weight"]), float(arrays["outlier_scale"])
+            if not (0.0 <= w < 1.0 and r >= 1.0) or (not group.outliers and w != 0.0):
+                raise QSRKError(f"{source}.{where}: expected outlier_weight in [0, 1) (0 when the spec's outliers "
+                                f"is false, here {str(group.outliers).lower()}) and outlier_scale >= 1, got "
+                                f"{w:.6g} and {r:.6g}")

@@ -261,12 +261,17 @@ def random_params(spec: ModelSpec, seed: int = 0) -> Params:
 
 
 def _random_threshold(group, rng) -> Threshold:
-    """The rule's boundaries; noise a tenth and tails twice the typical interval width (x U(0.8, 1.25))."""
+    """The rule's boundaries; noise a tenth and tails twice the typical interval width (x U(0.8, 1.25));
+    with outliers, U(0.05, 0.2) of the steps with U(5, 15) times the noise."""
     b = np.asarray(group.rule.boundaries, dtype=np.float64)
     width = float(np.mean(np.diff(b))) if len(b) > 1 else max(abs(float(b[0])), 1.0)
     jitter = rng.uniform(0.8, 1.25, size=3)
-    return Threshold(b.astype(np.float32), np.float32(0.1 * width * jitter[0]),
-                     (2.0 * width * jitter[1:]).astype(np.float32))
+    out = Threshold(b.astype(np.float32), np.float32(0.1 * width * jitter[0]),
+                    (2.0 * width * jitter[1:]).astype(np.float32))
+    if group.outliers:
+        out = out._replace(outlier_weight=np.float32(rng.uniform(0.05, 0.2)),
+                           outlier_scale=np.float32(rng.uniform(5.0, 15.0)))
+    return out
 
 
 def _of_kind(group, mean: np.ndarray, cov: np.ndarray, rng):
@@ -298,12 +303,14 @@ def draw_group(spec: ModelSpec, g: int, gp, config: np.ndarray, rng) -> np.ndarr
     n, d = config.shape[0], len(group.metrics)
     cfg = tuple(config.T)
     if group.kind == "threshold":
-        b, sigma, tails = (np.asarray(a, np.float64) for a in gp)
+        b, sigma, tails, w_out, r_out = (np.asarray(a, np.float64) for a in gp)
         interval = group.rule.interval_of_labels(spec.variable(group.given[0]).labels)[config[:, 0]]
         edges = np.concatenate([[b[0]], b, [b[-1]]])
         u = edges[interval] + rng.random(n) * (edges[interval + 1] - edges[interval])
         u = np.where(interval == 0, b[0] - rng.exponential(tails[0], n), u)
         u = np.where(interval == len(b), b[-1] + rng.exponential(tails[1], n), u)
+        if group.outliers:  # a share w_out of the steps with r_out times the noise
+            sigma = np.where(rng.random(n) < w_out, r_out * sigma, sigma)
         return (u + sigma * rng.normal(size=n))[:, None]
     comp = group_config_shape(spec, g)
     mean = np.asarray(gp.mean, dtype=np.float64)

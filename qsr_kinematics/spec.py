@@ -55,7 +55,8 @@ class ObservationGroup:
     covariance: the Gaussian / Student-t / mixture components' covariance kind. dof: student_t's degrees of
     freedom, fixed, or None to fit them. components: mixture's K. rule: threshold's intervals (its metric is
     the group's one metric, its variable the group's one given variable); fit_boundaries: threshold's
-    boundaries are fitted too (else fixed at the rule's).
+    boundaries are fitted too (else fixed at the rule's); outliers: threshold's noise is a two-scale mixture
+    (a fitted share of the steps has a fitted, wider noise: perceived rates' segmentation glitches).
     """
 
     name: str
@@ -67,6 +68,7 @@ class ObservationGroup:
     components: int = 1
     rule: ThresholdRule | None = None
     fit_boundaries: bool = False
+    outliers: bool = False
 
     def to_dict(self) -> dict:
         """The JSON form: only the fields of the group's kind (a Gaussian group reads as before kinds)."""
@@ -85,16 +87,18 @@ class ObservationGroup:
             if self.rule.component is not None:
                 d["component"] = self.rule.component
             d["fit_boundaries"] = self.fit_boundaries
+            if self.outliers:  # written only when on: specs without it read as before
+                d["outliers"] = True
         return d
 
 
 def threshold_group(variable: Variable, metric: str, boundaries: Sequence[float] | None = None,
                     intervals: Sequence | None = None, component: int | None = None, name: str | None = None,
-                    fit_boundaries: bool = False) -> ObservationGroup:
+                    fit_boundaries: bool = False, outliers: bool = False) -> ObservationGroup:
     """A noisy-threshold group: `metric` given `variable`, whose labels (or label symbol `component`) are the
     intervals of `metric` cut at `boundaries`. Defaults from the calculi: QDC's boundaries for QDC labels;
     for a QTC symbol the dead zone [-0.05, 0.05] m/s with intervals "-", "0", "+"; intervals otherwise the
-    variable's labels in order."""
+    variable's labels in order. outliers: the noise a two-scale mixture (ObservationGroup)."""
     if intervals is None:
         intervals = QTC_SYMBOLS if component is not None else variable.labels
     if boundaries is None:
@@ -108,7 +112,7 @@ def threshold_group(variable: Variable, metric: str, boundaries: Sequence[float]
     rule = ThresholdRule(metric, tuple(boundaries), tuple(intervals), component)
     suffix = f"{component}" if component is not None else ""
     return ObservationGroup(name or f"{variable.name}{suffix}_{metric}", (metric,), (variable.name,),
-                            kind="threshold", rule=rule, fit_boundaries=fit_boundaries)
+                            kind="threshold", rule=rule, fit_boundaries=fit_boundaries, outliers=outliers)
 
 
 @dataclass(frozen=True)
@@ -276,7 +280,7 @@ def _group_from_dict(g: Mapping, where: str, variables: Sequence[Variable]) -> O
         raise QSRKError(f"{where}.kind: expected one of {list(OBSERVATION_KINDS)}, got {kind!r}")
     if kind == "threshold":
         _require_keys(g, where, ["kind"], ["name", "metric", "metrics", "variable", "given", "boundaries",
-                                           "intervals", "component", "fit_boundaries"])
+                                           "intervals", "component", "fit_boundaries", "outliers"])
         metric = _single(g, "metric", "metrics", where, "a threshold group observes one metric")
         var = _single(g, "variable", "given", where, "a threshold group is given one variable")
         named = [v for v in variables if v.name == var]
@@ -292,11 +296,12 @@ def _group_from_dict(g: Mapping, where: str, variables: Sequence[Variable]) -> O
         iv = g.get("intervals")
         if iv is not None and (isinstance(iv, str) or not isinstance(iv, Sequence)):
             raise QSRKError(f"{where}.intervals: expected a list of labels, got {iv!r}")
-        fb = g.get("fit_boundaries", False)
-        if not isinstance(fb, bool):
-            raise QSRKError(f"{where}.fit_boundaries: expected true or false, got {fb!r}")
+        fb, outliers = g.get("fit_boundaries", False), g.get("outliers", False)
+        for key, value in (("fit_boundaries", fb), ("outliers", outliers)):
+            if not isinstance(value, bool):
+                raise QSRKError(f"{where}.{key}: expected true or false, got {value!r}")
         try:
-            return threshold_group(named[0], metric, b, iv, g.get("component"), g.get("name"), fb)
+            return threshold_group(named[0], metric, b, iv, g.get("component"), g.get("name"), fb, outliers)
         except QSRKError as exc:
             raise QSRKError(f"{where}: {exc}") from None
     _require_keys(g, where, ["name", "metrics", "given"], ["covariance", "kind", "dof", "components"])
@@ -536,7 +541,7 @@ VISIBILITY_LABELS = ("seen", "unseen", "never_seen")  # perception.visibility: t
 def qsrnet(metrics: Sequence[str] = METRICS, rcc_labels: Sequence[str] = RCC5, qtc_labels: Sequence[str] = QTC27,
            qdc_labels: Sequence[str] = QDC_LABELS, covariance: str = "full", observations: str = "gaussian",
            contact_kind: str = "student_t", contact_metrics: Sequence[str] = ("m2",),
-           visibility: bool = False) -> ModelSpec:
+           visibility: bool = False, outliers: bool = False) -> ModelSpec:
     """The paper's kinematic DBN: R' | R, Q;  Q' | Q;  D' | D, Q.
 
     observations "gaussian" (the paper's): m | R, Q, D, one Gaussian over m1..m5 per joint state.
@@ -548,7 +553,8 @@ def qsrnet(metrics: Sequence[str] = METRICS, rcc_labels: Sequence[str] = RCC5, q
     With perceived metrics, contact_metrics=("m1", ..., "m5") (who moves, and m1's outliers in a Student-t)
     is the better choice (docs/spec.md: measured). The contact group rescores metrics the thresholds score,
     so the groups are a product of experts over those, not a generative model of them (filtering, smoothing
-    and fitting are unaffected; `sample` refuses such a spec).
+    and fitting are unaffected; `sample` refuses such a spec). outliers: the threshold groups' noise a
+    two-scale mixture (perceived metrics: most steps are precise, a few are segmentation glitches).
     visibility: a fourth variable V, observed (the table's "visibility" column, perception.visibility: seen,
     unseen, never_seen), V' | V, R, D: that a pair is out of sight is evidence about its relations (an item
     never seen yet is in a closed fridge, far from the table), through the initial joint p(R, Q, D, V) and the
@@ -571,13 +577,15 @@ def qsrnet(metrics: Sequence[str] = METRICS, rcc_labels: Sequence[str] = RCC5, q
     groups = []
     touching = tuple(lab for lab in rcc_labels if lab != "DC")
     if "DC" in rcc_labels and touching:  # RCC's own rule: in contact when m1 <= the contact distance
-        groups.append(threshold_group(variables[0], "m1", (Thresholds.contact_distance,), (touching, ("DC",))))
+        groups.append(threshold_group(variables[0], "m1", (Thresholds.contact_distance,), (touching, ("DC",)),
+                                      outliers=outliers))
     # m2 alone by default: with the rates too (who moves), RCC on SimKitchen's exact metrics fell from 94.3 to
     # 87.4 % (held-out set A), while on perceived metrics they raise it from 75.6 to 83.8 % (docs/spec.md)
     groups.append(ObservationGroup("contact", tuple(contact_metrics), ("R", "D"), covariance, contact_kind))
-    groups += [threshold_group(variables[1], rate, component=c) for c, rate in enumerate(("m5", "m4", "m3"))]
+    groups += [threshold_group(variables[1], rate, component=c, outliers=outliers)
+               for c, rate in enumerate(("m5", "m4", "m3"))]
     groups.append(threshold_group(variables[2], "m2", QDC_BOUNDARIES[: len(qdc_labels) - 1]
-                                  if tuple(qdc_labels) == QDC_LABELS else None))
+                                  if tuple(qdc_labels) == QDC_LABELS else None, outliers=outliers))
     return ModelSpec(name, variables, tuple(groups), initial="joint")
 
 
@@ -609,9 +617,10 @@ def independent_hmms(metrics: Sequence[str] = METRICS, rcc_labels: Sequence[str]
 
 PRESETS = {"qsrnet": qsrnet, "independent": independent_hmms,
            "qsrnet-calculi": lambda: qsrnet(observations="calculi"),
-           # for perceived tables: the visibility column, and the rates in the contact group (docs/spec.md)
+           # for perceived tables: the visibility column, the rates in the contact group and two-scale
+           # threshold noise (docs/spec.md)
            "qsrnet-calculi-visibility": lambda: qsrnet(observations="calculi", visibility=True,
-                                                       contact_metrics=METRICS)}
+                                                       contact_metrics=METRICS, outliers=True)}
 
 
 def load_spec(name_or_path: str) -> ModelSpec:

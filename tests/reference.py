@@ -49,9 +49,19 @@ def full_cov(kind, cov, d):
     return np.eye(d) * cov[..., None, None]
 
 
-def threshold_logpdf(m, boundaries, sigma, tails, interval):
+def outlier_noise(group, gp) -> tuple[float, float]:
+    """A threshold group's (outlier share, outlier scale); (0, 1) without outliers."""
+    return (float(gp.outlier_weight), float(gp.outlier_scale)) if group.outliers else (0.0, 1.0)
+
+
+def threshold_logpdf(m, boundaries, sigma, tails, interval, outlier_weight=0.0, outlier_scale=1.0):
     """log int_I p(u | I) N(m; u, sigma^2) du by numerical quadrature (scipy.integrate.quad, float64), the
-    integrand scaled by its value near its peak u* so that points far from the interval stay in range."""
+    integrand scaled by its value near its peak u* so that points far from the interval stay in range. With
+    an outlier share w: log((1 - w) that + w the same with sigma x outlier_scale), each by its own quadrature."""
+    if outlier_weight > 0:
+        core = threshold_logpdf(m, boundaries, sigma, tails, interval)
+        wide = threshold_logpdf(m, boundaries, sigma * outlier_scale, tails, interval)
+        return np.logaddexp(np.log1p(-outlier_weight) + core, np.log(outlier_weight) + wide)
     b = np.asarray(boundaries, float)
     sigma = float(sigma)
     if interval == 0:
@@ -122,7 +132,7 @@ def emission_loglik(spec, params, states, x):
             for t in np.flatnonzero(~np.isnan(xg[:, 0])):
                 for lab in range(len(interval)):
                     table[t, lab] = threshold_logpdf(float(xg[t, 0]), gp.boundaries, gp.sigma, gp.tails,
-                                                     int(interval[lab]))
+                                                     int(interval[lab]), *outlier_noise(group, gp))
             for (t, lab), v in table.items():
                 for i, z in enumerate(states):
                     if z[given[0]] == lab:

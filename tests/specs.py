@@ -37,9 +37,10 @@ ALL_SMALL = [
 ]
 
 
-def kinds_dbn(covariance="full", dof=None, fit_boundaries=False):
+def kinds_dbn(covariance="full", dof=None, fit_boundaries=False, outliers=False):
     """small_dbn's structure with one group of every non-Gaussian kind: a Student-t over (m1, m2) | R, D, a
-    2-component mixture over m4 | Q, noisy thresholds of m3 | Q and of m5 | D."""
+    2-component mixture over m4 | Q, noisy thresholds of m3 | Q and of m5 | D (with outliers: m5's noise
+    a two-scale mixture)."""
     from qsr_kinematics.spec import threshold_group
 
     variables = (Variable("R", ("DC", "PO", "PP"), ("R", "Q"), "rcc"),
@@ -52,8 +53,8 @@ def kinds_dbn(covariance="full", dof=None, fit_boundaries=False):
          ObservationGroup("rate", ("m4",), ("Q",), "diag" if covariance == "full" else covariance, "mixture",
                           components=2),
          threshold_group(variables[1], "m3", (-0.05, 0.05), fit_boundaries=fit_boundaries),
-         threshold_group(variables[2], "m5", (1.0,))),
+         threshold_group(variables[2], "m5", (1.0,), outliers=outliers)),
     )
 
 
-KIND_SPECS = [kinds_dbn("full"), kinds_dbn("diag", dof=4.0), kinds_dbn("spherical", fit_boundaries=True)]
+KIND_SPECS = [kinds_dbn("full"), kinds_dbn("diag", dof=4.0), kinds_dbn("spherical", fit_boundaries=True, outliers=True)]

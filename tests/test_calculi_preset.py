@@ -65,5 +65,7 @@ def test_the_visibility_preset_observes_visibility_from_the_since_seen_columns()
     v = spec.variable("V")
     assert v.observed and v.label_column == "visibility" and v.parents == ("V", "R", "D")
     assert spec.num_states == 3 * qsrnet(observations="calculi").num_states
-    assert spec.observations == qsrnet(observations="calculi", contact_metrics=("m1", "m2", "m3", "m4", "m5")).observations
+    assert spec.observations == qsrnet(observations="calculi", contact_metrics=("m1", "m2", "m3", "m4", "m5"),
+                                       outliers=True).observations
+    assert all(g.outliers for g in spec.observations if g.kind == "threshold")
     assert type(spec).from_json(spec.to_json()) == spec

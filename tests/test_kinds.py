@@ -187,3 +187,67 @@ def test_threshold_fit_is_unit_free():
     b = fit(scaled_spec, (x100, np.full(20, 80), labels)).params.observations[2]
     for field in ("boundaries", "sigma", "tails"):
         np.testing.assert_allclose(100 * np.asarray(getattr(a, field)), np.asarray(getattr(b, field)), rtol=1e-3)
+
+
+@pytest.mark.parametrize("sigma", [1e-3, 0.02])
+def test_outlier_threshold_density_matches_quadrature_and_is_normalised(sigma):
+    """The two-scale noise: (1 - w) p_sigma + w p_(r sigma) per interval, against quadrature of each term."""
+    from qsr_kinematics.inference.kinds import interval_loglik
+
+    w, r = 0.15, 12.0
+    args = (jnp.asarray(BOUNDARIES, jnp.float32), jnp.float32(sigma), jnp.asarray(TAILS, jnp.float32),
+            jnp.float32(w), jnp.float32(r))
+    m = (BOUNDARIES[:, None] + sigma * np.array([-30, -8, -1, 0, 1, 8, 30])[None, :]).reshape(-1)
+    got = np.asarray(interval_loglik(jnp.asarray(m, jnp.float32), *args, outliers=True))
+    for i, mi in enumerate(m):
+        for k in range(len(BOUNDARIES) + 1):
+            expect = ref.threshold_logpdf(float(mi), BOUNDARIES, sigma, TAILS, k, w, r)
+            np.testing.assert_allclose(got[i, k], expect, atol=2e-3 + 1e-4 * abs(expect))
+    grid = np.linspace(-10, 10, 400_001)
+    ll = np.asarray(interval_loglik(jnp.asarray(grid, jnp.float32), *args, outliers=True), np.float64)
+    np.testing.assert_allclose(np.trapezoid(np.exp(ll), grid, axis=0), 1.0, atol=2e-4)
+    # off, the same fields give the one-scale density exactly
+    np.testing.assert_array_equal(np.asarray(interval_loglik(jnp.asarray(m, jnp.float32), *args, outliers=False)),
+                                  np.maximum(np.asarray(threshold_loglik(jnp.asarray(m, jnp.float32), *args[:3])),
+                                             np.finfo(np.float32).min))
+
+
+def test_supervised_fit_recovers_the_outlier_share_and_scale():
+    """Data sampled with a two-scale noise on m5 | D (KIND_SPECS[2]): supervised fitting recovers the core
+    sigma, the outlier share and their scale."""
+    from qsr_kinematics.learning import fit
+
+    spec = KIND_SPECS[2]
+    truth = random_params(spec, 6)
+    labels, x, _ = sample(spec, truth, 60, 100, seed=4)
+    fitted, true = fit(spec, (x, np.full(60, 100), labels)).params.observations[3], truth.observations[3]
+    assert spec.observations[3].outliers and float(true.outlier_weight) > 0.04
+    np.testing.assert_allclose(float(fitted.sigma), float(true.sigma), rtol=0.1)
+    np.testing.assert_allclose(float(fitted.outlier_weight), float(true.outlier_weight), atol=0.03)
+    np.testing.assert_allclose(float(fitted.outlier_scale), float(true.outlier_scale), rtol=0.25)
+
+
+def test_outlier_option_round_trips_and_older_model_files_load(tmp_path):
+    """`outliers` in spec JSON (written only when on; not a bool: a named error), and a model file saved before
+    Threshold had its outlier fields loads with their defaults (no outliers)."""
+    from qsr_kinematics.errors import QSRKError
+    from qsr_kinematics.model_io import Model, load_model, save_model
+
+    spec = KIND_SPECS[2]
+    back = ModelSpec.from_json(spec.to_json())
+    assert back.observations[3].outliers and not back.observations[2].outliers
+    assert "outliers" not in spec.observations[2].to_dict()
+    bad = spec.to_dict()
+    bad["observations"][3]["outliers"] = "yes"
+    with pytest.raises(QSRKError, match=r"outliers: expected true or false, got 'yes'"):
+        ModelSpec.from_dict(bad)
+    plain = KIND_SPECS[0]
+    save_model(Model(plain, random_params(plain, 1)), tmp_path / "new.npz")
+    with np.load(tmp_path / "new.npz", allow_pickle=False) as data:
+        old = {k: data[k] for k in data.files if "outlier" not in k}
+    assert len(old) < len(np.load(tmp_path / "new.npz").files)
+    np.savez(tmp_path / "old.npz", **old)
+    loaded = load_model(tmp_path / "old.npz")
+    for g in (2, 3):
+        assert float(loaded.params.observations[g].outlier_weight) == 0.0
+        assert float(loaded.params.observations[g].outlier_scale) == 1.0

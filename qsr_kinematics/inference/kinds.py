@@ -44,7 +44,7 @@ def group_table(spec, g: int, gp, order, pattern_tables: bool = False) -> tuple:
 
     gaussian: (centre [d], mean [S, d], cov [S, d, d], all patterns' W [2^d, F, S] or None)
     student_t: (centre, mean [S, d], cov [S, d, d], dof [S]);  mixture: (centre, log weights [S, K],
-    mean [S K, d], cov [S K, d, d]);  threshold: (boundaries [n_b], sigma [], tails [2]).
+    mean [S K, d], cov [S K, d, d]);  threshold: (boundaries [n_b], sigma [], tails [2], outlier_weight [], outlier_scale []).
     """
     group = spec.observations[g]
     cfg = group_config_shape(spec, g)
@@ -70,7 +70,7 @@ def group_loglik(spec, g: int, table: tuple, x, label_interval=None, batch_last:
     if kind == "gaussian":
         return emissions.loglik_any_pattern(x, *table, batch_last=batch_last)
     if kind == "threshold":
-        ll = interval_loglik(x[..., 0], *table)  # [T, B, intervals]
+        ll = interval_loglik(x[..., 0], *table, outliers=spec.observations[g].outliers)  # [T, B, intervals]
         # labels from intervals by a product with the one-hot [S, intervals] (exact: one nonzero term per
         # label), not a gather: XLA fuses the normal CDFs into a gather and evaluates them once per label (9
         # times over for a QTC symbol's 27 labels), a product's operand once at the intervals' size
@@ -164,10 +164,16 @@ def threshold_loglik(m, boundaries, sigma, tails):
     return jnp.where(observed[..., None], ll, 0.0)
 
 
-def interval_loglik(m, boundaries, sigma, tails):
-    """threshold_loglik clamped finite (only |m - b| / sigma > 1e19 reaches -inf there), so that weighting it
-    by labels (a product with their one-hot intervals, or fitting weights) stays exact: [..., n_b + 1]."""
+def interval_loglik(m, boundaries, sigma, tails, outlier_weight, outlier_scale, outliers: bool):
+    """log p(m | interval) [..., n_b + 1] of a Threshold's fields: threshold_loglik, or with outliers (static)
+    the two-scale mixture (1 - w) p_sigma + w p_(r sigma); clamped finite (only |m - b| / sigma > 1e19
+    reaches -inf), so that weighting it by labels (a product with their one-hot intervals, or fitting
+    weights) stays exact."""
     ll = threshold_loglik(m, boundaries, sigma, tails)
+    if outliers:
+        wide = threshold_loglik(m, boundaries, sigma * outlier_scale, tails)
+        # observed rows only: missing ones score 0 in both terms, and log((1 - w) + w) = 0 there too
+        ll = jnp.logaddexp(jnp.log1p(-outlier_weight) + ll, jnp.log(outlier_weight) + wide)
     return jnp.maximum(ll, jnp.finfo(ll.dtype).min)
 
 

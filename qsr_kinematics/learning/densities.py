@@ -27,6 +27,7 @@ from ..params import Gaussian, Mixture, StudentT, Threshold, component_shape, gr
 
 RELATIVE_FLOOR = 1e-4   # variance floor, relative to the metric's variance
 THRESHOLD_FLOOR = 1e-5  # sigma and tails floor, relative to the metric's standard deviation
+OUTLIER_FLOOR = 1e-4   # a threshold's outlier share stays in [floor, 1 - floor]
 GRADIENT_TOL = 1e-5     # L-BFGS stops early once the objective's gradient norm is below this
 
 
@@ -73,6 +74,10 @@ def to_unconstrained(group, gp, floors: Floors) -> dict:
         if group.fit_boundaries:
             u["first"] = b[:1]
             u["gaps"] = _inv_softplus(jnp.diff(b))
+        if group.outliers:  # the share in (OUTLIER_FLOOR, 1 - OUTLIER_FLOOR), the scale >= 1
+            w = jnp.clip(jnp.asarray(gp.outlier_weight), 2 * OUTLIER_FLOOR, 1 - 2 * OUTLIER_FLOOR)
+            u["outlier_logit"] = jnp.log(w) - jnp.log1p(-w)
+            u["outlier_log_excess"] = jnp.log(jnp.maximum(jnp.asarray(gp.outlier_scale) - 1.0, 1e-6))
         return u
     u = {"mean": jnp.asarray(gp.mean), "cov": _cov_to_u(group.covariance, jnp.asarray(gp.cov),
                                                          jnp.asarray(floors.variance))}
@@ -94,7 +99,12 @@ def to_group(group, u: dict, floors: Floors, fixed):
             b = jnp.concatenate([u["first"], u["first"] + jnp.cumsum(jax.nn.softplus(u["gaps"]))])
         else:
             b = jnp.asarray(fixed.boundaries)
-        return Threshold(b, jnp.exp(u["log_sigma"]) + floor, jnp.exp(u["log_tails"]) + floor)
+        if group.outliers:
+            w = OUTLIER_FLOOR + (1 - 2 * OUTLIER_FLOOR) * jax.nn.sigmoid(u["outlier_logit"])
+            r = 1.0 + jnp.exp(u["outlier_log_excess"])
+        else:
+            w, r = jnp.asarray(fixed.outlier_weight), jnp.asarray(fixed.outlier_scale)
+        return Threshold(b, jnp.exp(u["log_sigma"]) + floor, jnp.exp(u["log_tails"]) + floor, w, r)
     cov = _u_to_cov(group.covariance, u["cov"], jnp.asarray(floors.variance))
     if group.kind == "gaussian":
         return Gaussian(u["mean"], cov)
@@ -110,7 +120,7 @@ def to_group(group, u: dict, floors: Floors, fixed):
 def _spec_fixed(group):
     """What the spec fixes of a group, as a stand-in for its `fixed` parameters."""
     if group.kind == "threshold":
-        return Threshold(jnp.asarray(group.rule.boundaries, jnp.float32), None, None)
+        return Threshold(jnp.asarray(group.rule.boundaries, jnp.float32), None, None)  # no outliers: 0 and 1
     return StudentT(None, None, None if group.dof is None else jnp.float32(group.dof))
 
 
@@ -175,10 +185,10 @@ def fit_group(spec, g: int, current, x: np.ndarray, weights: np.ndarray, floors:
         # as many intervals (the three QTC symbols)
         interval = kinds.label_intervals(spec, g)
         weights = weights @ np.eye(len(current.boundaries) + 1, dtype=np.float32)[interval]
-        key = ("threshold", len(current.boundaries), group.fit_boundaries)
+        key = ("threshold", len(current.boundaries), group.fit_boundaries, group.outliers)
 
         def log_density(gp, rows):
-            return kinds.interval_loglik(rows[:, 0], *gp)
+            return kinds.interval_loglik(rows[:, 0], *gp, outliers=group.outliers)
     else:
         key = (spec.to_json(indent=None), g)
 
@@ -221,7 +231,13 @@ def initial_group(spec, g: int, gaussian: Gaussian, x: np.ndarray, weights: np.n
         for side, excess in ((0, b[0] - m), (len(b), m - b[-1])):
             sel = ok & (iv == side) & (excess > 0)
             tails.append(float(np.mean(excess[sel])) if sel.any() else width)
-        return Threshold(b.astype(f32), f32(max(sigma, 2 * floor)), np.maximum(np.array(tails), 2 * floor).astype(f32))
+        sigma = max(sigma, 2 * floor)
+        if not group.outliers:
+            return Threshold(b.astype(f32), f32(sigma), np.maximum(np.array(tails), 2 * floor).astype(f32))
+        # outliers: the RMS above is mostly theirs; start from a core a third as wide and a tenth of the rows
+        # with noise ten times the core's
+        return Threshold(b.astype(f32), f32(max(sigma / 3, 2 * floor)),
+                         np.maximum(np.array(tails), 2 * floor).astype(f32), f32(0.1), f32(10.0))
     mean = np.asarray(gaussian.mean, np.float64)
     cov = np.asarray(gaussian.cov, np.float64)
     cfg = group_config_shape(spec, g)

@@ -401,12 +401,14 @@ def _describe_group(spec: ModelSpec, g: int, group_params, info: dict, top: int,
     'm1 = mean (sd std)' per metric (user units), the configurations with the most samples first."""
     group = spec.observations[g]
     if group.kind == "threshold":  # the rule, its noise and tails: the whole model of the group
-        b, sigma, tails = (np.asarray(a, np.float64) for a in group_params)
+        b, sigma, tails, w_out, r_out = (np.asarray(a, np.float64) for a in group_params)
         ivs = ", ".join("/".join(iv) for iv in group.rule.intervals)
         comp = f" symbol {group.rule.component}" if group.rule.component is not None else ""
+        outliers = f"; outliers: {100 * float(w_out):.3g} % of the steps with {float(r_out):.3g} x sigma" \
+            if group.outliers else ""
         return [f"observations of {group.name} ({group.metrics[0]} | {group.given[0]}{comp}; noisy threshold): "
                 f"intervals {ivs} cut at {', '.join(f'{x:.6g}' for x in b)}; sigma {float(sigma):.6g}, mean "
-                f"excess of the open intervals {tails[0]:.6g} (below) and {tails[1]:.6g} (above)"]
+                f"excess of the open intervals {tails[0]:.6g} (below) and {tails[1]:.6g} (above){outliers}"]
     summary = observation_mean_std(spec, g, group_params)
     kind = "" if group.kind == "gaussian" else f"{group.kind}, "
     head = f"observations of {group.name} ({', '.join(group.metrics)} | {', '.join(group.given) or '-'}; " \

@@ -179,9 +179,10 @@ def transform_group(params, kind: str, a: np.ndarray, b: np.ndarray, where: str 
     if isinstance(params, Threshold):  # one metric: boundaries move with it, sigma and tails scale (a > 0)
         scale = float(np.asarray(a).reshape(-1)[0])
         shift = float(np.asarray(b).reshape(-1)[0])
-        return Threshold((np.asarray(params.boundaries, np.float64) * scale + shift).astype(np.float32),
-                         np.float32(np.asarray(params.sigma, np.float64) * scale),
-                         (np.asarray(params.tails, np.float64) * scale).astype(np.float32))
+        return params._replace(  # the outlier share and scale are unit-free
+            boundaries=(np.asarray(params.boundaries, np.float64) * scale + shift).astype(np.float32),
+            sigma=np.float32(np.asarray(params.sigma, np.float64) * scale),
+            tails=(np.asarray(params.tails, np.float64) * scale).astype(np.float32))
     if isinstance(params, StudentT | Mixture):  # location-scale families: the Gaussian rules on mean and cov
         moved = transform_group(Gaussian(params.mean, params.cov), kind, a, b, where)
         return params._replace(mean=moved.mean, cov=moved.cov)
