@@ -101,19 +101,25 @@ def main(argv=None):
     # [B, T, K] array, the same output as dynamax's filtered_probs / smoothed_probs.
     # the calculi preset (noisy thresholds + a Student-t contact group) on the same metrics, timed in turn with
     # the Gaussian preset's filter
-    calculi = qsrnet(observations="calculi")
-    calculi_params = random_params(calculi, seed=0)
-    calculi_engine = engine_for(calculi)
+    # (and with two-scale threshold noise, outliers=True, as the preset for perceived tables has)
+    calculi, robust = qsrnet(observations="calculi"), qsrnet(observations="calculi", outliers=True)
+    calculi_params, robust_params = random_params(calculi, seed=0), random_params(robust, seed=0)
+    calculi_engine, robust_engine = engine_for(calculi), engine_for(robust)
     pair = timed_alternating({"gaussian": lambda: engine.filter(params, metrics),
-                              "calculi": lambda: calculi_engine.filter(calculi_params, metrics)}, args.repeats)
+                              "calculi": lambda: calculi_engine.filter(calculi_params, metrics),
+                              "outliers": lambda: robust_engine.filter(robust_params, metrics)}, args.repeats)
     res["pair_gaussian_filter_s"], res["pair_gaussian_filter_cpu_s"] = pair["gaussian"]
     res["calculi_filter_s"], res["calculi_filter_cpu_s"] = pair["calculi"]
+    res["calculi_outliers_filter_s"], res["calculi_outliers_filter_cpu_s"] = pair["outliers"]
+    res["calculi_outliers_filter_cpu_vs_gaussian"] = res["calculi_outliers_filter_cpu_s"] / res["pair_gaussian_filter_cpu_s"]
     res["calculi_filter_cost_vs_gaussian"] = res["calculi_filter_s"] / res["pair_gaussian_filter_s"]
     res["calculi_filter_cpu_vs_gaussian"] = res["calculi_filter_cpu_s"] / res["pair_gaussian_filter_cpu_s"]
     print(f"filter, in turn: qsrnet {res['pair_gaussian_filter_s'] * 1e3:.1f} ms, qsrnet-calculi "
           f"{res['calculi_filter_s'] * 1e3:.1f} ms -> {res['calculi_filter_cost_vs_gaussian']:.2f}x the Gaussian "
           f"preset's cost (CPU time {res['pair_gaussian_filter_cpu_s'] * 1e3:.0f} / "
-          f"{res['calculi_filter_cpu_s'] * 1e3:.0f} ms: {res['calculi_filter_cpu_vs_gaussian']:.2f}x)")
+          f"{res['calculi_filter_cpu_s'] * 1e3:.0f} ms: {res['calculi_filter_cpu_vs_gaussian']:.2f}x); with two-scale "
+          f"threshold noise {res['calculi_outliers_filter_s'] * 1e3:.1f} ms (CPU "
+          f"{res['calculi_outliers_filter_cpu_vs_gaussian']:.2f}x the Gaussian's)")
     # against dynamax every row is timed the same way: repeats of one call after its warm-up
     res["filter_s"] = timed(lambda: engine.filter(params, metrics), args.repeats)
     res["filter_joint_s"] = timed(lambda: engine.filter_joint(params, metrics), args.repeats)
