@@ -80,6 +80,7 @@ TABLES = {
                               "observations, the visibility variable and carry-forward",
                               "A", None, ("QSRNet", "QSRNet, factored observations", "QSRNet, calculi observations",
                                           "QSRNet, visibility", "QSRNet, calculi observations, visibility",
+                                          "QSRNet, calculi observations, visibility, two-scale noise",
                                           "QSRNet, carry-forward",
                                           "QSRNet, carry-forward, calculi observations, visibility", "Thresholds")),
     "cameras": TableSpec("Occlusion: one camera against two calibrated cameras", "A", None, SWEEP_ROWS,

@@ -376,3 +376,14 @@ def test_a_visibility_spec_reads_the_visibility_column_derived_from_since_seen()
     exact = make_estimator("QSRNet, carry-forward")
     assert exact.source == "segmenter-carry" and "visibility" not in exact._inputs(exact.spec(), [
         SimpleNamespace(metrics=table)]).columns
+
+
+def test_the_two_scale_noise_row_is_the_preset_for_perceived_tables():
+    from experiments.estimators import make_estimator
+    from experiments.tables import TABLES
+    from qsr_kinematics.spec import load_spec
+
+    name = "QSRNet, calculi observations, visibility, two-scale noise"
+    spec = make_estimator(name).spec()
+    assert spec == load_spec("qsrnet-calculi-visibility") and name in TABLES["observations"].rows
+    assert all(g.outliers for g in spec.observations if g.kind == "threshold")

@@ -51,6 +51,8 @@ ESTIMATORS: dict[str, str] = {
     "QSRNet, visibility": "experiments.estimators.observation_models:visibility_estimator",
     "QSRNet, calculi observations, visibility":
         "experiments.estimators.observation_models:calculi_visibility_estimator",
+    "QSRNet, calculi observations, visibility, two-scale noise":
+        "experiments.estimators.observation_models:calculi_visibility_outliers_estimator",
     "QSRNet, carry-forward": "experiments.estimators.observation_models:carry_estimator",
     "QSRNet, carry-forward, calculi observations, visibility":
         "experiments.estimators.observation_models:carry_calculi_visibility_estimator",

@@ -58,6 +58,14 @@ def calculi_visibility_estimator() -> DBNEstimator:
     return DBNEstimator("QSRNet, calculi observations, visibility", calculi_visibility_spec)
 
 
+def calculi_visibility_outliers_estimator() -> DBNEstimator:
+    """The preset for perceived tables, qsrnet-calculi-visibility: the row above with two-scale threshold noise."""
+    from qsr_kinematics.spec import load_spec
+
+    return DBNEstimator("QSRNet, calculi observations, visibility, two-scale noise",
+                        lambda: load_spec("qsrnet-calculi-visibility"))
+
+
 def carry_estimator() -> DBNEstimator:
     from qsr_kinematics.spec import qsrnet
 
