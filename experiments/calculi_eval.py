@@ -24,7 +24,7 @@ import pandas as pd
 
 from qsr_kinematics.learning import fit
 from qsr_kinematics.pipeline import evaluate, predict, thresholds_predict
-from qsr_kinematics.spec import METRICS, load_spec, qsrnet
+from qsr_kinematics.spec import load_spec, qsrnet
 
 
 def main(argv=None) -> int:
@@ -68,6 +68,7 @@ def main(argv=None) -> int:
 
 
 def _perceived(args) -> int:
+    from experiments.estimators.observation_models import calculi_visibility_spec
     from experiments.occlusion_eval import ensure_videos, unseen_rows
     from perception import load_default, pair_set, perceive, visibility
 
@@ -89,8 +90,7 @@ def _perceived(args) -> int:
               "qsrnet-calculi": fit(qsrnet(observations="calculi"), train),
               "qsrnet + visibility": fit(qsrnet(visibility=True), train),
               "qsrnet-calculi-visibility": fit(load_spec("qsrnet-calculi-visibility"), train),
-              "  the same, one-scale noise": fit(qsrnet(observations="calculi", visibility=True,
-                                                       contact_metrics=METRICS), train)}
+              "  the same, one-scale noise": fit(calculi_visibility_spec(), train)}
     unseen = unseen_rows(test)
     print(f"\nSimKitchen perceived metrics, {test['sequence'].nunique()} held-out set-A videos "
           f"({100 * unseen.mean():.1f} % of pair-steps with an object unseen)")

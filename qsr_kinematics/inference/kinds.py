@@ -44,7 +44,8 @@ def group_table(spec, g: int, gp, order, pattern_tables: bool = False) -> tuple:
 
     gaussian: (centre [d], mean [S, d], cov [S, d, d], all patterns' W [2^d, F, S] or None)
     student_t: (centre, mean [S, d], cov [S, d, d], dof [S]);  mixture: (centre, log weights [S, K],
-    mean [S K, d], cov [S K, d, d]);  threshold: (boundaries [n_b], sigma [], tails [2], outlier_weight [], outlier_scale []).
+    mean [S K, d], cov [S K, d, d]);  threshold: (boundaries [n_b], sigma [], tails [2], outlier_weight [],
+    outlier_scale []).
     """
     group = spec.observations[g]
     cfg = group_config_shape(spec, g)
