@@ -6,11 +6,13 @@
 Data (generated when missing, `qsrk simulate`): held-out set-A videos (--test-seed, 640 x 480, 30 s at 4 Hz), the
 training videos of the DBN (seed 1, 160 x 120: only their exact metrics are used) and, for --calibrate, 2
 calibration videos (seed 2). The shipped segmenter (or, with --masks, the true masks) perceives each held-out
-video without and with carry-forward (`PerceptionOptions(carry=CarryOptions())`). Reported:
+video without carrying, with carry-forward (`PerceptionOptions(carry=CarryOptions())`, causal) and with carrying
+both ways (`CarryOptions(backward=True)`, offline: the next seen cloud is carried back too). Reported:
 - unseen pair-steps: rows where an object of the pair is not seen (since_seen_subject or since_seen_object != 0),
-  their share, the share of them that get metrics with carry-forward, and of them the shares where an object of
-  the pair has not been seen yet (nothing to carry) and where the hand is unseen;
-- |perceived - exact| per metric (median / p90, as experiments/perception_eval.py) on seen rows and on carried rows;
+  their share, the share of them that get metrics with each option, and of them the shares where an object of
+  the pair has not been seen yet (nothing to carry forward) and where the hand is unseen;
+- |perceived - exact| per metric (median / p90, as experiments/perception_eval.py) on seen rows and on the unseen
+  rows that each option gives metrics;
 - accuracy (the paper's: per pair, then the mean over pairs; a missing label is wrong) of the thresholds baseline
   (`pipeline.thresholds_predict`) and of the DBN (`qsrnet()` fitted supervised on the training videos' exact
   metrics, filtered online on the perceived tables) on all steps, seen steps and unseen steps, without / with.
@@ -35,6 +37,8 @@ from qsr_kinematics.pipeline import evaluate, predict, thresholds_predict
 
 METRICS = ("m1", "m2", "m3", "m4", "m5")
 KEY = ["sequence", "frame", "subject", "object"]
+# the perceptions compared: without carrying, carrying forward (online), carrying both ways (offline)
+VARIANTS = (("today", None), ("carry", CarryOptions()), ("carry_both", CarryOptions(backward=True)))
 
 
 def ensure_videos(folder: Path, seed: int, videos: int, width: int = 640, height: int = 480) -> list[Path]:
@@ -141,16 +145,17 @@ def main(argv=None) -> dict:
     exact = pd.concat([pd.read_parquet(v / "tracks.parquet").assign(sequence=v.name) for v in videos],
                       ignore_index=True)
     tables, seconds = {}, {}
-    for name, carry in (("today", None), ("carry", CarryOptions())):
+    for name, carry in VARIANTS:
         t0 = time.perf_counter()
         tables[name] = perceive(videos, pair_set(), segmenter, PerceptionOptions(carry=carry), progress=False)
         seconds[name] = round(time.perf_counter() - t0, 1)
-    today, carried = tables["today"], tables["carry"]
-    assert (today[KEY].to_numpy() == carried[KEY].to_numpy()).all()
+    today = tables["today"]
+    for t in tables.values():
+        assert (today[KEY].to_numpy() == t[KEY].to_numpy()).all()
     unseen = unseen_rows(today)
-    got = unseen & carried["m1"].notna().to_numpy()
-    # why nothing can be carried: an object of the pair not seen yet (nothing to carry), or the hand unseen (it
-    # vanishes while moving: behind the body, reaching into the refrigerator)
+    got = {n: unseen & t["m1"].notna().to_numpy() for n, t in tables.items()}
+    # why nothing can be carried forward: an object of the pair not seen yet (nothing to carry), or the hand unseen
+    # (it vanishes while moving: behind the body, reaching into the refrigerator)
     not_yet = (today["since_seen_subject"].isna() | today["since_seen_object"].isna()).to_numpy()
     hand = (((today["subject"] == "hand") & (today["since_seen_subject"] != 0))
             | ((today["object"] == "hand") & (today["since_seen_object"] != 0))).to_numpy()
@@ -159,10 +164,10 @@ def main(argv=None) -> dict:
         "rows": len(today), "unseen_rows": int(unseen.sum()), "unseen_share": round(float(unseen.mean()), 4),
         "unseen_not_seen_yet": round(float(not_yet[unseen].mean()), 4),
         "unseen_hand": round(float(hand[unseen].mean()), 4),
-        "unseen_with_metrics_today": round(float(today["m1"].notna().to_numpy()[unseen].mean()), 4),
-        "unseen_with_metrics_carry": round(float(got[unseen].mean()), 4),
-        "errors_seen": errors(today, exact, ~unseen), "errors_carried": errors(carried, exact, got),
-        "seconds": seconds, "carry_options": CarryOptions()._asdict(),
+        **{f"unseen_with_metrics_{n}": round(float(g[unseen].mean()), 4) for n, g in got.items()},
+        "errors_seen": errors(today, exact, ~unseen),
+        **{f"errors_{n}": errors(tables[n], exact, got[n]) for n, _ in VARIANTS[1:]},
+        "seconds": seconds, "carry_options": {n: c._asdict() for n, c in VARIANTS[1:]},
     }
     rows = {f"thresholds, {n}": accuracies(thresholds_predict(t), t, unseen) for n, t in tables.items()}
     if not args.no_dbn:
@@ -178,12 +183,12 @@ def main(argv=None) -> dict:
             rows[f"DBN (qsrnet, filter), {n}"] = accuracies(predict(model, t, "filter"), t, unseen)
     result["accuracy"] = rows
     print(f"{result['source']}, {len(videos)} held-out videos, {len(today)} pair-steps, unseen "
-          f"{100 * result['unseen_share']:.1f} %; unseen with metrics: today "
-          f"{100 * result['unseen_with_metrics_today']:.1f} %, carried {100 * result['unseen_with_metrics_carry']:.1f} %; "
+          f"{100 * result['unseen_share']:.1f} %; unseen with metrics: "
+          + ", ".join(f"{n} {100 * result[f'unseen_with_metrics_{n}']:.1f} %" for n, _ in VARIANTS) + "; "
           f"of the unseen: an object not seen yet {100 * result['unseen_not_seen_yet']:.1f} %, the hand unseen "
           f"{100 * result['unseen_hand']:.1f} %")
     print("\n| rows | " + " | ".join(f"{c} median / p90" for c in METRICS) + " |\n" + "|---" * 6 + "|")
-    for label, key in (("seen", "errors_seen"), ("carried", "errors_carried")):
+    for label, key in (("seen", "errors_seen"), *((f"{n}, unseen", f"errors_{n}") for n, _ in VARIANTS[1:])):
         e = result[key]
         print(f"| {label} ({e['m1']['rows']}) | " + " | ".join(f"{e[c]['median']:.3f} / {e[c]['p90']:.3f}"
                                                             for c in METRICS) + " |")

@@ -16,7 +16,7 @@ _EXPORTS = {
     ".decoders": ("Detection",),
     ".metrics": ("CloudIndex", "RateOptions", "pair_rates", "savgol_velocity"),
     ".model_card": ("ModelCard", "card_from_dict", "load_card", "preprocess"),
-    ".occlusion": ("CarryOptions", "carry_step", "initial_carry_state", "steps_since_seen",
+    ".occlusion": ("CarryOptions", "carry_backward", "carry_step", "initial_carry_state", "steps_since_seen",
                    "visibility"),
     ".pairs": ("PAPER_PAIRS", "PairSet", "load_pairs", "pair_set"),
     ".parallel": ("map_videos",),
@@ -29,7 +29,7 @@ _EXPORTS = {
 __all__ = [
     "CameraModel", "CarryOptions", "CloudIndex", "CloudOptions", "Detection", "ModelCard", "PAPER_PAIRS", "PairSet",
     "PerceptionOptions", "RateOptions", "Segmenter", "Tracker", "TrackerOptions", "VideoFolder", "box_coverage",
-    "box_tracks", "camera_from_dict", "card_from_dict", "carry_step", "check_boxes", "default_model_path",
+    "box_tracks", "camera_from_dict", "card_from_dict", "carry_backward", "carry_step", "check_boxes", "default_model_path",
     "detections_from_ids", "frame_clouds", "initial_carry_state", "join_labels", "lift_centre", "load_card",
     "load_default", "load_pairs", "map_videos", "object_cloud", "pair_rates", "pair_set", "perceive", "perceive_video",
     "preprocess", "read_box_labels", "read_boxes", "rectangle_gap", "savgol_velocity", "steps_since_seen", "stitch",

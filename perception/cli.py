@@ -60,6 +60,10 @@ def register(subparsers) -> None:
     p.add_argument("--carry-agents", default=None,
                    help="with --carry-occluded: comma-separated classes that move on their own and are never "
                         "carried (default hand,human; '' for none)")
+    p.add_argument("--carry-backward", action="store_true",
+                   help="with --carry-occluded, offline: also measure an object at its next seen cloud over the "
+                        "frames before it (an item in a closed refrigerator from the first frame), by the same "
+                        "rule run backwards in time; the table then depends on later frames")
     p.add_argument("--jobs", type=int, default=None,
                    help="videos perceived at once, each in its own process (default 1; with --scheduler local: "
                         "the cluster's workers, default the CPU count); docs/distributed.md")
@@ -172,10 +176,11 @@ def run_perceive(args) -> int:
             tuple(a.strip() for a in args.carry_agents.split(",") if a.strip())
         given = {k: v for k, v in (("moving_speed", args.carry_speed), ("contact_distance", args.carry_contact),
                                    ("agents", agents)) if v is not None}
+        given["backward"] = bool(args.carry_backward)
         carry = check_carry_options(CarryOptions()._replace(**given))
-    elif any(v is not None for v in (args.carry_speed, args.carry_contact, args.carry_agents)):
-        raise QSRKError("--carry-speed / --carry-contact / --carry-agents: they tune --carry-occluded, which is "
-                        "not given")
+    elif any(v is not None for v in (args.carry_speed, args.carry_contact, args.carry_agents)) or args.carry_backward:
+        raise QSRKError("--carry-speed / --carry-contact / --carry-agents / --carry-backward: they tune "
+                        "--carry-occluded, which is not given")
     jobs, workers = _jobs(args)
     segmenter = _segmenter(args, workers)
     pairs = _pairs(args, segmenter, args.videos)

@@ -13,6 +13,11 @@ declared object n and frame k, causally (frames <= k only):
   been stopped since, and no moving object touches the remembered cloud at k. Otherwise n has no cloud (its pairs'
   metrics are NaN, as without carrying) and stays released until it is seen again: once a mover has touched it,
   it may have been taken away. Never seen yet: nothing to carry.
+With CarryOptions.backward (offline: it reads later frames) the same rule also runs in reverse time
+(`carry_backward`): an object that has no cloud at k, forward, is measured at its next seen cloud when, running the
+video backwards, that cloud would be carried to k, i.e. it was not disturbed when next seen and nothing moving has
+touched that place between k and then. An item inside a closed refrigerator from the first frame is where it is
+first seen when the door opens (unless something moving reached it first).
 speed_m(k) = |c_m(k) - c_m(k-1)| / (t_k - t_{k-1}), on the centres of the clouds used at k and k - 1 (seen or
 carried: a carried object's speed is 0). Unknown (m had no cloud at k - 1: it has just reappeared, perhaps
 reaching in) counts as moving, the cautious side: a wrong stop costs a NaN, a wrong carry invents a position.
@@ -21,7 +26,7 @@ reaching in) counts as moving, the cautious side: a wrong stop costs a NaN, a wr
 from __future__ import annotations
 
 import math
-from collections.abc import Collection, Mapping
+from collections.abc import Collection, Mapping, Sequence
 from typing import NamedTuple
 
 import numpy as np
@@ -47,11 +52,16 @@ class CarryOptions(NamedTuple):
     one invents a position, so both lean to the cautious side.
     agents: classes of objects that move on their own and are never carried. On 4 SimKitchen videos (seed 0) a
       hand carried from a pause was 0.27-0.31 m (median per video) from where it really was, a passive object 3-8 cm.
+    backward: also carry each object's next seen cloud back in time over the frames where carrying forward gives
+      it none, by the same rule run on the frames in reverse (`carry_backward`). Offline only: a frame's metrics
+      then depend on later frames, so a table perceived with it is not what an online filter would have seen; and
+      perceive_video keeps every frame's clouds in memory until the video's last frame.
     """
 
     moving_speed: float = 0.1
     contact_distance: float = 0.08
     agents: tuple[str, ...] = ("hand", "human")
+    backward: bool = False
 
 
 def check_carry_options(opt: CarryOptions) -> CarryOptions:
@@ -61,6 +71,8 @@ def check_carry_options(opt: CarryOptions) -> CarryOptions:
             raise QSRKError(f"carry {field}: expected a finite number >= 0, got {value!r}")
     if not (isinstance(opt.agents, tuple) and all(isinstance(a, str) for a in opt.agents)):
         raise QSRKError(f"carry agents: expected a tuple of class names, got {opt.agents!r}")
+    if not isinstance(opt.backward, bool):
+        raise QSRKError(f"carry backward: expected True or False, got {opt.backward!r}")
     return opt
 
 
@@ -136,6 +148,22 @@ def carry_step(state: CarryState, clouds: Mapping[str, np.ndarray], t: float, op
         carried.add(name)
     centres = {n: (index.centroid(n) if n in seen else out[n].mean(axis=0)) for n in out}
     return out, carried, CarryState(memory, centres, float(t))
+
+
+def carry_backward(seen: Sequence[Mapping[str, np.ndarray]], times: Sequence[float], options: CarryOptions,
+                   agents: Collection[str] = ()) -> list[dict[str, np.ndarray]]:
+    """Object permanence in reverse time: per frame k, the clouds {name: [N, 3]} that `carry_step` carries to k
+    when it runs over the frames last to first (at times -t, so speeds and contacts are the forward ones). An
+    object carried back to k has its next seen cloud there. seen: each frame's seen clouds (as carry_step takes
+    them), times: the frames' times [T], increasing."""
+    if len(seen) != len(times):
+        raise QSRKError(f"carry_backward: expected one time per frame ({len(seen)} frames), got {len(times)}")
+    state = initial_carry_state()
+    out: list[dict[str, np.ndarray]] = [{} for _ in seen]
+    for k in range(len(seen) - 1, -1, -1):
+        clouds, carried, state = carry_step(state, seen[k], -float(times[k]), options, agents)
+        out[k] = {n: clouds[n] for n in carried}
+    return out
 
 
 def visibility(since_subject, since_object) -> np.ndarray:

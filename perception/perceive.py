@@ -6,7 +6,8 @@ elsewhere) -> one identity per declared object (`tracking.Tracker`) -> cleaned w
 last frame: m2..m5 from the centroid tracks (`metrics.pair_rates`, causal). An object with fewer than
 min_points points in a frame is unseen there: its pairs' metrics are NaN (nothing is invented), unless the
 carry-forward option (`PerceptionOptions.carry`, perception.occlusion) measures it at its last cloud while nothing
-that moves touches it. Columns since_seen_subject / since_seen_object: frames since each object of the pair was
+that moves touches it (and, with CarryOptions.backward, offline, at its next cloud where that one was already
+there). Columns since_seen_subject / since_seen_object: frames since each object of the pair was
 last seen (0 = seen in this frame, NaN = not seen yet), with or without carrying; visibility: the pair's
 seen / unseen / never_seen from them (perception.occlusion.visibility), the observed column of the visibility
 presets (`qsrk fit --spec qsrnet-calculi-visibility` reads it straight from this table).
@@ -36,6 +37,7 @@ from .decoders import Detection
 from .metrics import CloudIndex, RateOptions, check_rate_options, pair_rates, savgol_velocity
 from .occlusion import (
     CarryOptions,
+    carry_backward,
     carry_step,
     check_carry_options,
     initial_carry_state,
@@ -188,19 +190,33 @@ def perceive_video(path, pairs: PairSet, segmenter=None, options: PerceptionOpti
     seen = {n: np.zeros(T, bool) for n in names}
     state = initial_carry_state()
     agents = {n for n, c in pairs.objects.items() if options.carry is not None and c in options.carry.agents}
+    backward = options.carry is not None and options.carry.backward
+    kept_seen, kept_used = [], []   # every frame's clouds, for the reverse pass (backward only)
     for k, frame in enumerate(tracked_frames(views, pairs.objects, segmenter, options.tracker)):
         clouds = seen_clouds(views, frame, pairs, options)
         for n in clouds:
             seen[n][k] = True
         if observer is not None:
             observer(k, float(times[k]), frame, clouds)
+        if backward:
+            kept_seen.append(clouds)
         if options.carry is not None:
             clouds, _, state = carry_step(state, clouds, float(times[k]), options.carry, agents)
+        if backward:
+            kept_used.append(clouds)
         m1[k], measured = cloud_metrics(clouds, pairs)
         for n, c in measured.items():
             centres[n][k] = c
         if progress is not None:
             progress(1)
+    if backward:
+        for k, back in enumerate(carry_backward(kept_seen, times[:len(kept_seen)], options.carry, agents)):
+            # an object with a cloud forward (seen or carried) keeps it; the reverse pass fills the rest
+            added = {n: c for n, c in back.items() if n not in kept_used[k]}
+            if added:
+                m1[k], measured = cloud_metrics({**kept_used[k], **added}, pairs)
+                for n, c in measured.items():
+                    centres[n][k] = c
     vel = None
     if options.rates.method == "savgol":
         vel = {n: savgol_velocity(times, centres[n], options.rates.window, options.rates.order) for n in names}

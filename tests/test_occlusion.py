@@ -13,6 +13,7 @@ from perception.clouds import CloudOptions
 from perception.metrics import pair_rates
 from perception.occlusion import (
     CarryOptions,
+    carry_backward,
     carry_step,
     check_carry_options,
     initial_carry_state,
@@ -125,6 +126,31 @@ def test_never_seen_stays_missing_and_state_is_not_modified():
         check_carry_options(CarryOptions(contact_distance=float("nan")))
 
 
+def test_carry_backward_is_carry_forward_on_the_reversed_frames():
+    hand_far, hand_near = cube([1.0, 0, 0]), cube([0.12, 0, 0])
+    # the box is first seen at frame 3 and stays; the hand moves next to its place at frame 1 (0.02 m apart)
+    frames = [{"hand": hand_far}, {"hand": hand_near}, {"hand": hand_far}, {"hand": hand_far},
+              {"box": BOX, "hand": hand_far}, {"box": BOX, "hand": hand_far}]
+    times = [k * DT for k in range(len(frames))]
+    back = carry_backward(frames, times, OPT, agents={"hand"})
+    assert [set(b) for b in back] == [set(), set(), {"box"}, {"box"}, set(), set()]
+    assert back[2]["box"] is BOX and back[3]["box"] is BOX            # its next seen cloud itself
+    # the same rule on the frames reversed in time: carry_step's carried clouds, frame by frame
+    state, forward = initial_carry_state(), []
+    for k, clouds in enumerate(frames[::-1]):
+        out, carried, state = carry_step(state, clouds, k * DT, OPT, agents={"hand"})
+        forward.append({n: out[n] for n in carried})
+    assert [set(f) for f in forward[::-1]] == [set(b) for b in back]
+    # agents are not carried back either; a box first seen moving is not carried back
+    assert carry_backward([{}, {"hand": hand_far}, {"hand": hand_far}], [0, DT, 2 * DT], OPT, {"hand"}) == [{}] * 3
+    moving = [{}, {"box": cube([0.5, 0, 0])}, {"box": BOX}]
+    assert carry_backward(moving, [0, DT, 2 * DT], OPT) == [{}] * 3
+    with pytest.raises(QSRKError, match=r"carry_backward: expected one time per frame \(2 frames\), got 1"):
+        carry_backward([{}, {}], [0.0], OPT)
+    with pytest.raises(QSRKError, match="carry backward: expected True or False, got 1"):
+        check_carry_options(CarryOptions(backward=1))
+
+
 # -- end to end: a hand-made video folder (masks/ read, no segmenter) ----------------------------------------
 
 W, H, PATCH = 64, 48, 8
@@ -132,28 +158,39 @@ HAND_U = [50, 50, 50, 50, 50, 34, 18, 34]         # left edge per frame; at 18 i
 BOX_SEEN = [True, True, True, False, False, False, False, False]
 
 
-@pytest.fixture(scope="module")
-def handmade_video(tmp_path_factory):
-    """8 frames at 4 Hz, camera at the world origin looking along +z, everything 2 m deep (1 px = 4 cm):
-    a box seen in frames 0-2 then hidden, a hand at rest that moves in at frame 5, touches where the box was at
-    frame 6 and leaves; a cup declared but never seen."""
-    root = tmp_path_factory.mktemp("occl") / "handmade"
+def write_handmade(root, order):
+    """The frames of HAND_U / BOX_SEEN in the given order (a permutation of their indices) as a masks/ video."""
     for sub in ("rgb", "depth", "masks"):
         (root / sub).mkdir(parents=True)
     (root / "camera.json").write_text(json.dumps({"fx": 50.0, "fy": 50.0, "cx": 31.5, "cy": 23.5, "fps": 4.0,
                                                   "depth_scale": 1000, "camera_to_world": np.eye(4).tolist()}))
     (root / "objects.json").write_text(json.dumps({"instances": [{"id": 1, "name": "box"}, {"id": 2, "name": "hand"},
                                                                  {"id": 3, "name": "cup"}]}))
-    for k in range(len(HAND_U)):
+    for k, j in enumerate(order):
         ids = np.zeros((H, W), np.uint8)
-        if BOX_SEEN[k]:
+        if BOX_SEEN[j]:
             ids[20:20 + PATCH, 10:10 + PATCH] = 1
-        ids[20:20 + PATCH, HAND_U[k]:HAND_U[k] + PATCH] = 2
+        ids[20:20 + PATCH, HAND_U[j]:HAND_U[j] + PATCH] = 2
         depth = np.where(ids > 0, 2000, 0).astype(np.uint16)
         cv2.imwrite(str(root / "rgb" / f"{k:06d}.png"), np.zeros((H, W, 3), np.uint8))
         cv2.imwrite(str(root / "depth" / f"{k:06d}.png"), depth)
         cv2.imwrite(str(root / "masks" / f"{k:06d}.png"), ids)
     return root
+
+
+@pytest.fixture(scope="module")
+def handmade_video(tmp_path_factory):
+    """8 frames at 4 Hz, camera at the world origin looking along +z, everything 2 m deep (1 px = 4 cm):
+    a box seen in frames 0-2 then hidden, a hand at rest that moves in at frame 5, touches where the box was at
+    frame 6 and leaves; a cup declared but never seen."""
+    return write_handmade(tmp_path_factory.mktemp("occl") / "handmade", range(len(HAND_U)))
+
+
+@pytest.fixture(scope="module")
+def reversed_video(tmp_path_factory):
+    """handmade_video played backwards: the box is hidden until frame 5 (seen 5-7), the moving hand touches its
+    place at frame 1."""
+    return write_handmade(tmp_path_factory.mktemp("occl") / "reversed", range(len(HAND_U) - 1, -1, -1))
 
 
 PAIRS = [("hand", "box"), ("cup", "box")]
@@ -192,6 +229,28 @@ def test_carry_forward_end_to_end(handmade_video):
     assert cb["m1"].isna().all() and cb["since_seen_subject"].isna().all()
 
 
+def test_carry_both_ways_end_to_end(handmade_video, reversed_video):
+    """Played backwards, the box is carried back from its first sighting exactly as it is carried forward from
+    its last one in the original: the same m1 and m2 at the mirrored frames; forward carrying alone gives it none."""
+    both = OPT._replace(backward=True)
+    original = table(handmade_video, OPT).query("subject == 'hand'").set_index("frame")
+    back = table(reversed_video, both).query("subject == 'hand'").set_index("frame")
+    forward_only = table(reversed_video, OPT).query("subject == 'hand'").set_index("frame")
+    mirrored = original.loc[::-1, ["m1", "m2"]].to_numpy()
+    np.testing.assert_allclose(back[["m1", "m2"]].to_numpy(), mirrored, rtol=1e-12)
+    assert back.loc[[2, 3, 4], "m1"].notna().all() and back.loc[[0, 1], "m1"].isna().all()
+    assert forward_only.loc[:4, "m1"].isna().all()
+    # rates on the carried centre: none at frame 2 (no box at frame 1), then the hand's own motion alone (it
+    # moves 16 px away at frame 3, then rests)
+    assert np.isnan(back.loc[2, "m3"]) and back.loc[3, "m3"] == pytest.approx(16 * 0.04 / DT)
+    assert back.loc[4, ["m3", "m4"]].abs().max() < 1e-12
+    # visibility and the since_seen columns say what was seen, with or without carrying
+    pd.testing.assert_frame_equal(back[["since_seen_object", "visibility"]],
+                                  forward_only[["since_seen_object", "visibility"]])
+    # nothing to carry back in the original (the box is never seen after frame 2): the same as forward only
+    pd.testing.assert_frame_equal(table(handmade_video, both), table(handmade_video, OPT))
+
+
 def test_default_is_todays_output(handmade_video):
     """Without the option the metrics are those of the per-frame pipeline (frame_metrics, then pair_rates),
     and the only new columns are the two since_seen ones."""
@@ -217,7 +276,7 @@ def test_default_is_todays_output(handmade_video):
     assert (df["visibility"] == np.where(never, "never_seen", np.where(seen, "seen", "unseen"))).all()
 
 
-def test_cli_carry_occluded_and_extra_columns_pass_fit_and_filter(handmade_video, tmp_path, capsys):
+def test_cli_carry_occluded_and_extra_columns_pass_fit_and_filter(handmade_video, reversed_video, tmp_path, capsys):
     from qsr_kinematics.cli import main
     from qsr_kinematics.tracks import read_tracks
 
@@ -234,12 +293,20 @@ def test_cli_carry_occluded_and_extra_columns_pass_fit_and_filter(handmade_video
     carried = read_tracks(out)           # the validator accepts the extra numeric columns
     assert carried.query("subject == 'hand'")["m1"].isna().sum() == 2
     assert main([*args, "--carry-speed", "0.2"]) == 2
-    assert "--carry-speed / --carry-contact / --carry-agents: they tune --carry-occluded" in capsys.readouterr().err
+    assert "--carry-speed / --carry-contact / --carry-agents / --carry-backward: they tune --carry-occluded" \
+        in capsys.readouterr().err
+    assert main([*args, "--carry-backward"]) == 2
+    capsys.readouterr()
     assert main([*args, "--carry-occluded", "--carry-agents", "box"]) == 0       # the box now moves on its own
     capsys.readouterr()
     assert read_tracks(out).query("subject == 'hand'")["m1"].isna().sum() == 5
     assert main([*args, "--carry-occluded", "--carry-contact", "-1"]) == 2
     assert "carry contact_distance: expected a finite number >= 0, got -1.0" in capsys.readouterr().err
+    played_back = [str(reversed_video) if a == str(handmade_video) else a for a in args]
+    for extra, missing in (([], 5), (["--carry-backward"], 2)):      # the box hidden in frames 0-4
+        assert main([*played_back, "--carry-occluded", *extra]) == 0
+        capsys.readouterr()
+        assert read_tracks(out).query("subject == 'hand'")["m1"].isna().sum() == missing
 
 
 def test_fit_and_filter_ignore_the_since_seen_columns(handmade_video, tmp_path, capsys):
