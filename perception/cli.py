@@ -60,6 +60,10 @@ def register(subparsers) -> None:
     p.add_argument("--carry-agents", default=None,
                    help="with --carry-occluded: comma-separated classes that move on their own and are never "
                         "carried (default hand,human; '' for none)")
+    p.add_argument("--carry-fixtures", default=None,
+                   help="with --carry-occluded: comma-separated classes that stay in place and never count as "
+                        "moving, e.g. a refrigerator whose door opens (default refrigerator,dining_table; '' for "
+                        "none)")
     p.add_argument("--carry-backward", action="store_true",
                    help="with --carry-occluded, offline: also measure an object at its next seen cloud over the "
                         "frames before it (an item in a closed refrigerator from the first frame), by the same "
@@ -172,15 +176,18 @@ def run_perceive(args) -> int:
 
     carry = None
     if args.carry_occluded:
-        agents = None if args.carry_agents is None else \
-            tuple(a.strip() for a in args.carry_agents.split(",") if a.strip())
+        def classes(text):
+            return None if text is None else tuple(a.strip() for a in text.split(",") if a.strip())
+
         given = {k: v for k, v in (("moving_speed", args.carry_speed), ("contact_distance", args.carry_contact),
-                                   ("agents", agents)) if v is not None}
+                                   ("agents", classes(args.carry_agents)),
+                                   ("fixtures", classes(args.carry_fixtures))) if v is not None}
         given["backward"] = bool(args.carry_backward)
         carry = check_carry_options(CarryOptions()._replace(**given))
-    elif any(v is not None for v in (args.carry_speed, args.carry_contact, args.carry_agents)) or args.carry_backward:
-        raise QSRKError("--carry-speed / --carry-contact / --carry-agents / --carry-backward: they tune "
-                        "--carry-occluded, which is not given")
+    elif any(v is not None for v in (args.carry_speed, args.carry_contact, args.carry_agents,
+                                     args.carry_fixtures)) or args.carry_backward:
+        raise QSRKError("--carry-speed / --carry-contact / --carry-agents / --carry-fixtures / --carry-backward: "
+                        "they tune --carry-occluded, which is not given")
     jobs, workers = _jobs(args)
     segmenter = _segmenter(args, workers)
     pairs = _pairs(args, segmenter, args.videos)

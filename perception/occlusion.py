@@ -52,6 +52,10 @@ class CarryOptions(NamedTuple):
     one invents a position, so both lean to the cautious side.
     agents: classes of objects that move on their own and are never carried. On 4 SimKitchen videos (seed 0) a
       hand carried from a pause was 0.27-0.31 m (median per video) from where it really was, a passive object 3-8 cm.
+    fixtures: classes of objects that stay in place (furniture, appliances): they never count as moving. A
+      refrigerator's centroid shifts as its door opens, which would otherwise count as a mover touching every item
+      inside it (on 4 SimKitchen videos, seed 0, every item first seen in the opened refrigerator touched it,
+      0.015-0.06 m, at rest). They are carried like any other object.
     backward: also carry each object's next seen cloud back in time over the frames where carrying forward gives
       it none, by the same rule run on the frames in reverse (`carry_backward`). Offline only: a frame's metrics
       then depend on later frames, so a table perceived with it is not what an online filter would have seen; and
@@ -62,6 +66,7 @@ class CarryOptions(NamedTuple):
     contact_distance: float = 0.08
     agents: tuple[str, ...] = ("hand", "human")
     backward: bool = False
+    fixtures: tuple[str, ...] = ("refrigerator", "dining_table")
 
 
 def check_carry_options(opt: CarryOptions) -> CarryOptions:
@@ -69,8 +74,10 @@ def check_carry_options(opt: CarryOptions) -> CarryOptions:
         value = getattr(opt, field)
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0:
             raise QSRKError(f"carry {field}: expected a finite number >= 0, got {value!r}")
-    if not (isinstance(opt.agents, tuple) and all(isinstance(a, str) for a in opt.agents)):
-        raise QSRKError(f"carry agents: expected a tuple of class names, got {opt.agents!r}")
+    for field in ("agents", "fixtures"):
+        value = getattr(opt, field)
+        if not (isinstance(value, tuple) and all(isinstance(a, str) for a in value)):
+            raise QSRKError(f"carry {field}: expected a tuple of class names, got {value!r}")
     if not isinstance(opt.backward, bool):
         raise QSRKError(f"carry backward: expected True or False, got {opt.backward!r}")
     return opt
@@ -113,11 +120,13 @@ def centre_speeds(state: CarryState, centres: Mapping[str, np.ndarray], t: float
 
 
 def carry_step(state: CarryState, clouds: Mapping[str, np.ndarray], t: float, options: CarryOptions,
-               agents: Collection[str] = ()) -> tuple[dict[str, np.ndarray], set[str], CarryState]:
+               agents: Collection[str] = (), fixtures: Collection[str] = (),
+               ) -> tuple[dict[str, np.ndarray], set[str], CarryState]:
     """One frame of carry-forward: the frame's seen clouds ({name: [N, 3]}, only objects seen at t) -> the clouds
     to measure (the seen ones plus the carried ones), the names carried, and the next state.
 
-    agents: the names of the objects never carried (perceive_video passes those of the classes options.agents).
+    agents: the names of the objects never carried (perceive_video passes those of the classes options.agents);
+    fixtures: the names of the objects that never count as moving (those of the classes options.fixtures).
     Pure: `state` is not modified. t: the frame's time in seconds, after state.t."""
     if state.t is not None and not t > state.t:
         raise QSRKError(f"carry t: expected a time after the previous frame's {state.t}, got {t}")
@@ -125,7 +134,7 @@ def carry_step(state: CarryState, clouds: Mapping[str, np.ndarray], t: float, op
     index = CloudIndex(seen)
     speeds = centre_speeds(state, {n: index.centroid(n) for n in seen}, t)
     # NaN speed (no previous cloud) counts as moving: `not speed <= limit` is True for NaN
-    movers = [n for n, v in speeds.items() if not v <= options.moving_speed]
+    movers = [n for n, v in speeds.items() if not v <= options.moving_speed and n not in fixtures]
 
     def touched_by_mover(name: str, idx: CloudIndex) -> bool:
         return any(m != name and idx.min_distance(name, m) <= options.contact_distance for m in movers)
@@ -151,7 +160,7 @@ def carry_step(state: CarryState, clouds: Mapping[str, np.ndarray], t: float, op
 
 
 def carry_backward(seen: Sequence[Mapping[str, np.ndarray]], times: Sequence[float], options: CarryOptions,
-                   agents: Collection[str] = ()) -> list[dict[str, np.ndarray]]:
+                   agents: Collection[str] = (), fixtures: Collection[str] = ()) -> list[dict[str, np.ndarray]]:
     """Object permanence in reverse time: per frame k, the clouds {name: [N, 3]} that `carry_step` carries to k
     when it runs over the frames last to first (at times -t, so speeds and contacts are the forward ones). An
     object carried back to k has its next seen cloud there. seen: each frame's seen clouds (as carry_step takes
@@ -161,7 +170,7 @@ def carry_backward(seen: Sequence[Mapping[str, np.ndarray]], times: Sequence[flo
     state = initial_carry_state()
     out: list[dict[str, np.ndarray]] = [{} for _ in seen]
     for k in range(len(seen) - 1, -1, -1):
-        clouds, carried, state = carry_step(state, seen[k], -float(times[k]), options, agents)
+        clouds, carried, state = carry_step(state, seen[k], -float(times[k]), options, agents, fixtures)
         out[k] = {n: clouds[n] for n in carried}
     return out
 

@@ -190,6 +190,7 @@ def perceive_video(path, pairs: PairSet, segmenter=None, options: PerceptionOpti
     seen = {n: np.zeros(T, bool) for n in names}
     state = initial_carry_state()
     agents = {n for n, c in pairs.objects.items() if options.carry is not None and c in options.carry.agents}
+    fixtures = {n for n, c in pairs.objects.items() if options.carry is not None and c in options.carry.fixtures}
     backward = options.carry is not None and options.carry.backward
     kept_seen, kept_used = [], []   # every frame's clouds, for the reverse pass (backward only)
     for k, frame in enumerate(tracked_frames(views, pairs.objects, segmenter, options.tracker)):
@@ -201,7 +202,7 @@ def perceive_video(path, pairs: PairSet, segmenter=None, options: PerceptionOpti
         if backward:
             kept_seen.append(clouds)
         if options.carry is not None:
-            clouds, _, state = carry_step(state, clouds, float(times[k]), options.carry, agents)
+            clouds, _, state = carry_step(state, clouds, float(times[k]), options.carry, agents, fixtures)
         if backward:
             kept_used.append(clouds)
         m1[k], measured = cloud_metrics(clouds, pairs)
@@ -210,7 +211,8 @@ def perceive_video(path, pairs: PairSet, segmenter=None, options: PerceptionOpti
         if progress is not None:
             progress(1)
     if backward:
-        for k, back in enumerate(carry_backward(kept_seen, times[:len(kept_seen)], options.carry, agents)):
+        for k, back in enumerate(carry_backward(kept_seen, times[:len(kept_seen)], options.carry, agents,
+                                                      fixtures)):
             # an object with a cloud forward (seen or carried) keeps it; the reverse pass fills the rest
             added = {n: c for n, c in back.items() if n not in kept_used[k]}
             if added:

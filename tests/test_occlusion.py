@@ -107,6 +107,27 @@ def test_agents_are_never_carried():
     assert carried == {"box"} and set(out) == {"box"}
 
 
+def test_fixtures_never_count_as_moving():
+    # a refrigerator whose door swings open touches the box inside it;
+    # the box then vanishes (the camera's view of it is blocked): as a fixture's door, the swing moves nothing
+    # (a wall 0.02 m from the box, a door that swings away from it: its centroid moves 0.6 m/s)
+    fridge = [np.concatenate([cube([0.12, 0, 0]), cube([0.5 + 0.3 * k, 0, 0])]) for k in range(4)]
+    frames = [{"box": BOX, "fridge": fridge[0]}, {"box": BOX, "fridge": fridge[1]}, {"fridge": fridge[2]},
+              {"fridge": fridge[3]}]
+
+    def carried(fixtures):
+        state, out = initial_carry_state(), []
+        for k, clouds in enumerate(frames):
+            _, c, state = carry_step(state, clouds, k * DT, OPT, fixtures=fixtures)
+            out.append(c)
+        return out
+
+    assert carried(()) == [set()] * 4
+    assert carried({"fridge"}) == [set(), set(), {"box"}, {"box"}]
+    with pytest.raises(QSRKError, match=r"carry fixtures: expected a tuple of class names, got \['fridge'\]"):
+        check_carry_options(CarryOptions(fixtures=["fridge"]))
+
+
 def test_never_seen_stays_missing_and_state_is_not_modified():
     state = initial_carry_state()
     out, carried, nxt = carry_step(state, {"box": BOX}, 0.0, OPT)
@@ -293,10 +314,13 @@ def test_cli_carry_occluded_and_extra_columns_pass_fit_and_filter(handmade_video
     carried = read_tracks(out)           # the validator accepts the extra numeric columns
     assert carried.query("subject == 'hand'")["m1"].isna().sum() == 2
     assert main([*args, "--carry-speed", "0.2"]) == 2
-    assert "--carry-speed / --carry-contact / --carry-agents / --carry-backward: they tune --carry-occluded" \
-        in capsys.readouterr().err
+    assert ("--carry-speed / --carry-contact / --carry-agents / --carry-fixtures / --carry-backward: they tune "
+            "--carry-occluded") in capsys.readouterr().err
     assert main([*args, "--carry-backward"]) == 2
     capsys.readouterr()
+    assert main([*args, "--carry-occluded", "--carry-fixtures", "nothing,box"]) == 0   # the hand still moves
+    capsys.readouterr()
+    assert read_tracks(out).query("subject == 'hand'")["m1"].isna().sum() == 2
     assert main([*args, "--carry-occluded", "--carry-agents", "box"]) == 0       # the box now moves on its own
     capsys.readouterr()
     assert read_tracks(out).query("subject == 'hand'")["m1"].isna().sum() == 5
