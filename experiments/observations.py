@@ -4,7 +4,9 @@ Every estimator of the experiments reads one of two perceptions of a video (or i
   "segmenter"   the shipped ONNX segmenter (`perception.load_default()`);
   "true-masks"  the rendered instance masks (masks/), which separates segmentation error from depth error;
   "segmenter-carry"  the segmenter with occlusion carry-forward (perception.occlusion, the default CarryOptions:
-                a vanished object's last cloud carried while nothing that moves touches it; issue #11).
+                a vanished object's last cloud carried while nothing that moves touches it; issue #11);
+  "segmenter-carry-both"  the same carried both ways (CarryOptions(backward=True), offline: an object's next
+                seen cloud is carried back too, e.g. an item inside the closed refrigerator from the first frame).
 One pass with a `perception.objects.ObjectRecorder` yields both the metric table (m1..m5, what the DBNs read)
 and the per-object boxes, rectangles and points (what the box and mesh baselines read), so the three tables
 share one perception of each video. Layout:
@@ -16,8 +18,9 @@ share one perception of each video. Layout:
                         (the points of entry k are points[start[k]:start[k + 1]])
       meta.json         source, model, samples and the fingerprint of the video folder it was made from
 
-The source key is "true-masks", or "segmenter-<first 10 hex digits of the model file's SHA-256>" (with "-carry"
-for "segmenter-carry") so that another model gets another cache; the set folder is the video folder's parent's name (experiments.videos names it by
+The source key is "true-masks", or "segmenter-<first 10 hex digits of the model file's SHA-256>" (with "-carry-"
+and 8 hex digits of the carry options' hash for the carrying sources) so that another model or other carry
+options get another cache; the set folder is the video folder's parent's name (experiments.videos names it by
 every rendering parameter), so one video rendered at two rates, noise levels or camera counts has two caches. A cache folder is written under a temporary name and renamed into place when complete:
 an interrupted run leaves no half cache. A cache whose fingerprint (a hash of the video's camera.json
 files, objects.json and tracks.parquet) no longer matches its video folder is made again.
@@ -36,7 +39,7 @@ import pandas as pd
 
 from qsr_kinematics.errors import QSRKError
 
-SOURCES = ("segmenter", "true-masks", "segmenter-carry")
+SOURCES = ("segmenter", "true-masks", "segmenter-carry", "segmenter-carry-both")
 CACHE_FILES = ("metrics.parquet", "objects.parquet", "points.npz", "meta.json")
 FINGERPRINT_FILES = ("objects.json", "tracks.parquet")  # after the camera.json files
 
@@ -84,7 +87,20 @@ def source_key(source: str) -> str:
     from perception.segmenter import default_model_path
 
     key = f"segmenter-{file_hash(default_model_path())[:10]}"
-    return key + "-carry" if source == "segmenter-carry" else key
+    carry = carry_options(source)
+    if carry is None:
+        return key
+    digest = hashlib.sha256(json.dumps(carry._asdict(), sort_keys=True).encode()).hexdigest()[:8]
+    return f"{key}-carry-{digest}"
+
+
+def carry_options(source: str):
+    """The perception.occlusion.CarryOptions a source perceives with, None for no carrying."""
+    if not source.startswith("segmenter-carry"):
+        return None
+    from perception.occlusion import CarryOptions
+
+    return CarryOptions(backward=source == "segmenter-carry-both")
 
 
 def video_fingerprint(folder: Path) -> str:
@@ -156,11 +172,10 @@ def observe_video(folder, source: str, cache_dir, samples: int = 256) -> Path:
     recorder = ObjectRecorder(views, pairs, samples=samples)
     segmenter = _segmenter() if source.startswith("segmenter") else None
     options = None
-    if source == "segmenter-carry":
-        from perception.occlusion import CarryOptions
+    if carry_options(source) is not None:
         from perception.perceive import PerceptionOptions
 
-        options = PerceptionOptions(carry=CarryOptions())
+        options = PerceptionOptions(carry=carry_options(source))
     metrics = perceive_video(folder, pairs, segmenter, options, views=views, observer=recorder)
     from qsr_kinematics.outputs import atomic_folder
 

@@ -82,7 +82,10 @@ TABLES = {
                                           "QSRNet, visibility", "QSRNet, calculi observations, visibility",
                                           "QSRNet, calculi observations, visibility, two-scale noise",
                                           "QSRNet, carry-forward",
-                                          "QSRNet, carry-forward, calculi observations, visibility", "Thresholds")),
+                                          "QSRNet, carry-forward, calculi observations, visibility",
+                                          "QSRNet, carried both ways (offline)",
+                                          "QSRNet, carried both ways (offline), calculi observations, visibility, "
+                                          "two-scale noise", "Thresholds")),
     "cameras": TableSpec("Occlusion: one camera against two calibrated cameras", "A", None, SWEEP_ROWS,
                          (Condition("1 camera", {"cameras": 1}), Condition("2 cameras", {"cameras": 2})), "cameras"),
     "framerate": TableSpec("Frame rate", "A", None, SWEEP_ROWS,

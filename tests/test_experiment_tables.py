@@ -387,3 +387,20 @@ def test_the_two_scale_noise_row_is_the_preset_for_perceived_tables():
     spec = make_estimator(name).spec()
     assert spec == load_spec("qsrnet-calculi-visibility") and name in TABLES["observations"].rows
     assert all(g.outliers for g in spec.observations if g.kind == "threshold")
+
+
+def test_carrying_sources_perceive_with_their_options_and_get_their_own_caches():
+    from experiments.estimators import make_estimator
+    from experiments.observations import SOURCES, carry_options, source_key
+    from experiments.tables import TABLES
+    from perception.occlusion import CarryOptions
+
+    assert carry_options("segmenter") is None and carry_options("true-masks") is None
+    assert carry_options("segmenter-carry") == CarryOptions()
+    assert carry_options("segmenter-carry-both") == CarryOptions(backward=True)
+    keys = [source_key(s) for s in SOURCES]
+    assert len(set(keys)) == len(keys) and keys[0].startswith("segmenter-") and keys[1] == "true-masks"
+    assert all(k.startswith(keys[0] + "-carry-") for k in keys[2:])
+    for name in ("QSRNet, carried both ways (offline)",
+                 "QSRNet, carried both ways (offline), calculi observations, visibility, two-scale noise"):
+        assert make_estimator(name).source == "segmenter-carry-both" and name in TABLES["observations"].rows

@@ -23,7 +23,7 @@ from qsr_kinematics.errors import QSRKError
 
 PREDICTION_COLUMNS = ("sequence", "frame", "subject", "object", "rcc", "qtc", "qdc")
 LABELS = ("rcc", "qtc", "qdc")
-READS = ("segmenter", "true-masks", "segmenter-carry", "exact")
+READS = ("segmenter", "true-masks", "segmenter-carry", "segmenter-carry-both", "exact")
 
 
 class Estimator(Protocol):
@@ -56,6 +56,9 @@ ESTIMATORS: dict[str, str] = {
     "QSRNet, carry-forward": "experiments.estimators.observation_models:carry_estimator",
     "QSRNet, carry-forward, calculi observations, visibility":
         "experiments.estimators.observation_models:carry_calculi_visibility_estimator",
+    "QSRNet, carried both ways (offline)": "experiments.estimators.observation_models:carry_both_estimator",
+    "QSRNet, carried both ways (offline), calculi observations, visibility, two-scale noise":
+        "experiments.estimators.observation_models:carry_both_calculi_visibility_estimator",
 }
 
 

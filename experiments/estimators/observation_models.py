@@ -8,7 +8,9 @@ fitting, only the observation groups differ.
   "..., visibility"                the same with the observed visibility variable V (seen / unseen /
                                    never_seen: `qsrnet(visibility=True)`): being out of sight is evidence;
   "QSRNet, carry-forward, ..."     the segmenter's metrics with occlusion carry-forward (observations.py's
-                                   "segmenter-carry"), scored on the same steps (issue #11, part 4)."""
+                                   "segmenter-carry"), scored on the same steps (issue #11, part 4);
+  "QSRNet, carried both ways ..."  carried forward and back ("segmenter-carry-both"; offline: a step's metrics
+                                   may come from a later frame)."""
 
 from __future__ import annotations
 
@@ -75,3 +77,16 @@ def carry_estimator() -> DBNEstimator:
 def carry_calculi_visibility_estimator() -> DBNEstimator:
     return DBNEstimator("QSRNet, carry-forward, calculi observations, visibility", calculi_visibility_spec,
                         source="segmenter-carry")
+
+
+def carry_both_estimator() -> DBNEstimator:
+    from qsr_kinematics.spec import qsrnet
+
+    return DBNEstimator("QSRNet, carried both ways (offline)", qsrnet, source="segmenter-carry-both")
+
+
+def carry_both_calculi_visibility_estimator() -> DBNEstimator:
+    from qsr_kinematics.spec import load_spec
+
+    return DBNEstimator("QSRNet, carried both ways (offline), calculi observations, visibility, two-scale noise",
+                        lambda: load_spec("qsrnet-calculi-visibility"), source="segmenter-carry-both")
