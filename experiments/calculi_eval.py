@@ -10,7 +10,10 @@ the visibility variable (qsrnet(visibility=True), the preset qsrnet-calculi-visi
 one-scale threshold noise; the visibility column from the since_seen columns, perception.visibility).
 
     python -m experiments.calculi_eval [--videos 12] [--seed 0] [--out out/calculi_eval]
-    python -m experiments.calculi_eval --perceived [--perceived-videos 4] [--out out/calculi_eval]
+    python -m experiments.calculi_eval --perceived [--perceived-videos 4] [--carry none|forward|both]
+        [--out out/calculi_eval]
+--carry perceives both parts with occlusion carrying (CarryOptions(), forward; CarryOptions(backward=True), both
+ways, offline); the steps scored as unseen are still those where an object is not seen.
 """
 
 from __future__ import annotations
@@ -35,6 +38,9 @@ def main(argv=None) -> int:
     ap.add_argument("--no-progress", action="store_true")
     ap.add_argument("--perceived", action="store_true", help="perceived metrics instead of exact ones")
     ap.add_argument("--perceived-videos", type=int, default=4, help="--perceived: training and held-out videos each")
+    ap.add_argument("--carry", choices=["none", "forward", "both"], default="none",
+                    help="--perceived: occlusion carrying (perception.occlusion): none (default), forward (causal) "
+                         "or both ways (offline)")
     args = ap.parse_args(argv)
     if args.perceived:
         return _perceived(args)
@@ -70,18 +76,21 @@ def main(argv=None) -> int:
 def _perceived(args) -> int:
     from experiments.estimators.observation_models import calculi_visibility_spec
     from experiments.occlusion_eval import ensure_videos, unseen_rows
-    from perception import load_default, pair_set, perceive, visibility
+    from perception import CarryOptions, PerceptionOptions, load_default, pair_set, perceive, visibility
 
     t0 = time.perf_counter()
     segmenter = load_default()
+    carry = {"none": None, "forward": CarryOptions(), "both": CarryOptions(backward=True)}[args.carry]
+    suffix = "" if carry is None else f"_carry_{args.carry}"
     tables = {}
     for part, seed in (("train", 3), ("test", 0)):
-        cached = Path(args.out) / f"perceived_{part}.parquet"
+        cached = Path(args.out) / f"perceived_{part}{suffix}.parquet"
         if cached.exists():
             tables[part] = pd.read_parquet(cached)
             continue
         folders = ensure_videos(Path(args.out) / f"perceived_{part}", seed, args.perceived_videos)
-        tables[part] = perceive(folders, pair_set(), segmenter, progress=not args.no_progress)
+        tables[part] = perceive(folders, pair_set(), segmenter, PerceptionOptions(carry=carry),
+                                progress=not args.no_progress)
         tables[part].to_parquet(cached, index=False)
     for table in tables.values():  # the observed column of the visibility presets
         table["visibility"] = visibility(table["since_seen_subject"], table["since_seen_object"])
@@ -92,7 +101,7 @@ def _perceived(args) -> int:
               "qsrnet-calculi-visibility": fit(load_spec("qsrnet-calculi-visibility"), train),
               "  the same, one-scale noise": fit(calculi_visibility_spec(), train)}
     unseen = unseen_rows(test)
-    print(f"\nSimKitchen perceived metrics, {test['sequence'].nunique()} held-out set-A videos "
+    print(f"\nSimKitchen perceived metrics (carrying: {args.carry}), {test['sequence'].nunique()} held-out set-A videos "
           f"({100 * unseen.mean():.1f} % of pair-steps with an object unseen)")
     print(f"{'estimator':<26} {'steps':<7} {'RCC':>8} {'QTC':>8} {'QDC':>8}")
     preds = {name: predict(m, test, "filter") for name, m in models.items()}
