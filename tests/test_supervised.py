@@ -40,6 +40,29 @@ def test_counting_recovers_the_sampling_model():
     assert np.max(cov_sd / np.sqrt(var[..., :, None] * var[..., None, :])) < 0.05  # i.e. <= 20 % of the scale
 
 
+def test_a_joint_initial_counts_first_steps_with_unlabelled_variables():
+    """QTC is undefined at a recording's first frame: the joint initial still counts the labelled part of each
+    first step (its completions share its count evenly), so p(A_0, C_0) is the counted one and B_0 uniform."""
+    spec = ModelSpec("s", (Variable("A", ("x", "y"), ("A",), "a"), Variable("B", ("u", "v", "w"), ("B",), "b"),
+                           Variable("C", ("p", "q"), ("C",), "c")),
+                     (ObservationGroup("g", ("m1",), ("A",), "diag"),), initial="joint")
+    rng = np.random.default_rng(0)
+    n, T = 300, 4
+    labels = np.stack([rng.integers(0, k, (n, T)) for k in (2, 3, 2)], -1).astype(np.int32)
+    labels[:, 0, 1] = -1                                  # B never labelled at t = 0
+    labels[:5, 0, :] = -1                                 # 5 first steps with nothing labelled: no evidence
+    x = rng.normal(size=(n, T, 1)).astype(np.float32)
+    a = 1.0
+    params, info = fit_supervised(spec, labels, x, np.full(n, T), SupervisedOptions(pseudo_count=a))
+    counts = info["initial_counts"][0]
+    first = labels[5:, 0]
+    want = np.zeros((2, 2))
+    np.add.at(want, (first[:, 0], first[:, 2]), 1.0)
+    np.testing.assert_allclose(counts.sum(1), want)       # the labelled part, counted as it is
+    np.testing.assert_allclose(counts, np.repeat(want[:, None, :] / 3, 3, axis=1))
+    np.testing.assert_allclose(params.initial[0], (counts + a) / (counts.sum() + a * 12), rtol=1e-5)  # MAP
+
+
 def test_unseen_configurations_back_off_to_finite_values():
     spec = qsrnet()
     truth = random_params(spec, 2)

@@ -45,6 +45,22 @@ def _labels_for(spec: ModelSpec, labels: np.ndarray) -> np.ndarray:
     return labels
 
 
+def _count_joint_initial(counts: np.ndarray, first: np.ndarray) -> None:
+    """Add each sequence's first labels [B, V] (-1 = unlabelled) to the joint initial counts [n_1, ..., n_V].
+
+    A first step with some variables unlabelled counts 1 spread evenly over their labels (weight 1 / prod n_u on
+    each completion), so its labelled part's joint is counted as it is. Real tables need it: QTC is a rate,
+    undefined at a recording's first frame, and requiring every label there left the initial at its prior."""
+    missing = first < 0
+    for pattern in np.unique(missing, axis=0):
+        if pattern.all():
+            continue  # nothing labelled: no evidence about the first step
+        rows = (missing == pattern).all(-1)
+        index = tuple(slice(None) if m else first[rows, v] for v, m in enumerate(pattern))
+        weight = 1.0 / np.prod([counts.shape[v] for v in np.flatnonzero(pattern)])
+        np.add.at(counts, index, weight)
+
+
 def count_statistics(spec: ModelSpec, labels: np.ndarray, lengths: np.ndarray):
     """Counts (initial, per-variable transition) from labels [B, T, V] (-1 = unlabelled)."""
     labels = _labels_for(spec, np.asarray(labels))
@@ -56,8 +72,7 @@ def count_statistics(spec: ModelSpec, labels: np.ndarray, lengths: np.ndarray):
     for shape in initial_shapes(spec):
         c = np.zeros(shape)
         if spec.initial == "joint":
-            ok = (first >= 0).all(-1)
-            np.add.at(c, tuple(first[ok].T), 1.0)
+            _count_joint_initial(c, first)
         else:
             v = len(init_counts)
             ok = first[:, v] >= 0
