@@ -211,8 +211,8 @@ def perceive_video(path, pairs: PairSet, segmenter=None, options: PerceptionOpti
         if progress is not None:
             progress(1)
     if backward:
-        for k, back in enumerate(carry_backward(kept_seen, times[:len(kept_seen)], options.carry, agents,
-                                                      fixtures)):
+        carried_back = carry_backward(kept_seen, times[:len(kept_seen)], options.carry, agents, fixtures)
+        for k, back in enumerate(carried_back):
             # an object with a cloud forward (seen or carried) keeps it; the reverse pass fills the rest
             added = {n: c for n, c in back.items() if n not in kept_used[k]}
             if added:
