@@ -171,11 +171,11 @@ def observe_video(folder, source: str, cache_dir, samples: int = 256) -> Path:
     pairs = pair_set()
     recorder = ObjectRecorder(views, pairs, samples=samples)
     segmenter = _segmenter() if source.startswith("segmenter") else None
-    options = None
-    if carry_options(source) is not None:
+    options, carry = None, carry_options(source)
+    if carry is not None:
         from perception.perceive import PerceptionOptions
 
-        options = PerceptionOptions(carry=carry_options(source))
+        options = PerceptionOptions(carry=carry)
     metrics = perceive_video(folder, pairs, segmenter, options, views=views, observer=recorder)
     from qsr_kinematics.outputs import atomic_folder
 
