@@ -57,7 +57,7 @@ def factor_axes(spec: ModelSpec, v: int) -> tuple[str, ...]:
 
 
 def make_plan(spec: ModelSpec, direction: str, fuse: bool = True) -> Plan:
-    """Greedy elimination order (cheapest stage first), then fusion of neighbouring stages.
+    """The elimination order of least cost (`elimination_order`), then fusion of neighbouring stages.
 
     direction "forward": message over z_t -> message over z_{t+1}; "backward": the transpose.
     """
@@ -67,24 +67,7 @@ def make_plan(spec: ModelSpec, direction: str, fuse: bool = True) -> Plan:
     nxt = tuple(f"n{v}" for v in range(nvar))
     state_axes, out_axes = (prev, nxt) if direction == "forward" else (nxt, prev)
     f_axes = {v: factor_axes(spec, v) for v in range(nvar)}
-    remaining = set(range(nvar))
-    state = list(state_axes)
-    to_eliminate = list(state_axes)
-    stages: list[Stage] = []
-    while to_eliminate:
-        best = None
-        for a in to_eliminate:
-            fs = tuple(sorted(v for v in remaining if a in f_axes[v]))
-            union = _union(state, [f_axes[v] for v in fs])
-            cost = math.prod(sizes[x] for x in union)
-            if best is None or cost < best[0]:
-                best = (cost, a, fs, union)
-        _, a, fs, union = best
-        remaining -= set(fs)
-        to_eliminate.remove(a)
-        fa = _union([], [f_axes[v] for v in fs])
-        state = [x for x in union if x != a]
-        stages.append(Stage((a,), fs, tuple(fa), tuple(state)))
+    stages, remaining, state = _eliminate(state_axes, elimination_order(state_axes, f_axes, sizes), f_axes)
     if remaining:  # factors touching no state axis (variables without parents, forward direction)
         fs = tuple(sorted(remaining))
         fa = _union([], [f_axes[v] for v in fs])
@@ -92,6 +75,82 @@ def make_plan(spec: ModelSpec, direction: str, fuse: bool = True) -> Plan:
         stages.append(Stage((), fs, tuple(fa), tuple(state)))
     plan = Plan(state_axes, out_axes, tuple(stages), tuple(sorted(sizes.items())))
     return _fuse(plan, spec.num_states) if fuse else plan
+
+
+def _eliminate(state_axes, order, f_axes) -> tuple[list[Stage], set[int], list[str]]:
+    """Variable elimination in `order`: each stage sums one axis out, joining every factor not yet used that
+    holds it. Returns the stages, the factors left unused and the message's axes after the last stage."""
+    remaining = set(f_axes)
+    state = list(state_axes)
+    stages = []
+    for a in order:
+        fs = tuple(sorted(v for v in remaining if a in f_axes[v]))
+        union = _union(state, [f_axes[v] for v in fs])
+        remaining -= set(fs)
+        state = [x for x in union if x != a]
+        stages.append(Stage((a,), fs, tuple(_union([], [f_axes[v] for v in fs])), tuple(state)))
+    return stages, remaining, state
+
+
+def _order_cost(state_axes, order, f_axes, sizes) -> int:
+    """Multiply-adds per sequence and step of eliminating in `order` (before fusion)."""
+    stages, _, _ = _eliminate(state_axes, order, f_axes)
+    total, state = 0, set(state_axes)
+    for st in stages:
+        total += math.prod(sizes[x] for x in state | set(st.factor_axes))
+        state = set(st.result_axes)
+    return total
+
+
+EXACT_ORDER_AXES = 12  # elimination_order searches every subset up to this many state axes (2^n n steps)
+
+
+def elimination_order(state_axes, f_axes, sizes) -> tuple[str, ...]:
+    """The order of summing out the state axes with the least total cost, by dynamic programming over the sets
+    of axes already summed (the message's axes after summing a set do not depend on the order within it), so
+    exact; the greedy order (cheapest stage first) when it is as cheap, and beyond EXACT_ORDER_AXES axes.
+    Greedy alone can be 9x off: in the backward message of R' | R, Q, C; C' | C, R; Q' | Q; D' | D, Q summing
+    C' first (the cheapest stage) leaves R' to be summed beside Q and Q'."""
+    greedy, state, remaining = [], list(state_axes), set(f_axes)
+    todo = list(state_axes)
+    while todo:  # myopic: the cheapest next stage
+        def stage_cost(a):
+            return math.prod(sizes[x] for x in _union(state, [f_axes[v] for v in remaining if a in f_axes[v]]))
+        a = min(todo, key=stage_cost)
+        fs = {v for v in remaining if a in f_axes[v]}
+        state = [x for x in _union(state, [f_axes[v] for v in sorted(fs)]) if x != a]
+        remaining -= fs
+        todo.remove(a)
+        greedy.append(a)
+    if len(state_axes) > EXACT_ORDER_AXES:
+        return tuple(greedy)
+    n = len(state_axes)
+
+    def axes_after(mask: int) -> frozenset:
+        done = {state_axes[i] for i in range(n) if mask >> i & 1}
+        used = [v for v in f_axes if done & set(f_axes[v])]
+        return frozenset((set(state_axes) | {x for v in used for x in f_axes[v]}) - done)
+
+    best = {0: (0, ())}  # subset mask -> (least cost, the order reaching it)
+    for mask in range(1 << n):  # every subset after all of its subsets (masks increase)
+        if mask not in best:
+            continue
+        cost, order = best[mask]
+        here = axes_after(mask)
+        done = {state_axes[i] for i in range(n) if mask >> i & 1}
+        for i in range(n):
+            if mask >> i & 1:
+                continue
+            a = state_axes[i]
+            joined = {x for v in f_axes if a in f_axes[v] and not done & set(f_axes[v]) for x in f_axes[v]}
+            step = cost + math.prod(sizes[x] for x in here | joined)
+            nxt = mask | 1 << i
+            if nxt not in best or step < best[nxt][0]:
+                best[nxt] = (step, order + (a,))
+    exact = best[(1 << n) - 1][1]
+    if _order_cost(state_axes, exact, f_axes, sizes) < _order_cost(state_axes, greedy, f_axes, sizes):
+        return exact
+    return tuple(greedy)
 
 
 def _union(first, more) -> list[str]:
