@@ -114,9 +114,9 @@ def elimination_order(state_axes, f_axes, sizes) -> tuple[str, ...]:
     greedy, state, remaining = [], list(state_axes), set(f_axes)
     todo = list(state_axes)
     while todo:  # myopic: the cheapest next stage
-        def stage_cost(a):
-            return math.prod(sizes[x] for x in _union(state, [f_axes[v] for v in remaining if a in f_axes[v]]))
-        a = min(todo, key=stage_cost)
+        costs = [math.prod(sizes[x] for x in _union(state, [f_axes[v] for v in remaining if a in f_axes[v]]))
+                 for a in todo]
+        a = todo[costs.index(min(costs))]  # the first of the cheapest, as listed
         fs = {v for v in remaining if a in f_axes[v]}
         state = [x for x in _union(state, [f_axes[v] for v in sorted(fs)]) if x != a]
         remaining -= fs
