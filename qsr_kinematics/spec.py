@@ -558,7 +558,8 @@ def qsrnet(metrics: Sequence[str] = METRICS, rcc_labels: Sequence[str] = RCC5, q
     visibility: a fourth variable V, observed (the table's "visibility" column, perception.visibility: seen,
     unseen, never_seen), V' | V, R, D: that a pair is out of sight is evidence about its relations (an item
     never seen yet is in a closed fridge, far from the table), through the initial joint p(R, Q, D, V) and the
-    transitions of V; 3 x the joint states (docs/spec.md: measured).
+    transitions of V; 3 x the joint states (docs/spec.md: measured). With observations "calculi" the contact
+    group is given V too, so metrics measured on a carried cloud (V unseen) have their own fitted density.
     Baselines (EM's "thresholds" start; baseline.preset_baselines): RCC-5 builtin rcc5, QTC the signs of m5, m4,
     m3 with a fitted dead zone, QDC from m2; a variable whose labels are not the calculus' gets none."""
     if observations not in OBSERVATION_PRESETS:
@@ -581,7 +582,10 @@ def qsrnet(metrics: Sequence[str] = METRICS, rcc_labels: Sequence[str] = RCC5, q
                                       outliers=outliers))
     # m2 alone by default: with the rates too (who moves), RCC on SimKitchen's exact metrics fell from 94.3 to
     # 87.4 % (held-out set A), while on perceived metrics they raise it from 75.6 to 83.8 % (docs/spec.md)
-    groups.append(ObservationGroup("contact", tuple(contact_metrics), ("R", "D"), covariance, contact_kind))
+    # with V, carried metrics (perception's carry: V = unseen with metrics) get their own contact density: on
+    # the perceived protocol carried both ways RCC rose from 88.25 to 89.66 % (docs/spec.md)
+    contact_given = ("R", "D", "V") if visibility else ("R", "D")
+    groups.append(ObservationGroup("contact", tuple(contact_metrics), contact_given, covariance, contact_kind))
     groups += [threshold_group(variables[1], rate, component=c, outliers=outliers)
                for c, rate in enumerate(("m5", "m4", "m3"))]
     groups.append(threshold_group(variables[2], "m2", QDC_BOUNDARIES[: len(qdc_labels) - 1]

@@ -65,7 +65,11 @@ def test_the_visibility_preset_observes_visibility_from_the_since_seen_columns()
     v = spec.variable("V")
     assert v.observed and v.label_column == "visibility" and v.parents == ("V", "R", "D")
     assert spec.num_states == 3 * qsrnet(observations="calculi").num_states
-    assert spec.observations == qsrnet(observations="calculi", contact_metrics=("m1", "m2", "m3", "m4", "m5"),
-                                       outliers=True).observations
+    without_v = qsrnet(observations="calculi", contact_metrics=("m1", "m2", "m3", "m4", "m5"), outliers=True)
+    contact = [g for g in spec.observations if g.name == "contact"]
+    assert len(contact) == 1 and contact[0].given == ("R", "D", "V")  # carried metrics: their own density
+    assert [g for g in spec.observations if g.name != "contact"] == [
+        g for g in without_v.observations if g.name != "contact"]
+    assert [g for g in without_v.observations if g.name == "contact"][0].given == ("R", "D")
     assert all(g.outliers for g in spec.observations if g.kind == "threshold")
     assert type(spec).from_json(spec.to_json()) == spec
