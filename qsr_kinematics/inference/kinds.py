@@ -150,7 +150,8 @@ def _log_exponential_tail(w, r, log_rate):
 def threshold_loglik(m, boundaries, sigma, tails):
     """log p(m | interval i) for m [...] (NaN = missing -> 0) and every interval: [..., n_b + 1].
 
-    boundaries [n_b] increasing, sigma [] > 0, tails [2] the mean excess on the lower and upper open intervals.
+    boundaries [n_b] increasing, sigma [] > 0 (or one per row, [..., 1]), tails [2] the mean excess on the lower
+    and upper open intervals.
     """
     observed = ~jnp.isnan(m)
     m = jnp.where(observed, m, boundaries[0])[..., None]
@@ -170,11 +171,17 @@ def interval_loglik(m, boundaries, sigma, tails, outlier_weight, outlier_scale, 
     the two-scale mixture (1 - w) p_sigma + w p_(r sigma); clamped finite (only |m - b| / sigma > 1e19
     reaches -inf), so that weighting it by labels (a product with their one-hot intervals, or fitting
     weights) stays exact."""
-    ll = threshold_loglik(m, boundaries, sigma, tails)
-    if outliers:
-        wide = threshold_loglik(m, boundaries, sigma * outlier_scale, tails)
-        # observed rows only: missing ones score 0 in both terms, and log((1 - w) + w) = 0 there too
-        ll = jnp.logaddexp(jnp.log1p(-outlier_weight) + ll, jnp.log(outlier_weight) + wide)
+    if not outliers:
+        ll = threshold_loglik(m, boundaries, sigma, tails)
+    else:
+        # both scales in one call, over the rows stacked twice with their sigma each: two calls combined
+        # were fused by XLA on CPU into one loop that ran 3-5x slower than the two densities computed apart
+        # (docs/performance.md); missing rows score 0 in both terms, and log((1 - w) + w) = 0 there too
+        n = m.shape[0]
+        scales = jnp.concatenate([jnp.broadcast_to(sigma, m.shape),
+                                  jnp.broadcast_to(sigma * outlier_scale, m.shape)])[..., None]
+        both = threshold_loglik(jnp.concatenate([m, m]), boundaries, scales, tails)
+        ll = jnp.logaddexp(jnp.log1p(-outlier_weight) + both[:n], jnp.log(outlier_weight) + both[n:])
     return jnp.maximum(ll, jnp.finfo(ll.dtype).min)
 
 
