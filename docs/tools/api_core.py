@@ -55,7 +55,7 @@ def core_block() -> str:
         lines += ["", f"### `{cls.__name__}` methods", "", "| method | what it does |", "|---|---|"]
         lines += [f"| `{n}{sig(getattr(cls, n))}` | {first(getattr(cls, n))} |" for n in names]
     lines += ["", "### Building blocks", "", "| name | signature | what it does |", "|---|---|---|"]
-    for mod, names in ((factored, ["make_plan", "make_schedule", "best_carry", "stage_factors", "sum_product",
+    for mod, names in ((factored, ["make_plan", "elimination_order", "make_schedule", "best_carry", "stage_factors", "sum_product",
                                    "log_sum_product", "max_product"]),
                        (emissions, ["features", "pattern_table", "loglik_any_pattern", "present_patterns"]),
                        (params, ["full_covariance", "transition_zero_masks", "state_zero_mask", "initial_zero_masks",

@@ -106,9 +106,12 @@ EXACT_ORDER_AXES = 12  # elimination_order searches every subset up to this many
 
 
 def elimination_order(state_axes, f_axes, sizes) -> tuple[str, ...]:
-    """The order of summing out the state axes with the least total cost, by dynamic programming over the sets
-    of axes already summed (the message's axes after summing a set do not depend on the order within it), so
-    exact; the greedy order (cheapest stage first) when it is as cheap, and beyond EXACT_ORDER_AXES axes.
+    """The order of summing out the message's state axes with the fewest multiply-adds (exact).
+
+    state_axes: the message's axis names; f_axes: {variable: its CPT's axis names}; sizes: {axis: size}.
+    Dynamic programming over the sets of axes already summed (the message's axes after summing a set do not
+    depend on the order within it); the greedy order (cheapest stage first) when it is as cheap, and beyond
+    EXACT_ORDER_AXES axes.
     Greedy alone can be 9x off: in the backward message of R' | R, Q, C; C' | C, R; Q' | Q; D' | D, Q summing
     C' first (the cheapest stage) leaves R' to be summed beside Q and Q'."""
     greedy, state, remaining = [], list(state_axes), set(f_axes)
