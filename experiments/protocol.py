@@ -21,6 +21,7 @@ The predictions table (what the figures read), one row per estimator, mode, fold
 
 from __future__ import annotations
 
+import sys
 import time
 from collections.abc import Callable, Sequence
 
@@ -174,6 +175,11 @@ def run_folds(estimators: Sequence, splits: Sequence[tuple[Sequence[str], Sequen
                 if fold == 0:
                     fitted0[est.name] = fitted
                 bar.update(1)
+            jax = sys.modules.get("jax")  # only if an estimator used it (Thresholds alone never import it)
+            if jax is not None:
+                # each compiled function holds memory maps; a table's folds x estimators of fits with new
+                # shapes ran out of them (vm.max_map_count) before the last fold: start every fold afresh
+                jax.clear_caches()
     finally:
         bar.close()
     return pd.concat(tables, ignore_index=True), fitted0, seconds

@@ -251,3 +251,39 @@ def test_outlier_option_round_trips_and_older_model_files_load(tmp_path):
     for g in (2, 3):
         assert float(loaded.params.observations[g].outlier_weight) == 0.0
         assert float(loaded.params.observations[g].outlier_scale) == 1.0
+
+
+
+def test_m_step_rows_are_padded_to_buckets_without_changing_the_fit():
+    """fit_group pads rows with weight-0 rows to a bucket of N (densities._pad_rows), so that fits on many
+    row counts compile a few solvers, not one per N; the objective, hence the fit, is the same as unpadded."""
+    from qsr_kinematics.learning import densities
+    from qsr_kinematics.spec import qsrnet
+
+    rng = np.random.default_rng(3)
+    for n in (1, 9, 17, 100, 1000, 4097):
+        x, w = rng.normal(size=(n, 2)).astype(np.float32), rng.random((n, 3)).astype(np.float32)
+        px, pw = densities._pad_rows(x, w)
+        assert n <= len(px) <= 1.125 * n and len(px) == len(pw)
+        np.testing.assert_array_equal(px[:n], x)
+        np.testing.assert_array_equal(pw[:n], w)
+        assert not pw[n:].any()
+    spec = qsrnet(observations="calculi")
+    g = next(i for i, grp in enumerate(spec.observations) if grp.name == "D_m2")
+    truth = rng.uniform(0, 3, size=1001)
+    rows = (truth + rng.normal(0, 0.05, size=1001))[:, None].astype(np.float32)
+    weights = np.eye(5, dtype=np.float32)[np.searchsorted([0.5, 1.0, 1.5, 2.0], truth)]
+    floors = densities.floors_for(rows)
+    start = densities.initial_group(spec, g, None, rows, weights, floors)
+    _, gained = densities.fit_group(spec, g, start, rows, weights, floors)
+    assert gained
+    run = densities._SOLVERS[("threshold", 4, False, False), 100]
+    fl = densities.Floors(*(jnp.asarray(a, jnp.float32) for a in floors))
+    cur = type(start)(*(jnp.asarray(a, jnp.float32) for a in start))
+    u0 = densities.to_unconstrained(spec.observations[g], cur, fl)
+    objective = [float(run(u0, cur, fl, jnp.asarray(a), jnp.asarray(b))[1])
+                 for a, b in ((rows, weights), densities._pad_rows(rows, weights))]
+    np.testing.assert_allclose(objective[1], objective[0], rtol=1e-6)  # weight-0 rows add nothing
+    for n in (200, 300, 400, 500, 600):  # many row counts: the run keeps at most SOLVER_SHAPES compiled
+        densities.fit_group(spec, g, start, rows[:n], weights[:n], densities.floors_for(rows[:n]))
+        assert run._cache_size() <= densities.SOLVER_SHAPES

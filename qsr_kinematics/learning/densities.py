@@ -131,6 +131,7 @@ def group_log_density(spec, g: int, gp, x):
 
 
 _SOLVERS: dict = {}  # compiled L-BFGS runs by objective (see fit_group)
+SOLVER_SHAPES = 2   # row buckets (_pad_rows) compiled per run at a time
 
 
 def _solver(key, group, log_density, steps: int):
@@ -165,10 +166,25 @@ def _solver(key, group, log_density, steps: int):
         u, _ = jax.lax.while_loop(going, step, (u0, opt.init(u0)))
         return u, fun(u0), fun(u)
 
-    if len(_SOLVERS) >= 64:
+    if len(_SOLVERS) >= 16:
         _SOLVERS.clear()
     _SOLVERS[key, steps] = run
     return run
+
+
+def _pad_rows(x: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rows x [N, d] and weights [N, S] padded with zero rows of weight 0 to a bucket of N (the next multiple
+    of 2^(floor(log2 N) - 3): at most 12.5 % more rows). The objective is unchanged (weight-0 rows add 0),
+    and the solver compiles once per bucket, not once per N: each compiled run holds memory maps, and a
+    process fitting a new N every time (cross-validation folds) ran out of them after about 18 fits of
+    qsrnet-calculi-visibility (vm.max_map_count 65,530: LLVM "Cannot allocate memory")."""
+    n = len(x)
+    step = 1 << max(0, n.bit_length() - 4)
+    padded = -(-n // step) * step
+    if padded == n:
+        return x, weights
+    return (np.concatenate([x, np.zeros((padded - n,) + x.shape[1:], x.dtype)]),
+            np.concatenate([weights, np.zeros((padded - n,) + weights.shape[1:], weights.dtype)]))
 
 
 def fit_group(spec, g: int, current, x: np.ndarray, weights: np.ndarray, floors: Floors, steps: int = 100):
@@ -198,6 +214,9 @@ def fit_group(spec, g: int, current, x: np.ndarray, weights: np.ndarray, floors:
     current = type(current)(*(jnp.asarray(a, jnp.float32) for a in current))
     u0 = to_unconstrained(group, current, floors)
     run = _solver(key, group, log_density, steps)
+    x, weights = _pad_rows(x, weights)
+    if run._cache_size() >= SOLVER_SHAPES:  # executables hold memory maps: keep a few row buckets only
+        run.clear_cache()
     u, before, after = run(u0, current, floors, jnp.asarray(x), jnp.asarray(weights))
     fitted = to_group(group, u, floors, current)
     finite = all(bool(jnp.all(jnp.isfinite(a))) for a in fitted)
