@@ -284,6 +284,11 @@ def test_m_step_rows_are_padded_to_buckets_without_changing_the_fit():
     objective = [float(run(u0, cur, fl, jnp.asarray(a), jnp.asarray(b))[1])
                  for a, b in ((rows, weights), densities._pad_rows(rows, weights))]
     np.testing.assert_allclose(objective[1], objective[0], rtol=1e-6)  # weight-0 rows add nothing
-    for n in (200, 300, 400, 500, 600):  # many row counts: the run keeps at most SOLVER_SHAPES compiled
+    run.clear_cache()  # the two direct calls above are not fit_group's: start its bookkeeping afresh
+    densities._SOLVER_SHAPES.pop((("threshold", 4, False, False), 100), None)
+    for n in (200, 300, 400, 500, 600, 700, 800):  # many row counts: at most SOLVER_SHAPES compiled
         densities.fit_group(spec, g, start, rows[:n], weights[:n], densities.floors_for(rows[:n]))
         assert run._cache_size() <= densities.SOLVER_SHAPES
+    before = run._cache_size()
+    densities.fit_group(spec, g, start, rows[:800], weights[:800], densities.floors_for(rows[:800]))
+    assert run._cache_size() == before  # a shape compiled already is reused, not dropped

@@ -131,7 +131,8 @@ def group_log_density(spec, g: int, gp, x):
 
 
 _SOLVERS: dict = {}  # compiled L-BFGS runs by objective (see fit_group)
-SOLVER_SHAPES = 2   # row buckets (_pad_rows) compiled per run at a time
+_SOLVER_SHAPES: dict = {}  # per objective, the row shapes its run holds compiled
+SOLVER_SHAPES = 4   # row buckets (_pad_rows) compiled per run at a time (the 3 QTC symbols share one run)
 
 
 def _solver(key, group, log_density, steps: int):
@@ -168,8 +169,21 @@ def _solver(key, group, log_density, steps: int):
 
     if len(_SOLVERS) >= 16:
         _SOLVERS.clear()
+        _SOLVER_SHAPES.clear()
     _SOLVERS[key, steps] = run
     return run
+
+
+def _compiled_for(key, steps: int, run, shape: tuple) -> None:
+    """Before `run` meets rows of `shape`: a new shape beyond SOLVER_SHAPES drops the ones compiled so far
+    (clear_cache frees their executables and memory maps); a shape compiled already is kept."""
+    shapes = _SOLVER_SHAPES.setdefault((key, steps), [])
+    if shape in shapes:
+        return
+    if len(shapes) >= SOLVER_SHAPES:
+        run.clear_cache()
+        shapes.clear()
+    shapes.append(shape)
 
 
 def _pad_rows(x: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -215,8 +229,7 @@ def fit_group(spec, g: int, current, x: np.ndarray, weights: np.ndarray, floors:
     u0 = to_unconstrained(group, current, floors)
     run = _solver(key, group, log_density, steps)
     x, weights = _pad_rows(x, weights)
-    if run._cache_size() >= SOLVER_SHAPES:  # executables hold memory maps: keep a few row buckets only
-        run.clear_cache()
+    _compiled_for(key, steps, run, (x.shape, weights.shape))  # executables hold memory maps: a few buckets
     u, before, after = run(u0, current, floors, jnp.asarray(x), jnp.asarray(weights))
     fitted = to_group(group, u, floors, current)
     finite = all(bool(jnp.all(jnp.isfinite(a))) for a in fitted)
