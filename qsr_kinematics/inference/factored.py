@@ -77,6 +77,14 @@ def make_plan(spec: ModelSpec, direction: str, fuse: bool = True) -> Plan:
     return _fuse(plan, spec.num_states) if fuse else plan
 
 
+def _stage(state, remaining, a, f_axes) -> tuple[tuple[int, ...], list[str], list[str]]:
+    """Summing axis `a` out of a message over `state`: the factors it joins (those of `remaining` that hold a),
+    the axes of that product (its cost is the product of their sizes) and the message's axes after it."""
+    fs = tuple(sorted(v for v in remaining if a in f_axes[v]))
+    union = _union(state, [f_axes[v] for v in fs])
+    return fs, union, [x for x in union if x != a]
+
+
 def _eliminate(state_axes, order, f_axes) -> tuple[list[Stage], set[int], list[str]]:
     """Variable elimination in `order`: each stage sums one axis out, joining every factor not yet used that
     holds it. Returns the stages, the factors left unused and the message's axes after the last stage."""
@@ -84,10 +92,8 @@ def _eliminate(state_axes, order, f_axes) -> tuple[list[Stage], set[int], list[s
     state = list(state_axes)
     stages = []
     for a in order:
-        fs = tuple(sorted(v for v in remaining if a in f_axes[v]))
-        union = _union(state, [f_axes[v] for v in fs])
+        fs, _, state = _stage(state, remaining, a, f_axes)
         remaining -= set(fs)
-        state = [x for x in union if x != a]
         stages.append(Stage((a,), fs, tuple(_union([], [f_axes[v] for v in fs])), tuple(state)))
     return stages, remaining, state
 
@@ -114,46 +120,32 @@ def elimination_order(state_axes, f_axes, sizes) -> tuple[str, ...]:
     EXACT_ORDER_AXES axes.
     Greedy alone can be 9x off: in the backward message of R' | R, Q, C; C' | C, R; Q' | Q; D' | D, Q summing
     C' first (the cheapest stage) leaves R' to be summed beside Q and Q'."""
-    greedy, state, remaining = [], list(state_axes), set(f_axes)
-    todo = list(state_axes)
-    while todo:  # myopic: the cheapest next stage
-        costs = [math.prod(sizes[x] for x in _union(state, [f_axes[v] for v in remaining if a in f_axes[v]]))
-                 for a in todo]
-        a = todo[costs.index(min(costs))]  # the first of the cheapest, as listed
-        fs = {v for v in remaining if a in f_axes[v]}
-        state = [x for x in _union(state, [f_axes[v] for v in sorted(fs)]) if x != a]
-        remaining -= fs
-        todo.remove(a)
-        greedy.append(a)
-    if len(state_axes) > EXACT_ORDER_AXES:
-        return tuple(greedy)
+    def next_cost(order, a) -> int:  # the cost of summing `a` after `order`
+        _, remaining, state = _eliminate(state_axes, order, f_axes)
+        return math.prod(sizes[x] for x in _stage(state, remaining, a, f_axes)[1])
+
+    greedy: tuple[str, ...] = ()
+    while len(greedy) < len(state_axes):  # myopic: the cheapest next stage, the first of them as listed
+        todo = [a for a in state_axes if a not in greedy]
+        costs = [next_cost(greedy, a) for a in todo]
+        greedy += (todo[costs.index(min(costs))],)
     n = len(state_axes)
-
-    def axes_after(mask: int) -> frozenset:
-        done = {state_axes[i] for i in range(n) if mask >> i & 1}
-        used = [v for v in f_axes if done & set(f_axes[v])]
-        return frozenset((set(state_axes) | {x for v in used for x in f_axes[v]}) - done)
-
+    if n > EXACT_ORDER_AXES:
+        return greedy
     best = {0: (0, ())}  # subset mask -> (least cost, the order reaching it)
     for mask in range(1 << n):  # every subset after all of its subsets (masks increase)
         if mask not in best:
             continue
         cost, order = best[mask]
-        here = axes_after(mask)
-        done = {state_axes[i] for i in range(n) if mask >> i & 1}
-        for i in range(n):
+        for i, a in enumerate(state_axes):
             if mask >> i & 1:
                 continue
-            a = state_axes[i]
-            joined = {x for v in f_axes if a in f_axes[v] and not done & set(f_axes[v]) for x in f_axes[v]}
-            step = cost + math.prod(sizes[x] for x in here | joined)
+            step = cost + next_cost(order, a)
             nxt = mask | 1 << i
             if nxt not in best or step < best[nxt][0]:
                 best[nxt] = (step, order + (a,))
-    exact = best[(1 << n) - 1][1]
-    if _order_cost(state_axes, exact, f_axes, sizes) < _order_cost(state_axes, greedy, f_axes, sizes):
-        return exact
-    return tuple(greedy)
+    exact_cost, exact = best[(1 << n) - 1]
+    return exact if exact_cost < _order_cost(state_axes, greedy, f_axes, sizes) else greedy
 
 
 def _union(first, more) -> list[str]:
