@@ -253,7 +253,6 @@ def test_outlier_option_round_trips_and_older_model_files_load(tmp_path):
         assert float(loaded.params.observations[g].outlier_scale) == 1.0
 
 
-
 def test_m_step_rows_are_padded_to_buckets_without_changing_the_fit():
     """fit_group pads rows with weight-0 rows to a bucket of N (densities._pad_rows), so that fits on many
     row counts compile a few solvers, not one per N; the objective, hence the fit, is the same as unpadded."""
@@ -277,7 +276,7 @@ def test_m_step_rows_are_padded_to_buckets_without_changing_the_fit():
     start = densities.initial_group(spec, g, None, rows, weights, floors)
     _, gained = densities.fit_group(spec, g, start, rows, weights, floors)
     assert gained
-    run = densities._SOLVERS[("threshold", 4, False, False), 100]
+    run, shapes = densities._SOLVERS[("threshold", 4, False, False), 100]
     fl = densities.Floors(*(jnp.asarray(a, jnp.float32) for a in floors))
     cur = type(start)(*(jnp.asarray(a, jnp.float32) for a in start))
     u0 = densities.to_unconstrained(spec.observations[g], cur, fl)
@@ -285,7 +284,7 @@ def test_m_step_rows_are_padded_to_buckets_without_changing_the_fit():
                  for a, b in ((rows, weights), densities._pad_rows(rows, weights))]
     np.testing.assert_allclose(objective[1], objective[0], rtol=1e-6)  # weight-0 rows add nothing
     run.clear_cache()  # the two direct calls above are not fit_group's: start its bookkeeping afresh
-    densities._SOLVER_SHAPES.pop((("threshold", 4, False, False), 100), None)
+    shapes.clear()
     for n in (200, 300, 400, 500, 600, 700, 800):  # many row counts: at most SOLVER_SHAPES compiled
         densities.fit_group(spec, g, start, rows[:n], weights[:n], densities.floors_for(rows[:n]))
         assert run._cache_size() <= densities.SOLVER_SHAPES

@@ -130,8 +130,7 @@ def group_log_density(spec, g: int, gp, x):
     return kinds.group_loglik(spec, g, table, x[:, None, :], kinds.label_intervals(spec, g))[:, 0, :]
 
 
-_SOLVERS: dict = {}  # compiled L-BFGS runs by objective (see fit_group)
-_SOLVER_SHAPES: dict = {}  # per objective, the row shapes its run holds compiled
+_SOLVERS: dict = {}  # by objective: its jitted L-BFGS run and the row shapes compiled for it (see fit_group)
 SOLVER_SHAPES = 4   # row buckets (_pad_rows) compiled per run at a time (the 3 QTC symbols share one run)
 
 
@@ -139,7 +138,7 @@ def _solver(key, group, log_density, steps: int):
     """The jitted L-BFGS run for the objective that `key` names: log_density(params, x) [N, S'] of group's
     parameters (to_group) at rows x [N, d]."""
     if (key, steps) in _SOLVERS:
-        return _SOLVERS[key, steps]
+        return _SOLVERS[key, steps][0]
     opt = optax.lbfgs()
 
     def objective(u, fixed, floors, x, w):
@@ -169,15 +168,14 @@ def _solver(key, group, log_density, steps: int):
 
     if len(_SOLVERS) >= 16:
         _SOLVERS.clear()
-        _SOLVER_SHAPES.clear()
-    _SOLVERS[key, steps] = run
+    _SOLVERS[key, steps] = (run, [])
     return run
 
 
-def _compiled_for(key, steps: int, run, shape: tuple) -> None:
-    """Before `run` meets rows of `shape`: a new shape beyond SOLVER_SHAPES drops the ones compiled so far
-    (clear_cache frees their executables and memory maps); a shape compiled already is kept."""
-    shapes = _SOLVER_SHAPES.setdefault((key, steps), [])
+def _compiled_for(key, steps: int, shape: tuple) -> None:
+    """Before the run of (key, steps) meets rows of `shape`: a new shape beyond SOLVER_SHAPES drops the ones
+    compiled so far (clear_cache frees their executables and memory maps); a shape compiled already is kept."""
+    run, shapes = _SOLVERS[key, steps]
     if shape in shapes:
         return
     if len(shapes) >= SOLVER_SHAPES:
@@ -229,7 +227,7 @@ def fit_group(spec, g: int, current, x: np.ndarray, weights: np.ndarray, floors:
     u0 = to_unconstrained(group, current, floors)
     run = _solver(key, group, log_density, steps)
     x, weights = _pad_rows(x, weights)
-    _compiled_for(key, steps, run, (x.shape, weights.shape))  # executables hold memory maps: a few buckets
+    _compiled_for(key, steps, (x.shape, weights.shape))  # executables hold memory maps: a few buckets
     u, before, after = run(u0, current, floors, jnp.asarray(x), jnp.asarray(weights))
     fitted = to_group(group, u, floors, current)
     finite = all(bool(jnp.all(jnp.isfinite(a))) for a in fitted)
