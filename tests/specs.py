@@ -58,3 +58,19 @@ def kinds_dbn(covariance="full", dof=None, fit_boundaries=False, outliers=False)
 
 
 KIND_SPECS = [kinds_dbn("full"), kinds_dbn("diag", dof=4.0), kinds_dbn("spherical", fit_boundaries=True, outliers=True)]
+
+
+def scaling_benchmark():
+    """benchmarks/scaling.py as a module, loaded from its file: putting benchmarks/ on sys.path would shadow
+    the perception package by benchmarks/perception.py for every test after it."""
+    import importlib.util
+    import sys
+    from pathlib import Path
+
+    if "scaling_benchmark" not in sys.modules:
+        spec = importlib.util.spec_from_file_location(
+            "scaling_benchmark", Path(__file__).resolve().parents[1] / "benchmarks" / "scaling.py")
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+        sys.modules["scaling_benchmark"] = module
+    return sys.modules["scaling_benchmark"]

@@ -5,7 +5,7 @@ import itertools
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from specs import ALL_SMALL
+from specs import ALL_SMALL, scaling_benchmark
 
 from qsr_kinematics.inference import engine_for
 from qsr_kinematics.inference.factored import (
@@ -79,17 +79,8 @@ def test_random_params_follow_the_spec():
     assert float(np.asarray(params.transitions[0])[0, :, 2].max()) == 0.0  # R' = PP impossible from R = DC
 
 
-def _four_variable_spec():
-    """qsrnet with a contact variable C: R' | R, Q, C;  C' | C, R (benchmarks/scaling.py's "contact" spec)."""
-    from qsr_kinematics.spec import ModelSpec, ObservationGroup, Variable
-
-    r, q, d = qsrnet().variables
-    variables = (Variable("R", r.labels, ("R", "Q", "C"), "rcc"), Variable("Q", q.labels, ("Q",), "qtc"),
-                 Variable("D", d.labels, ("D", "Q"), "qdc"), Variable("C", ("free", "touch", "hold"), ("C", "R"), "c"))
-    return ModelSpec("contact", variables, (ObservationGroup("m", ("m1",), ("R", "C")),), initial="joint")
-
-
-@pytest.mark.parametrize("spec", [*ALL_SMALL, qsrnet(), _four_variable_spec()], ids=lambda s: s.name)
+@pytest.mark.parametrize("spec", [*ALL_SMALL, qsrnet(), scaling_benchmark().build_spec("contact")],
+                         ids=lambda s: s.name)
 @pytest.mark.parametrize("direction", ["forward", "backward"])
 def test_the_elimination_order_is_the_cheapest_of_every_order(spec, direction):
     from qsr_kinematics.inference.factored import _order_cost, elimination_order, factor_axes
@@ -102,6 +93,6 @@ def test_the_elimination_order_is_the_cheapest_of_every_order(spec, direction):
     assert sorted(order) == sorted(state)
     brute = min(_order_cost(state, perm, f_axes, sizes) for perm in itertools.permutations(state))
     assert _order_cost(state, order, f_axes, sizes) == brute
-    if spec.name == "contact" and direction == "backward":
+    if spec.name == "qsrnet-contact" and direction == "backward":
         # the greedy order (cheapest stage first: C') costs 3.6x more before fusion, 9x after
         assert brute == 101_250 and make_plan(spec, direction).cost() == 95_175

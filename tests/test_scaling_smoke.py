@@ -1,22 +1,16 @@
 """benchmarks/scaling.py: its dense peer is the same model as the engine's, and its parts run (smoke sizes)."""
 
-import importlib.util
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
 from reference import dense_model
+from specs import scaling_benchmark
 
 from qsr_kinematics.sampling import random_params
 from qsr_kinematics.spec import ModelSpec, ObservationGroup, Variable, qsrnet
 
-# loaded from its file: putting benchmarks/ on sys.path would shadow the perception package by
-# benchmarks/perception.py for every test after this one
-_SPEC = importlib.util.spec_from_file_location(
-    "scaling_benchmark", Path(__file__).resolve().parents[1] / "benchmarks" / "scaling.py")
-scaling = importlib.util.module_from_spec(_SPEC)
-_SPEC.loader.exec_module(scaling)
+scaling = scaling_benchmark()
 
 
 def _small_four_variable_spec():
