@@ -64,6 +64,10 @@ def register(subparsers) -> None:
                    help="with --carry-occluded: comma-separated classes that stay in place and never count as "
                         "moving, e.g. a refrigerator whose door opens (default refrigerator,dining_table; '' for "
                         "none)")
+    p.add_argument("--carry-attached", default=None,
+                   help="with --carry-occluded: comma-separated part:body class pairs, e.g. hand:human; an unseen "
+                        "part is measured at its last cloud moved with its body's centre while the body is seen "
+                        "(default none)")
     p.add_argument("--carry-backward", action="store_true",
                    help="with --carry-occluded, offline: also measure an object at its next seen cloud over the "
                         "frames before it (an item in a closed refrigerator from the first frame), by the same "
@@ -179,15 +183,25 @@ def run_perceive(args) -> int:
         def classes(text):
             return None if text is None else tuple(a.strip() for a in text.split(",") if a.strip())
 
+        def attached(text):
+            if text is None:
+                return None
+            pairs = [a.strip() for a in text.split(",") if a.strip()]
+            bad = [a for a in pairs if a.count(":") != 1]
+            if bad:
+                raise QSRKError(f"--carry-attached: expected part:body class pairs separated by commas, got {bad[0]!r}")
+            return tuple(tuple(x.strip() for x in a.split(":")) for a in pairs)
+
         given = {k: v for k, v in (("moving_speed", args.carry_speed), ("contact_distance", args.carry_contact),
                                    ("agents", classes(args.carry_agents)),
-                                   ("fixtures", classes(args.carry_fixtures))) if v is not None}
+                                   ("fixtures", classes(args.carry_fixtures)),
+                                   ("attached", attached(args.carry_attached))) if v is not None}
         given["backward"] = bool(args.carry_backward)
         carry = check_carry_options(CarryOptions()._replace(**given))
     elif any(v is not None for v in (args.carry_speed, args.carry_contact, args.carry_agents,
-                                     args.carry_fixtures)) or args.carry_backward:
-        raise QSRKError("--carry-speed / --carry-contact / --carry-agents / --carry-fixtures / --carry-backward: "
-                        "they tune --carry-occluded, which is not given")
+                                     args.carry_fixtures, args.carry_attached)) or args.carry_backward:
+        raise QSRKError("--carry-speed / --carry-contact / --carry-agents / --carry-fixtures / --carry-attached / "
+                        "--carry-backward: they tune --carry-occluded, which is not given")
     jobs, workers = _jobs(args)
     segmenter = _segmenter(args, workers)
     pairs = _pairs(args, segmenter, args.videos)

@@ -13,6 +13,11 @@ declared object n and frame k, causally (frames <= k only):
   been stopped since, and no moving object touches the remembered cloud at k. Otherwise n has no cloud (its pairs'
   metrics are NaN, as without carrying) and stays released until it is seen again: once a mover has touched it,
   it may have been taken away. Never seen yet: nothing to carry.
+- n a part attached to a body (CarryOptions.attached, e.g. the hand of the human; off by default) and unseen at
+  k: its last seen cloud moved by the body's centre displacement since then, c_body(k) - c_body(j) (j the part's
+  last seen frame), while the body is seen at k and was seen at j; otherwise no cloud. A hand hidden behind the
+  body or a refrigerator door goes where the body goes: its own motion relative to the body is lost, the body's
+  is kept (the rule for agents below does not apply to it).
 With CarryOptions.backward (offline: it reads later frames) the same rule also runs in reverse time
 (`carry_backward`): an object that has no cloud at k, forward, is measured at its next seen cloud when, running the
 video backwards, that cloud would be carried to k, i.e. it was not disturbed when next seen and nothing moving has
@@ -56,6 +61,11 @@ class CarryOptions(NamedTuple):
       refrigerator's centroid shifts as its door opens, which would otherwise count as a mover touching every item
       inside it (on 4 SimKitchen videos, seed 0, every item first seen in the opened refrigerator touched it,
       0.015-0.06 m, at rest). They are carried like any other object.
+    attached: (part class, body class) pairs: a part that vanishes while its body is seen is carried with the
+      body (its last cloud moved by the body centre's displacement), agent or not; only where the pairs name
+      exactly one object of the body's class. On 4 perceived SimKitchen videos (seed 0, carried both ways) the
+      hand attached to the human gave metrics to 85 % of the hand's unseen pair-steps (none before) and QTC
+      there rose from 46 to 52 % (docs/perception.md).
     backward: also carry each object's next seen cloud back in time over the frames where carrying forward gives
       it none, by the same rule run on the frames in reverse (`carry_backward`). Offline only: a frame's metrics
       then depend on later frames, so a table perceived with it is not what an online filter would have seen; and
@@ -67,6 +77,7 @@ class CarryOptions(NamedTuple):
     agents: tuple[str, ...] = ("hand", "human")
     backward: bool = False
     fixtures: tuple[str, ...] = ("refrigerator", "dining_table")
+    attached: tuple[tuple[str, str], ...] = ()
 
 
 def check_carry_options(opt: CarryOptions) -> CarryOptions:
@@ -74,6 +85,11 @@ def check_carry_options(opt: CarryOptions) -> CarryOptions:
         value = getattr(opt, field)
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0:
             raise QSRKError(f"carry {field}: expected a finite number >= 0, got {value!r}")
+    if not (isinstance(opt.attached, tuple) and all(
+            isinstance(a, tuple) and len(a) == 2 and all(isinstance(x, str) for x in a) and a[0] != a[1]
+            for a in opt.attached)):
+        raise QSRKError(f"carry attached: expected a tuple of (part class, body class) pairs of two different "
+                        f"names, got {opt.attached!r}")
     for field in ("agents", "fixtures"):
         value = getattr(opt, field)
         if not (isinstance(value, tuple) and all(isinstance(a, str) for a in value)):
@@ -85,11 +101,13 @@ def check_carry_options(opt: CarryOptions) -> CarryOptions:
 
 class Memory(NamedTuple):
     """What is remembered of one object: its last seen cloud [N, 3], whether it was disturbed at that frame (it
-    moved, or a moving object touched it), and whether carrying it has stopped (until it is seen again)."""
+    moved, or a moving object touched it), whether carrying it has stopped (until it is seen again), and for a
+    part attached to a body, the body's centre [3] at that frame (None when the body was not seen there)."""
 
     cloud: np.ndarray
     disturbed: bool
     released: bool
+    anchor: np.ndarray | None = None
 
 
 class CarryState(NamedTuple):
@@ -120,14 +138,15 @@ def centre_speeds(state: CarryState, centres: Mapping[str, np.ndarray], t: float
 
 
 def carry_step(state: CarryState, clouds: Mapping[str, np.ndarray], t: float, options: CarryOptions,
-               agents: Collection[str] = (), fixtures: Collection[str] = (),
+               agents: Collection[str] = (), fixtures: Collection[str] = (), attached: Mapping[str, str] = {},
                ) -> tuple[dict[str, np.ndarray], set[str], CarryState]:
     """One frame of carry-forward: the frame's seen clouds ({name: [N, 3]}, only objects seen at t) -> the clouds
     to measure (the seen ones plus the carried ones), the names carried, and the next state.
 
     agents: the names of the objects never carried (perceive_video passes those of the classes options.agents);
-    fixtures: the names of the objects that never count as moving (those of the classes options.fixtures).
-    Pure: `state` is not modified. t: the frame's time in seconds, after state.t."""
+    fixtures: the names of the objects that never count as moving (those of the classes options.fixtures);
+    attached: part name -> body name (those of the class pairs options.attached): an unseen part is carried at
+    its last seen cloud moved with its body's centre since then, while the body is seen. Pure: `state` is not modified. t: the frame's time in seconds, after state.t."""
     if state.t is not None and not t > state.t:
         raise QSRKError(f"carry t: expected a time after the previous frame's {state.t}, got {t}")
     seen = dict(clouds)
@@ -139,11 +158,23 @@ def carry_step(state: CarryState, clouds: Mapping[str, np.ndarray], t: float, op
     def touched_by_mover(name: str, idx: CloudIndex) -> bool:
         return any(m != name and idx.min_distance(name, m) <= options.contact_distance for m in movers)
 
-    memory = {n: Memory(c, n in movers or touched_by_mover(n, index), False) for n, c in seen.items()}
+    def anchor(name: str) -> np.ndarray | None:
+        body = attached.get(name)
+        return index.centroid(body) if body in seen else None
+
+    memory = {n: Memory(c, n in movers or touched_by_mover(n, index), False, anchor(n)) for n, c in seen.items()}
     out = dict(seen)
     carried = set()
     for name, mem in state.memory.items():
-        if name in seen or name in agents:
+        if name in seen:
+            continue
+        if name in attached:
+            memory[name] = mem
+            if mem.anchor is not None and attached[name] in seen:
+                out[name] = mem.cloud + (index.centroid(attached[name]) - mem.anchor)
+                carried.add(name)
+            continue
+        if name in agents:
             continue
         if mem.released or mem.disturbed:
             memory[name] = mem._replace(released=True)
@@ -160,7 +191,8 @@ def carry_step(state: CarryState, clouds: Mapping[str, np.ndarray], t: float, op
 
 
 def carry_backward(seen: Sequence[Mapping[str, np.ndarray]], times: Sequence[float], options: CarryOptions,
-                   agents: Collection[str] = (), fixtures: Collection[str] = ()) -> list[dict[str, np.ndarray]]:
+                   agents: Collection[str] = (), fixtures: Collection[str] = (), attached: Mapping[str, str] = {},
+                   ) -> list[dict[str, np.ndarray]]:
     """Object permanence in reverse time: per frame k, the clouds {name: [N, 3]} that `carry_step` carries to k
     when it runs over the frames last to first (at times -t, so speeds and contacts are the forward ones). An
     object carried back to k has its next seen cloud there. seen: each frame's seen clouds (as carry_step takes
@@ -170,7 +202,7 @@ def carry_backward(seen: Sequence[Mapping[str, np.ndarray]], times: Sequence[flo
     state = initial_carry_state()
     out: list[dict[str, np.ndarray]] = [{} for _ in seen]
     for k in range(len(seen) - 1, -1, -1):
-        clouds, carried, state = carry_step(state, seen[k], -float(times[k]), options, agents, fixtures)
+        clouds, carried, state = carry_step(state, seen[k], -float(times[k]), options, agents, fixtures, attached)
         out[k] = {n: clouds[n] for n in carried}
     return out
 

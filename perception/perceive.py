@@ -20,7 +20,7 @@ first). Label columns (rcc, qtc, qdc) of a <video>/tracks.parquet are carried ov
 from __future__ import annotations
 
 import functools
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 from typing import NamedTuple
 
@@ -181,8 +181,34 @@ def perceive_video(path, pairs: PairSet, segmenter=None, options: PerceptionOpti
         check_carry_options(options.carry)
     path = Path(path)
     views = views if views is not None else camera_views(path)
-    T = len(views[0])
     times = views[0].times
+
+    def frames():
+        for k, frame in enumerate(tracked_frames(views, pairs.objects, segmenter, options.tracker)):
+            clouds = seen_clouds(views, frame, pairs, options)
+            if observer is not None:
+                observer(k, float(times[k]), frame, clouds)
+            yield clouds
+            if progress is not None:
+                progress(1)
+
+    df = metric_tracks(frames(), times, pairs, options, path.name)
+    found = _labels(path)
+    if found is not None:
+        key, labels = found
+        df = df.merge(labels, on=[key, "subject", "object"], how="left", validate="one_to_one")
+        for c in LABEL_COLUMNS:
+            if c in df.columns:
+                df[c] = df[c].fillna("").astype(str)
+    return df
+
+
+def metric_tracks(seen_frames: Iterable[dict[str, np.ndarray]], times: np.ndarray, pairs: PairSet,
+                  options: PerceptionOptions, sequence: str) -> pd.DataFrame:
+    """The metric-track table (no label columns) from each frame's seen clouds ({name: [N, 3]}, as `seen_clouds`
+    gives them; consumed one frame at a time) at times [T] (s): carrying (options.carry), m1, the centroid
+    tracks, m2..m5 (`metrics.pair_rates`), the since_seen and visibility columns. Rows frame-major, P per frame."""
+    T = len(times)
     names = pairs.names
     P = len(pairs.pairs)
     m1 = np.full((T, P), np.nan)
@@ -191,27 +217,30 @@ def perceive_video(path, pairs: PairSet, segmenter=None, options: PerceptionOpti
     state = initial_carry_state()
     agents = {n for n, c in pairs.objects.items() if options.carry is not None and c in options.carry.agents}
     fixtures = {n for n, c in pairs.objects.items() if options.carry is not None and c in options.carry.fixtures}
+    attached = {}
+    if options.carry is not None:
+        body_of = dict(options.carry.attached)
+        for n, c in pairs.objects.items():
+            bodies = [b for b, cb in pairs.objects.items() if cb == body_of.get(c)]
+            if len(bodies) == 1:  # a part goes with its body only when the pairs name one object of that class
+                attached[n] = bodies[0]
     backward = options.carry is not None and options.carry.backward
     kept_seen, kept_used = [], []   # every frame's clouds, for the reverse pass (backward only)
-    for k, frame in enumerate(tracked_frames(views, pairs.objects, segmenter, options.tracker)):
-        clouds = seen_clouds(views, frame, pairs, options)
+    for k, clouds in enumerate(seen_frames):
         for n in clouds:
             seen[n][k] = True
-        if observer is not None:
-            observer(k, float(times[k]), frame, clouds)
         if backward:
             kept_seen.append(clouds)
         if options.carry is not None:
-            clouds, _, state = carry_step(state, clouds, float(times[k]), options.carry, agents, fixtures)
+            clouds, _, state = carry_step(state, clouds, float(times[k]), options.carry, agents, fixtures, attached)
         if backward:
             kept_used.append(clouds)
         m1[k], measured = cloud_metrics(clouds, pairs)
         for n, c in measured.items():
             centres[n][k] = c
-        if progress is not None:
-            progress(1)
     if backward:
-        carried_back = carry_backward(kept_seen, times[:len(kept_seen)], options.carry, agents, fixtures)
+        carried_back = carry_backward(kept_seen, times[:len(kept_seen)], options.carry, agents, fixtures,
+                                      attached)
         for k, back in enumerate(carried_back):
             # an object with a cloud forward (seen or carried) keeps it; the reverse pass fills the rest
             added = {n: c for n, c in back.items() if n not in kept_used[k]}
@@ -226,7 +255,7 @@ def perceive_video(path, pairs: PairSet, segmenter=None, options: PerceptionOpti
                                  None if vel is None else (vel[s], vel[o])) for s, o in pairs.pairs], axis=1)
     since = {n: steps_since_seen(seen[n]) for n in names}
     df = pd.DataFrame({
-        "sequence": path.name,
+        "sequence": sequence,
         "frame": np.repeat(np.arange(T), P).astype(np.int64),
         "t": np.repeat(times, P),
         "subject": np.tile([s for s, _ in pairs.pairs], T),
@@ -237,13 +266,6 @@ def perceive_video(path, pairs: PairSet, segmenter=None, options: PerceptionOpti
         "since_seen_object": np.stack([since[o] for _, o in pairs.pairs], axis=1).reshape(-1),
     })
     df["visibility"] = visibility(df["since_seen_subject"], df["since_seen_object"])
-    found = _labels(path)
-    if found is not None:
-        key, labels = found
-        df = df.merge(labels, on=[key, "subject", "object"], how="left", validate="one_to_one")
-        for c in LABEL_COLUMNS:
-            if c in df.columns:
-                df[c] = df[c].fillna("").astype(str)
     return df
 
 

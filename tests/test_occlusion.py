@@ -107,6 +107,38 @@ def test_agents_are_never_carried():
     assert carried == {"box"} and set(out) == {"box"}
 
 
+def test_an_attached_part_is_carried_with_its_body():
+    # the hand rests 0.3 m beside the human, then is hidden while the human walks 0.05 m per frame: it is
+    # measured at its last cloud moved with the human's centre; hidden together with the human, it has none
+    human = [cube([0.05 * k, 0, 0], half=0.2) for k in range(6)]
+    hand = cube([0.3, 0, 0])
+    frames = [{"human": human[0], "hand": hand}, {"human": human[1]}, {"human": human[2]}, {}, {"human": human[4]},
+              {"human": human[5], "hand": hand + [0.3, 0, 0]}]
+    state, outs, carried = initial_carry_state(), [], []
+    for k, clouds in enumerate(frames):
+        out, c, state = carry_step(state, clouds, k * DT, OPT, agents={"hand", "human"},
+                                   attached={"hand": "human"})
+        outs.append(out)
+        carried.append(c)
+    assert carried == [set(), {"hand"}, {"hand"}, set(), {"hand"}, set()]
+    for k in (1, 2, 4):
+        np.testing.assert_allclose(outs[k]["hand"], hand + [0.05 * k, 0, 0], atol=1e-12)
+    assert "hand" not in outs[3]
+    # seen again: the new cloud and the body's new centre are the anchor from then on
+    out, c, _ = carry_step(state, {"human": cube([0.4, 0, 0], half=0.2)}, 6 * DT, OPT, agents={"hand", "human"},
+                           attached={"hand": "human"})
+    np.testing.assert_allclose(out["hand"], hand + [0.3 + 0.15, 0, 0], atol=1e-12)
+    # a part last seen while its body was not has no anchor: nothing to carry
+    state = initial_carry_state()
+    for k, clouds in enumerate([{"hand": hand}, {"human": human[1]}]):
+        out, c, state = carry_step(state, clouds, k * DT, OPT, agents={"hand", "human"}, attached={"hand": "human"})
+    assert c == set() and "hand" not in out
+    with pytest.raises(QSRKError, match=r"carry attached: expected a tuple of \(part class, body class\) pairs"):
+        check_carry_options(CarryOptions(attached=(("hand", "hand"),)))
+    with pytest.raises(QSRKError, match="carry attached"):
+        check_carry_options(CarryOptions(attached=("hand", "human")))
+
+
 def test_fixtures_never_count_as_moving():
     # a refrigerator whose door swings open touches the box inside it;
     # the box then vanishes (the camera's view of it is blocked): as a fixture's door, the swing moves nothing
@@ -314,8 +346,8 @@ def test_cli_carry_occluded_and_extra_columns_pass_fit_and_filter(handmade_video
     carried = read_tracks(out)           # the validator accepts the extra numeric columns
     assert carried.query("subject == 'hand'")["m1"].isna().sum() == 2
     assert main([*args, "--carry-speed", "0.2"]) == 2
-    assert ("--carry-speed / --carry-contact / --carry-agents / --carry-fixtures / --carry-backward: they tune "
-            "--carry-occluded") in capsys.readouterr().err
+    assert ("--carry-speed / --carry-contact / --carry-agents / --carry-fixtures / --carry-attached / "
+            "--carry-backward: they tune --carry-occluded") in capsys.readouterr().err
     assert main([*args, "--carry-backward"]) == 2
     capsys.readouterr()
     assert main([*args, "--carry-occluded", "--carry-fixtures", "nothing,box"]) == 0   # the hand still moves
@@ -324,6 +356,14 @@ def test_cli_carry_occluded_and_extra_columns_pass_fit_and_filter(handmade_video
     assert main([*args, "--carry-occluded", "--carry-agents", "box"]) == 0       # the box now moves on its own
     capsys.readouterr()
     assert read_tracks(out).query("subject == 'hand'")["m1"].isna().sum() == 5
+    # the box attached to the hand: measured wherever the hand is seen and the box was seen before
+    assert main([*args, "--carry-occluded", "--carry-agents", "", "--carry-attached", "box:hand"]) == 0
+    capsys.readouterr()
+    attached = read_tracks(out).query("subject == 'hand'")
+    measured = (attached["since_seen_subject"] == 0) & attached["since_seen_object"].notna()
+    assert (attached["m1"].notna() == measured).all() and measured.all()   # 8 frames; carrying alone: 6
+    assert main([*args, "--carry-occluded", "--carry-attached", "box"]) == 2
+    assert "--carry-attached: expected part:body class pairs separated by commas, got 'box'" in capsys.readouterr().err
     assert main([*args, "--carry-occluded", "--carry-contact", "-1"]) == 2
     assert "carry contact_distance: expected a finite number >= 0, got -1.0" in capsys.readouterr().err
     played_back = [str(reversed_video) if a == str(handmade_video) else a for a in args]
