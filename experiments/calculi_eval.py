@@ -5,15 +5,19 @@ set-A videos, filtered online on the held-out set-A videos and on set B (new obj
 Perceived metrics (--perceived, the demo's part 3): 640 x 480 renders through the shipped ONNX segmenter and
 the point-cloud pipeline; both presets fitted on the perceived training videos (set A, seed 3), filtered on
 the perceived held-out videos (set A, seed 0), scored against the exact labels on all steps and split into
-steps where both objects are seen and steps where one is not (since_seen columns); both presets also with
+steps where both objects are seen and steps where one is not (since_seen columns; "hand u.": the hand's pairs
+while the hand is unseen); both presets also with
 the visibility variable (qsrnet(visibility=True), the preset qsrnet-calculi-visibility, and that preset with
 one-scale threshold noise; the visibility column from the since_seen columns, perception.visibility).
 
     python -m experiments.calculi_eval [--videos 12] [--seed 0] [--out out/calculi_eval]
-    python -m experiments.calculi_eval --perceived [--perceived-videos 4] [--carry none|forward|both]
+    python -m experiments.calculi_eval --perceived [--perceived-videos 4] [--carry none|forward|both|attached]
         [--out out/calculi_eval]
 --carry perceives both parts with occlusion carrying (CarryOptions(), forward; CarryOptions(backward=True), both
-ways, offline); the steps scored as unseen are still those where an object is not seen.
+ways, offline; attached: both ways and the hand carried with the human, CarryOptions(attached=(("hand",
+"human"),))); the steps scored as unseen are still those where an object is not seen. The perceived rows end
+with the one-Gaussian and the visibility preset fitted once per subject class (one model for the human's pairs,
+one for the hand's, ...; each pair filtered by its subject's model).
 """
 
 from __future__ import annotations
@@ -38,9 +42,9 @@ def main(argv=None) -> int:
     ap.add_argument("--no-progress", action="store_true")
     ap.add_argument("--perceived", action="store_true", help="perceived metrics instead of exact ones")
     ap.add_argument("--perceived-videos", type=int, default=4, help="--perceived: training and held-out videos each")
-    ap.add_argument("--carry", choices=["none", "forward", "both"], default="none",
-                    help="--perceived: occlusion carrying (perception.occlusion): none (default), forward (causal) "
-                         "or both ways (offline)")
+    ap.add_argument("--carry", choices=["none", "forward", "both", "attached"], default="none",
+                    help="--perceived: occlusion carrying (perception.occlusion): none (default), forward (causal), "
+                         "both ways (offline), or both ways with the hand attached to the human")
     args = ap.parse_args(argv)
     if args.perceived:
         return _perceived(args)
@@ -80,7 +84,8 @@ def _perceived(args) -> int:
 
     t0 = time.perf_counter()
     segmenter = load_default()
-    carry = {"none": None, "forward": CarryOptions(), "both": CarryOptions(backward=True)}[args.carry]
+    carry = {"none": None, "forward": CarryOptions(), "both": CarryOptions(backward=True),
+             "attached": CarryOptions(backward=True, attached=(("hand", "human"),))}[args.carry]
     suffix = "" if carry is None else f"_carry_{args.carry}"
     tables = {}
     for part, seed in (("train", 3), ("test", 0)):
@@ -101,13 +106,19 @@ def _perceived(args) -> int:
               "qsrnet-calculi-visibility": fit(load_spec("qsrnet-calculi-visibility"), train),
               "  the same, one-scale noise": fit(calculi_visibility_spec(), train)}
     unseen = unseen_rows(test)
+    hand_unseen = (test["subject"] == "hand") & (test["since_seen_subject"] != 0)  # the hand's pairs, hand unseen
     print(f"\nSimKitchen perceived metrics (carrying: {args.carry}), {test['sequence'].nunique()} held-out set-A videos "
           f"({100 * unseen.mean():.1f} % of pair-steps with an object unseen)")
     print(f"{'estimator':<26} {'steps':<7} {'RCC':>8} {'QTC':>8} {'QDC':>8}")
     preds = {name: predict(m, test, "filter") for name, m in models.items()}
+    for name, spec in (("qsrnet, per subject", qsrnet()),
+                       ("calculi-visibility, per s.", load_spec("qsrnet-calculi-visibility"))):
+        parts = [predict(fit(spec, train[train["subject"] == s]), test[test["subject"] == s], "filter")
+                 for s in test["subject"].unique()]
+        preds[name] = pd.concat(parts).loc[test.index]
     preds["thresholds baseline"] = thresholds_predict(test)
     for name, pred in preds.items():
-        for label, rows in (("all", slice(None)), ("seen", ~unseen), ("unseen", unseen)):
+        for label, rows in (("all", slice(None)), ("seen", ~unseen), ("unseen", unseen), ("hand u.", hand_unseen)):
             acc = evaluate(pred[rows], test[rows], columns=["rcc", "qtc", "qdc"])
             print(f"{name:<26} {label:<7} {acc['rcc']:7.2f}% {acc['qtc']:7.2f}% {acc['qdc']:7.2f}%")
     print(f"\n({time.perf_counter() - t0:.0f} s)")
