@@ -138,7 +138,8 @@ def centre_speeds(state: CarryState, centres: Mapping[str, np.ndarray], t: float
 
 
 def carry_step(state: CarryState, clouds: Mapping[str, np.ndarray], t: float, options: CarryOptions,
-               agents: Collection[str] = (), fixtures: Collection[str] = (), attached: Mapping[str, str] = {},
+               agents: Collection[str] = (), fixtures: Collection[str] = (),
+               attached: Mapping[str, str] | None = None,
                ) -> tuple[dict[str, np.ndarray], set[str], CarryState]:
     """One frame of carry-forward: the frame's seen clouds ({name: [N, 3]}, only objects seen at t) -> the clouds
     to measure (the seen ones plus the carried ones), the names carried, and the next state.
@@ -157,6 +158,8 @@ def carry_step(state: CarryState, clouds: Mapping[str, np.ndarray], t: float, op
 
     def touched_by_mover(name: str, idx: CloudIndex) -> bool:
         return any(m != name and idx.min_distance(name, m) <= options.contact_distance for m in movers)
+
+    attached = attached or {}
 
     def anchor(name: str) -> np.ndarray | None:
         body = attached.get(name)
@@ -191,7 +194,8 @@ def carry_step(state: CarryState, clouds: Mapping[str, np.ndarray], t: float, op
 
 
 def carry_backward(seen: Sequence[Mapping[str, np.ndarray]], times: Sequence[float], options: CarryOptions,
-                   agents: Collection[str] = (), fixtures: Collection[str] = (), attached: Mapping[str, str] = {},
+                   agents: Collection[str] = (), fixtures: Collection[str] = (),
+                   attached: Mapping[str, str] | None = None,
                    ) -> list[dict[str, np.ndarray]]:
     """Object permanence in reverse time: per frame k, the clouds {name: [N, 3]} that `carry_step` carries to k
     when it runs over the frames last to first (at times -t, so speeds and contacts are the forward ones). An
