@@ -6,7 +6,9 @@ Every estimator of the experiments reads one of two perceptions of a video (or i
   "segmenter-carry"  the segmenter with occlusion carry-forward (perception.occlusion, the default CarryOptions:
                 a vanished object's last cloud carried while nothing that moves touches it; issue #11);
   "segmenter-carry-both"  the same carried both ways (CarryOptions(backward=True), offline: an object's next
-                seen cloud is carried back too, e.g. an item inside the closed refrigerator from the first frame).
+                seen cloud is carried back too, e.g. an item inside the closed refrigerator from the first frame);
+  "segmenter-carry-attached"  carried both ways, and the hand carried with the human's centre while hidden
+                (CarryOptions(backward=True, attached=(("hand", "human"),))).
 One pass with a `perception.objects.ObjectRecorder` yields both the metric table (m1..m5, what the DBNs read)
 and the per-object boxes, rectangles and points (what the box and mesh baselines read), so the three tables
 share one perception of each video. Layout:
@@ -39,7 +41,7 @@ import pandas as pd
 
 from qsr_kinematics.errors import QSRKError
 
-SOURCES = ("segmenter", "true-masks", "segmenter-carry", "segmenter-carry-both")
+SOURCES = ("segmenter", "true-masks", "segmenter-carry", "segmenter-carry-both", "segmenter-carry-attached")
 CACHE_FILES = ("metrics.parquet", "objects.parquet", "points.npz", "meta.json")
 FINGERPRINT_FILES = ("objects.json", "tracks.parquet")  # after the camera.json files
 
@@ -100,7 +102,9 @@ def carry_options(source: str):
         return None
     from perception.occlusion import CarryOptions
 
-    return CarryOptions(backward=source == "segmenter-carry-both")
+    if source == "segmenter-carry":
+        return CarryOptions()
+    return CarryOptions(backward=True, attached=(("hand", "human"),) if source.endswith("-attached") else ())
 
 
 def video_fingerprint(folder: Path) -> str:

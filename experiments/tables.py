@@ -85,7 +85,14 @@ TABLES = {
                                           "QSRNet, carry-forward, calculi observations, visibility",
                                           "QSRNet, carried both ways (offline)",
                                           "QSRNet, carried both ways (offline), calculi observations, visibility, "
-                                          "two-scale noise", "Thresholds")),
+                                          "two-scale noise", "QSRNet, one model per subject class",
+                                          "QSRNet, calculi observations, visibility, two-scale noise, one model "
+                                          "per subject class", "QSRNet, hand attached (offline)",
+                                          "QSRNet, hand attached (offline), one model per subject class",
+                                          "QSRNet, hand attached (offline), calculi observations, visibility, "
+                                          "two-scale noise",
+                                          "QSRNet, hand attached (offline), calculi observations, visibility, "
+                                          "two-scale noise, one model per subject class", "Thresholds")),
     "cameras": TableSpec("Occlusion: one camera against two calibrated cameras", "A", None, SWEEP_ROWS,
                          (Condition("1 camera", {"cameras": 1}), Condition("2 cameras", {"cameras": 2})), "cameras"),
     "framerate": TableSpec("Frame rate", "A", None, SWEEP_ROWS,

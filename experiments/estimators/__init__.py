@@ -23,7 +23,7 @@ from qsr_kinematics.errors import QSRKError
 
 PREDICTION_COLUMNS = ("sequence", "frame", "subject", "object", "rcc", "qtc", "qdc")
 LABELS = ("rcc", "qtc", "qdc")
-READS = ("segmenter", "true-masks", "segmenter-carry", "segmenter-carry-both", "exact")
+READS = ("segmenter", "true-masks", "segmenter-carry", "segmenter-carry-both", "segmenter-carry-attached", "exact")
 
 
 class Estimator(Protocol):
@@ -59,6 +59,16 @@ ESTIMATORS: dict[str, str] = {
     "QSRNet, carried both ways (offline)": "experiments.estimators.observation_models:carry_both_estimator",
     "QSRNet, carried both ways (offline), calculi observations, visibility, two-scale noise":
         "experiments.estimators.observation_models:carry_both_calculi_visibility_estimator",
+    "QSRNet, one model per subject class": "experiments.estimators.observation_models:per_subject_estimator",
+    "QSRNet, calculi observations, visibility, two-scale noise, one model per subject class":
+        "experiments.estimators.observation_models:calculi_visibility_per_subject_estimator",
+    "QSRNet, hand attached (offline)": "experiments.estimators.observation_models:attached_estimator",
+    "QSRNet, hand attached (offline), one model per subject class":
+        "experiments.estimators.observation_models:attached_per_subject_estimator",
+    "QSRNet, hand attached (offline), calculi observations, visibility, two-scale noise":
+        "experiments.estimators.observation_models:attached_calculi_visibility_estimator",
+    "QSRNet, hand attached (offline), calculi observations, visibility, two-scale noise, one model per subject "
+    "class": "experiments.estimators.observation_models:attached_calculi_visibility_per_subject_estimator",
 }
 
 

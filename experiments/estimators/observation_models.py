@@ -10,7 +10,11 @@ fitting, only the observation groups differ.
   "QSRNet, carry-forward, ..."     the segmenter's metrics with occlusion carry-forward (observations.py's
                                    "segmenter-carry"), scored on the same steps (issue #11, part 4);
   "QSRNet, carried both ways ..."  carried forward and back ("segmenter-carry-both"; offline: a step's metrics
-                                   may come from a later frame)."""
+                                   may come from a later frame);
+  "QSRNet, hand attached ..."      carried both ways and the hidden hand carried with the human's centre
+                                   ("segmenter-carry-attached");
+  "..., one model per subject class"  one model fitted per subject class (the human's pairs, the hand's, the
+                                   refrigerator's, the table's), each pair filtered by its subject's model."""
 
 from __future__ import annotations
 
@@ -90,3 +94,44 @@ def carry_both_calculi_visibility_estimator() -> DBNEstimator:
 
     return DBNEstimator("QSRNet, carried both ways (offline), calculi observations, visibility, two-scale noise",
                         lambda: load_spec("qsrnet-calculi-visibility"), source="segmenter-carry-both")
+
+
+def _calculi_preset():
+    from qsr_kinematics.spec import load_spec
+
+    return load_spec("qsrnet-calculi-visibility")
+
+
+def per_subject_estimator() -> DBNEstimator:
+    from qsr_kinematics.spec import qsrnet
+
+    return DBNEstimator("QSRNet, one model per subject class", qsrnet, by="subject")
+
+
+def calculi_visibility_per_subject_estimator() -> DBNEstimator:
+    return DBNEstimator("QSRNet, calculi observations, visibility, two-scale noise, one model per subject class",
+                        _calculi_preset, by="subject")
+
+
+def attached_estimator() -> DBNEstimator:
+    from qsr_kinematics.spec import qsrnet
+
+    return DBNEstimator("QSRNet, hand attached (offline)", qsrnet, source="segmenter-carry-attached")
+
+
+def attached_per_subject_estimator() -> DBNEstimator:
+    from qsr_kinematics.spec import qsrnet
+
+    return DBNEstimator("QSRNet, hand attached (offline), one model per subject class", qsrnet,
+                        source="segmenter-carry-attached", by="subject")
+
+
+def attached_calculi_visibility_estimator() -> DBNEstimator:
+    return DBNEstimator("QSRNet, hand attached (offline), calculi observations, visibility, two-scale noise",
+                        _calculi_preset, source="segmenter-carry-attached")
+
+
+def attached_calculi_visibility_per_subject_estimator() -> DBNEstimator:
+    return DBNEstimator("QSRNet, hand attached (offline), calculi observations, visibility, two-scale noise, "
+                        "one model per subject class", _calculi_preset, source="segmenter-carry-attached",
+                        by="subject")
