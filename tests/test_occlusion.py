@@ -139,6 +139,34 @@ def test_an_attached_part_is_carried_with_its_body():
         check_carry_options(CarryOptions(attached=("hand", "human")))
 
 
+def test_an_attached_part_carried_both_ways_interpolates_its_offset_from_the_body():
+    """Offline (backward), a hidden part carried with its body from both sides is at the body's centre plus its
+    offset interpolated in time between the last and the next sighting; forward only, at the last offset."""
+    from perception.perceive import metric_tracks
+
+    times = np.arange(6) * DT
+    body = [np.array([0.1 * k, 0.0, 0.0]) for k in range(6)]                # the human walks 0.4 m/s
+    offsets = {0: np.array([0.3, 0.0, 0.0]), 5: np.array([0.3, 0.4, 0.0])}   # the hand seen at frames 0 and 5
+    box = cube([2.0, 0.0, 0.0])
+    frames = [{"human": cube(body[k], half=0.2), "box": box} for k in range(6)]
+    for k, off in offsets.items():
+        frames[k]["hand"] = cube(body[k] + off)
+    pairs = pair_set([("hand", "box"), ("human", "box")])
+    attach = OPT._replace(attached=(("hand", "human"),))
+
+    def hand_to_box(options):
+        df = metric_tracks(frames, times, pairs, PerceptionOptions(carry=options), "v")
+        return df[df["subject"] == "hand"]["m2"].to_numpy()
+
+    both_ways, forward = hand_to_box(attach._replace(backward=True)), hand_to_box(attach)
+    for k, (back, ahead) in enumerate(zip(both_ways, forward, strict=True)):
+        w = k / 5
+        between = body[k] + (1 - w) * offsets[0] + w * offsets[5]
+        assert back == pytest.approx(np.linalg.norm(np.array([2.0, 0, 0]) - between), abs=1e-9)
+        last = offsets[0] if k < 5 else offsets[5]
+        assert ahead == pytest.approx(np.linalg.norm(np.array([2.0, 0, 0]) - body[k] - last), abs=1e-9)
+
+
 def test_fixtures_never_count_as_moving():
     # a refrigerator whose door swings open touches the box inside it;
     # the box then vanishes (the camera's view of it is blocked): as a fixture's door, the swing moves nothing
