@@ -17,7 +17,9 @@ declared object n and frame k, causally (frames <= k only):
   k: its last seen cloud moved by the body's centre displacement since then, c_body(k) - c_body(j) (j the part's
   last seen frame), while the body is seen at k and was seen at j; otherwise no cloud. A hand hidden behind the
   body or a refrigerator door goes where the body goes: its own motion relative to the body is lost, the body's
-  is kept (the rule for agents below does not apply to it).
+  is kept (the rule for agents below does not apply to it). Carried both ways (backward, offline), a part
+  carried with its body from both sides is at the body's centre plus its offset from it interpolated in time
+  between the last and the next sighting (perceive.metric_tracks), so a reach that ends elsewhere shows.
 With CarryOptions.backward (offline: it reads later frames) the same rule also runs in reverse time
 (`carry_backward`): an object that has no cloud at k, forward, is measured at its next seen cloud when, running the
 video backwards, that cloud would be carried to k, i.e. it was not disturbed when next seen and nothing moving has
@@ -64,8 +66,8 @@ class CarryOptions(NamedTuple):
     attached: (part class, body class) pairs: a part that vanishes while its body is seen is carried with the
       body (its last cloud moved by the body centre's displacement), agent or not; only where the pairs name
       exactly one object of the body's class. On 4 perceived SimKitchen videos (seed 0, carried both ways) the
-      hand attached to the human gave metrics to 85 % of the hand's unseen pair-steps (none before) and QTC
-      there rose from 46 to 52 % (docs/perception.md).
+      hand attached to the human gave metrics to 86 % of the hand's unseen pair-steps (none before) and QTC
+      there rose from 46 to 54 % for the visibility preset (docs/perception.md).
     backward: also carry each object's next seen cloud back in time over the frames where carrying forward gives
       it none, by the same rule run on the frames in reverse (`carry_backward`). Offline only: a frame's metrics
       then depend on later frames, so a table perceived with it is not what an online filter would have seen; and
