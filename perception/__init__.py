@@ -20,7 +20,8 @@ _EXPORTS = {
                    "visibility"),
     ".pairs": ("PAPER_PAIRS", "PairSet", "load_pairs", "pair_set"),
     ".parallel": ("map_videos",),
-    ".perceive": ("PerceptionOptions", "detections_from_ids", "perceive", "perceive_video", "tracked_frames"),
+    ".perceive": ("PerceptionOptions", "detections_from_ids", "metric_tracks", "perceive", "perceive_video",
+                  "tracked_frames"),
     ".segmenter": ("Segmenter", "default_model_path", "load_default"),
     ".tracking": ("Tracker", "TrackerOptions"),
     ".video": ("VideoFolder",),
@@ -31,7 +32,7 @@ __all__ = [
     "PerceptionOptions", "RateOptions", "Segmenter", "Tracker", "TrackerOptions", "VideoFolder", "box_coverage",
     "box_tracks", "camera_from_dict", "card_from_dict", "carry_backward", "carry_step", "check_boxes", "default_model_path",
     "detections_from_ids", "frame_clouds", "initial_carry_state", "join_labels", "lift_centre", "load_card",
-    "load_default", "load_pairs", "map_videos", "object_cloud", "pair_rates", "pair_set", "perceive", "perceive_video",
+    "load_default", "load_pairs", "map_videos", "metric_tracks", "object_cloud", "pair_rates", "pair_set", "perceive", "perceive_video",
     "preprocess", "read_box_labels", "read_boxes", "rectangle_gap", "savgol_velocity", "steps_since_seen", "stitch",
     "tracked_frames", "visibility",
 ]
