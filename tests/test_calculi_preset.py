@@ -73,3 +73,23 @@ def test_the_visibility_preset_observes_visibility_from_the_since_seen_columns()
     assert [g for g in without_v.observations if g.name == "contact"][0].given == ("R", "D")
     assert all(g.outliers for g in spec.observations if g.kind == "threshold")
     assert type(spec).from_json(spec.to_json()) == spec
+
+
+def test_calculi_eval_smoke_on_simkitchen_exact_metrics(tmp_path, capsys):
+    """experiments.calculi_eval at a smoke size (3 videos per object set: 2 for fitting, 1 held out, and set
+    B): on SimKitchen's exact metrics the calculi preset is within 0.5 points of the thresholds on QTC and QDC
+    and not below the one-Gaussian DBN on any calculus, on set A held out and on set B (issue #11)."""
+    from experiments.calculi_eval import main as calculi_eval
+
+    assert calculi_eval(["--videos", "3", "--out", str(tmp_path), "--no-progress"]) == 0
+    out = capsys.readouterr().out
+    blocks = out.split("SimKitchen exact metrics, ")[1:]
+    assert len(blocks) == 2
+    for block in blocks:
+        rows = {}
+        for line in block.splitlines()[2:5]:
+            name, values = line[:24].strip(), [float(v.rstrip("%")) for v in line[24:].split()]
+            rows[name] = dict(zip(("rcc", "qtc", "qdc"), values, strict=True))
+        calculi, gaussian, rule = rows["qsrnet-calculi"], rows["qsrnet (one Gaussian)"], rows["thresholds baseline"]
+        assert all(calculi[c] >= rule[c] - 0.5 for c in ("qtc", "qdc")), block
+        assert all(calculi[c] >= gaussian[c] for c in ("rcc", "qtc", "qdc")), block
