@@ -64,8 +64,8 @@ class CarryOptions(NamedTuple):
       inside it (on 4 SimKitchen videos, seed 0, every item first seen in the opened refrigerator touched it,
       0.015-0.06 m, at rest). They are carried like any other object.
     attached: (part class, body class) pairs: a part that vanishes while its body is seen is carried with the
-      body (its last cloud moved by the body centre's displacement), agent or not; only where the pairs name
-      exactly one object of the body's class. On 4 perceived SimKitchen videos (seed 0, carried both ways) the
+      body (its last cloud moved by the body centre's displacement), agent or not; the pairs must name the
+      part class and exactly one object of the body class (perceive.attached_objects says which is missing). On 4 perceived SimKitchen videos (seed 0, carried both ways) the
       hand attached to the human gave metrics to 86 % of the hand's unseen pair-steps (none before) and QTC
       there rose from 46 to 54 % for the visibility preset (docs/perception.md).
     backward: also carry each object's next seen cloud back in time over the frames where carrying forward gives

@@ -217,13 +217,7 @@ def metric_tracks(seen_frames: Iterable[dict[str, np.ndarray]], times: np.ndarra
     state = initial_carry_state()
     agents = {n for n, c in pairs.objects.items() if options.carry is not None and c in options.carry.agents}
     fixtures = {n for n, c in pairs.objects.items() if options.carry is not None and c in options.carry.fixtures}
-    attached = {}
-    if options.carry is not None:
-        body_of = dict(options.carry.attached)
-        for n, c in pairs.objects.items():
-            bodies = [b for b, cb in pairs.objects.items() if cb == body_of.get(c)]
-            if len(bodies) == 1:  # a part goes with its body only when the pairs name one object of that class
-                attached[n] = bodies[0]
+    attached = attached_objects(pairs, options.carry)
     backward = options.carry is not None and options.carry.backward
     kept_seen, kept_used = [], []   # every frame's clouds, for the reverse pass (backward only)
     for k, clouds in enumerate(seen_frames):
@@ -277,6 +271,28 @@ def metric_tracks(seen_frames: Iterable[dict[str, np.ndarray]], times: np.ndarra
     return df
 
 
+def attached_objects(pairs: PairSet, carry: CarryOptions | None) -> dict[str, str]:
+    """Part object -> its body object, from carry.attached's (part class, body class) pairs: every object of a
+    part class goes with the one object of the body class. QSRKError when a class names no object of the pairs,
+    or the body class several (which body would a part follow?)."""
+    out: dict[str, str] = {}
+    if carry is None:
+        return out
+    classes = sorted(set(pairs.objects.values()))
+    for part, body in carry.attached:
+        parts = [n for n, c in pairs.objects.items() if c == part]
+        bodies = [n for n, c in pairs.objects.items() if c == body]
+        for cls, found in ((part, parts), (body, bodies)):
+            if not found:
+                raise QSRKError(f"carry attached ({part}, {body}): no object of class {cls!r} in the pairs "
+                                f"(their classes: {classes})")
+        if len(bodies) > 1:
+            raise QSRKError(f"carry attached ({part}, {body}): expected one object of class {body!r} to follow, "
+                            f"the pairs have {len(bodies)}: {bodies}")
+        out.update({n: bodies[0] for n in parts})
+    return out
+
+
 def _last_index(flags: np.ndarray) -> np.ndarray:
     """Per step k, the last index <= k where flags is True (-1 before the first) [T]."""
     return np.maximum.accumulate(np.where(flags, np.arange(len(flags)), -1)) if len(flags) else np.zeros(0, int)
@@ -301,6 +317,8 @@ def perceive(video_dirs: Sequence, pairs: PairSet | None = None, segmenter=None,
     if pairs is None:
         classes = segmenter.card.object_classes if segmenter is not None else None
         pairs = pair_set(PAPER_PAIRS, classes=classes, source="the default pairs (the paper's Table I)")
+    if options is not None and options.carry is not None:
+        attached_objects(pairs, check_carry_options(options.carry))
     task = functools.partial(perceive_video, pairs=pairs, segmenter=segmenter, options=options)
     tables = map_videos(task, list(video_dirs), jobs, scheduler, progress, desc="perceive")
     return pd.concat(tables, ignore_index=True)

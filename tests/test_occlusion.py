@@ -159,6 +159,17 @@ def test_an_attached_part_carried_both_ways_interpolates_its_offset_from_the_bod
         return df[df["subject"] == "hand"]["m2"].to_numpy()
 
     both_ways, forward = hand_to_box(attach._replace(backward=True)), hand_to_box(attach)
+    # a class the pairs do not name, or two bodies to follow: an error naming them, not a silent no-op
+    from perception.perceive import attached_objects
+
+    with pytest.raises(QSRKError, match=r"carry attached \(hand, person\): no object of class 'person' in the "
+                                        r"pairs \(their classes: \['box', 'hand', 'human'\]\)"):
+        attached_objects(pairs, OPT._replace(attached=(("hand", "person"),)))
+    two = pair_set([("hand", "box"), ("left", "box"), ("right", "box")],
+                   objects={"hand": "hand", "box": "box", "left": "human", "right": "human"})
+    with pytest.raises(QSRKError, match=r"expected one object of class 'human' to follow, the pairs have 2"):
+        attached_objects(two, attach)
+    assert attached_objects(pairs, attach) == {"hand": "human"} and attached_objects(pairs, None) == {}
     for k, (back, ahead) in enumerate(zip(both_ways, forward, strict=True)):
         w = k / 5
         between = body[k] + (1 - w) * offsets[0] + w * offsets[5]
