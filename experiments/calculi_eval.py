@@ -79,6 +79,7 @@ def main(argv=None) -> int:
 
 def _perceived(args) -> int:
     from experiments.estimators.observation_models import calculi_visibility_spec
+    from experiments.estimators.qsrnet import fit_per_value, predict_per_value
     from experiments.occlusion_eval import ensure_videos, unseen_rows
     from perception import CarryOptions, PerceptionOptions, load_default, pair_set, perceive, visibility
 
@@ -113,9 +114,8 @@ def _perceived(args) -> int:
     preds = {name: predict(m, test, "filter") for name, m in models.items()}
     for name, spec in (("qsrnet, per subject", qsrnet()),
                        ("calculi-visibility, per s.", load_spec("qsrnet-calculi-visibility"))):
-        parts = [predict(fit(spec, train[train["subject"] == s]), test[test["subject"] == s], "filter")
-                 for s in test["subject"].unique()]
-        preds[name] = pd.concat(parts).loc[test.index]
+        per_subject = fit_per_value(spec, train, "subject", f"{name} training videos")
+        preds[name] = predict_per_value(per_subject, test, "filter", "subject", f"{name} test videos")
     preds["thresholds baseline"] = thresholds_predict(test)
     for name, pred in preds.items():
         for label, rows in (("all", slice(None)), ("seen", ~unseen), ("unseen", unseen), ("hand u.", hand_unseen)):

@@ -149,7 +149,8 @@ def carry_step(state: CarryState, clouds: Mapping[str, np.ndarray], t: float, op
     agents: the names of the objects never carried (perceive_video passes those of the classes options.agents);
     fixtures: the names of the objects that never count as moving (those of the classes options.fixtures);
     attached: part name -> body name (those of the class pairs options.attached): an unseen part is carried at
-    its last seen cloud moved with its body's centre since then, while the body is seen. Pure: `state` is not modified. t: the frame's time in seconds, after state.t."""
+    its last seen cloud moved with its body's centre since then, while the body is seen.
+    Pure: `state` is not modified. t: the frame's time in seconds, after state.t."""
     if state.t is not None and not t > state.t:
         raise QSRKError(f"carry t: expected a time after the previous frame's {state.t}, got {t}")
     seen = dict(clouds)
@@ -225,12 +226,22 @@ def visibility(since_subject, since_object) -> np.ndarray:
     return out.astype(object)
 
 
+def last_seen_index(seen: np.ndarray) -> np.ndarray:
+    """Per frame k, the last frame <= k where seen (bool [T]) is True, -1 before the first: int [T]."""
+    seen = np.asarray(seen, dtype=bool)
+    return np.maximum.accumulate(np.where(seen, np.arange(len(seen)), -1)) if len(seen) else np.zeros(0, int)
+
+
+def next_seen_index(seen: np.ndarray) -> np.ndarray:
+    """Per frame k, the first frame >= k where seen (bool [T]) is True, T after the last: int [T]."""
+    seen = np.asarray(seen, dtype=bool)
+    return len(seen) - 1 - last_seen_index(seen[::-1])[::-1]
+
+
 def steps_since_seen(seen: np.ndarray) -> np.ndarray:
     """Frames since an object was last seen, float [T], from seen (bool [T]): 0 where seen, k after k unseen
     frames, NaN before its first sighting (never seen yet)."""
-    seen = np.asarray(seen, dtype=bool)
-    steps = np.arange(len(seen))
-    last = np.maximum.accumulate(np.where(seen, steps, -1)) if len(seen) else np.zeros(0, int)
-    out = (steps - last).astype(float)
+    last = last_seen_index(seen)
+    out = (np.arange(len(last)) - last).astype(float)
     out[last < 0] = np.nan
     return out

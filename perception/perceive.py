@@ -41,6 +41,8 @@ from .occlusion import (
     carry_step,
     check_carry_options,
     initial_carry_state,
+    last_seen_index,
+    next_seen_index,
     steps_since_seen,
     visibility,
 )
@@ -235,14 +237,14 @@ def metric_tracks(seen_frames: Iterable[dict[str, np.ndarray]], times: np.ndarra
     if backward:
         carried_back = carry_backward(kept_seen, times[:len(kept_seen)], options.carry, agents, fixtures,
                                       attached)
-        last_seen = {n: _last_index(seen[n][:len(kept_seen)]) for n in attached}
-        next_seen = {n: _last_index(seen[n][:len(kept_seen)][::-1])[::-1] for n in attached}
+        last_seen = {n: last_seen_index(seen[n][:len(kept_seen)]) for n in attached}
+        next_seen = {n: next_seen_index(seen[n][:len(kept_seen)]) for n in attached}
         for k, back in enumerate(carried_back):
             # an object with a cloud forward (seen or carried) keeps it; the reverse pass fills the rest
             changed = {n: c for n, c in back.items() if n not in kept_used[k]}
             for n in attached.keys() & back.keys() & kept_used[k].keys():
                 if not seen[n][k]:  # carried with its body both ways: its offset from the body interpolated
-                    j, l_ = last_seen[n][k], len(kept_seen) - 1 - next_seen[n][k]
+                    j, l_ = last_seen[n][k], next_seen[n][k]
                     w = (times[k] - times[j]) / (times[l_] - times[j])
                     ahead = kept_used[k][n]
                     changed[n] = ahead + w * (back[n].mean(axis=0) - ahead.mean(axis=0))
@@ -291,11 +293,6 @@ def attached_objects(pairs: PairSet, carry: CarryOptions | None) -> dict[str, st
                             f"the pairs have {len(bodies)}: {bodies}")
         out.update({n: bodies[0] for n in parts})
     return out
-
-
-def _last_index(flags: np.ndarray) -> np.ndarray:
-    """Per step k, the last index <= k where flags is True (-1 before the first) [T]."""
-    return np.maximum.accumulate(np.where(flags, np.arange(len(flags)), -1)) if len(flags) else np.zeros(0, int)
 
 
 def perceive(video_dirs: Sequence, pairs: PairSet | None = None, segmenter=None,
