@@ -212,33 +212,43 @@ def _linear_back_step(engine: Engine, tables: Tables, keep: str, shape: tuple):
     """One smoother step in linear space: (beta_t+1, (alpha_t, e_t+1, shift_t+1, valid_t+1, valid_t)) ->
     (beta_t, (kept gamma_t, underflowed [])). shape: the carry's [*carry].
 
-    beta_t = back_predict(beta_t+1 exp(e_t+1 - shift_t+1) / s_v), normalised to sum 1 over states (uniform
-    after a sequence's last step); gamma_t = alpha_t beta_t / z. The test for lost precision is on the sums
-    that matter: s_v = sum_z' beta_t+1 e_t+1 and z = sum_z alpha_t beta_t (gamma's normaliser).
+    beta_t = back_predict(v) / s_v with v = beta_t+1 exp(e_t+1 - shift_t+1) and s_v = sum_z' v (so beta_t
+    <= 1 and its scale is reset every step), uniform after a sequence's last step; gamma_t = alpha_t beta_t
+    / z. beta travels as (w, scale [B], offset [B]) = w scale + offset, so that neither the normalisation
+    nor the choice of uniform costs a pass over [*carry]: both fuse into the next reads. The test for lost
+    precision is on the sums that matter: s_v and z = sum_z alpha_t beta_t (gamma's normaliser).
     """
     per_seq = engine.per_sequence
     mask = 1.0 if engine.state_mask is None else engine.states_in_carry(engine.state_mask)
-    uniform = jnp.full(shape, 1.0 / engine.num_states, jnp.float32)
+    b = shape[engine.batch_axis]
+    start = (jnp.zeros(shape, jnp.float32), jnp.zeros(b, jnp.float32),
+             jnp.full(b, 1.0 / engine.num_states, jnp.float32))
 
-    def step(beta_next, xs):
+    def step(carry, xs):
+        w_next, scale_next, offset_next = carry
         alpha_t, le_n, shift_n, valid_n, valid_t = xs
+        beta_next = w_next * per_seq(scale_next) + per_seq(offset_next)
         v = beta_next * jnp.exp(le_n - per_seq(shift_n)) * mask
         s_v = engine.sum_states(v)
-        beta = engine.back_predict(tables, _divide(v, per_seq(_positive(s_v))))
-        # beta / sum(beta), or uniform after the sequence's end
-        beta = where_per_sequence(engine, valid_n, beta, _divide(1.0, _positive(engine.sum_states(beta))),
-                                  1.0 / engine.num_states)
-        g = alpha_t * beta
-        z = engine.sum_states(g)
+        w = engine.back_predict(tables, v)
+        # beta_t = w / s_v, or uniform after the sequence's end
+        scale = jnp.where(valid_n, _divide(1.0, _positive(s_v)), 0.0)
+        offset = jnp.where(valid_n, 0.0, 1.0 / engine.num_states)
+        g = alpha_t * (w * per_seq(scale) + per_seq(offset))
+        if keep == "variables":  # z from one marginal, normalised after the reduction: [B, n_v], not [*carry]
+            marginals = variables_in_carry(engine, g)
+            z = jnp.sum(marginals[0], axis=1)
+        else:
+            z = engine.sum_states(g)
         under = jnp.any(((s_v < UNDERFLOW) & valid_n) | ((z < UNDERFLOW) & valid_t))
         inv_z = _divide(1.0, _positive(z))
-        if keep == "variables":  # normalised after the reduction: [B, n_v] divides instead of [*carry]
-            kept = tuple(y * inv_z[:, None] for y in variables_in_carry(engine, g))
+        if keep == "variables":
+            kept = tuple(y * inv_z[:, None] for y in marginals)
         else:
             kept = g * per_seq(inv_z)
-        return beta, (kept, under)
+        return (w, scale, offset), (kept, under)
 
-    return step, uniform
+    return step, start
 
 
 def _log_back_step(engine: Engine, tables: Tables, keep: str, b: int):
