@@ -5,7 +5,9 @@
 Times, after JIT warm-up (medians): filter end to end (emissions included), smoothed marginals, and one
 OnlineFilter step for 20 pairs; the calculi preset's filter against the Gaussian preset's, timed in turn within
 each repeat, in wall and process-CPU time. Checks both engines give the same log-likelihoods and the same
-filtered and smoothed joint marginals (loglik_match, marginals_match). Last line: one JSON object.
+filtered and smoothed joint marginals (loglik_match, marginals_match). The filter against its arithmetic
+floor (filter_flops at the rate of a 2048^3 float32 matmul in the same run): filter_vs_floor. Last line: one
+JSON object.
 """
 
 from __future__ import annotations
@@ -85,6 +87,28 @@ def dynamax_peer(spec, params):
     return hmm, dparams, props
 
 
+def matmul_rate(n: int = 2048, repeats: int = 5) -> float:
+    """This machine's practical float32 peak: FLOP/s of one n x n x n matmul under XLA (median)."""
+    a = jnp.ones((n, n), jnp.float32)
+    mm = jax.jit(lambda x: x @ x)
+    return 2.0 * n**3 / timed(lambda: mm(a), repeats)
+
+
+def filter_flops(spec, batch: int, steps: int) -> float:
+    """The filter's arithmetic floor in FLOPs: per sequence and step, a factored predict that sums out each
+    variable's old value once (2 K sum_v n_v, the findings note's 2K(5 + 5 + 27) for qsrnet) plus each
+    Gaussian group's log-densities of all its configurations as one product over the 1 + d + d(d + 1)/2
+    quadratic features (2 F S). Element-wise work (exp, normalising) is not counted."""
+    k = spec.num_states
+    predict = 2 * k * sum(spec.sizes)
+    emissions = 0
+    for group in spec.observations:
+        d = len(group.metrics)
+        configs = int(np.prod([spec.sizes[spec.index(v)] for v in group.given]))
+        emissions += 2 * (1 + d + d * (d + 1) // 2) * configs
+    return float(batch * steps * (predict + emissions))
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser()
     ap.add_argument("--batch", type=int, default=1000)
@@ -126,6 +150,13 @@ def main(argv=None):
     res["smooth_s"] = timed(lambda: engine.smooth(params, metrics), args.repeats)
     res["smooth_joint_s"] = timed(lambda: engine.smooth_joint(params, metrics), args.repeats)
     res["log_likelihood_s"] = timed(lambda: engine.log_likelihood(params, metrics), args.repeats)
+    # the floor: the filter's counted arithmetic at this machine's matmul rate, measured in the same run
+    res["matmul_gflops"] = matmul_rate() / 1e9
+    res["filter_floor_s"] = filter_flops(spec, args.batch, args.steps) / (res["matmul_gflops"] * 1e9)
+    res["filter_vs_floor"] = res["filter_s"] / res["filter_floor_s"]
+    print(f"floor  : {filter_flops(spec, args.batch, args.steps) / 1e9:.2f} GFLOP at {res['matmul_gflops']:.0f} "
+          f"GFLOP/s (2048^3 matmul) = {res['filter_floor_s'] * 1e3:.1f} ms; the filter takes "
+          f"{res['filter_vs_floor']:.2f}x that")
     ll_ours = np.asarray(engine.log_likelihood(params, metrics))
 
     online = OnlineFilter(Model(spec, params), 20)

@@ -16,7 +16,7 @@ TIMES = {
                      "smooth_joint_s", "log_likelihood_s",
                      "online_step_ms_20_pairs", "dynamax_filter_s", "dynamax_smooth_s", "filter_speedup_vs_dynamax",
                      "filter_joint_speedup_vs_dynamax", "smooth_speedup_vs_dynamax",
-                     "smooth_joint_speedup_vs_dynamax"],
+                     "smooth_joint_speedup_vs_dynamax", "matmul_gflops", "filter_floor_s", "filter_vs_floor"],
     "em.py": ["ours_em_iteration_s", "ours_first_iteration_s", "ours_peak_rss_mb", "dynamax_em_iteration_s",
               "dynamax_peak_rss_mb", "em_speedup_vs_dynamax", "memory_ratio_vs_dynamax"],
     "qsrlib_speed.py": ["vectorised_s", "loop_s", "ratio", "min_ratio", "strings_ratio"],
