@@ -2,6 +2,7 @@
 
 import itertools
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -12,6 +13,7 @@ from qsr_kinematics.inference.factored import (
     make_plan,
     make_schedule,
     max_product,
+    merged_einsum,
     stage_factors,
     sum_product,
 )
@@ -96,3 +98,24 @@ def test_the_elimination_order_is_the_cheapest_of_every_order(spec, direction):
     if spec.name == "qsrnet-contact" and direction == "backward":
         # the greedy order (cheapest stage first: C') costs 3.6x more before fusion, 9x after
         assert brute == 101_250 and make_plan(spec, direction).cost() == 95_175
+
+
+@pytest.mark.parametrize("subscripts,shapes", [
+    ("qrdb,qRDrd->qRDb", [(3, 2, 4, 5), (3, 6, 7, 2, 4)]),  # the R (x) D block: (r, d) and (R, D) merge
+    ("Qq,qRDb->QRDb", [(4, 3), (3, 2, 5, 6)]),              # the Q stage: (R, D, b) merges
+    ("abcd,bc->ad", [(2, 3, 4, 5), (3, 4)]),                # a run contracted away
+    ("acb,cb->a", [(2, 3, 4), (3, 4)]),
+    ("ab,ba->ab", [(2, 3), (3, 2)]),                        # nothing to merge: plain einsum
+    ("abc,cd->abd", [(2, 3, 4), (4, 5)]),
+])
+def test_merged_einsum_is_the_einsum_and_so_is_its_vjp(subscripts, shapes):
+    rng = np.random.default_rng(0)
+    ops = [jnp.asarray(rng.normal(size=s), jnp.float32) for s in shapes]
+    out = merged_einsum(subscripts, *ops)
+    np.testing.assert_allclose(out, np.einsum(subscripts, *[np.asarray(o, np.float64) for o in ops]),
+                               rtol=1e-5, atol=1e-5)
+    ct = jnp.asarray(rng.normal(size=out.shape), jnp.float32)
+    ours = jax.vjp(lambda *xs: merged_einsum(subscripts, *xs), *ops)[1](ct)
+    plain = jax.vjp(lambda *xs: jnp.einsum(subscripts, *xs), *ops)[1](ct)
+    for a, b in zip(ours, plain, strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
