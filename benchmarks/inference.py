@@ -151,10 +151,11 @@ def main(argv=None):
     res["smooth_joint_s"] = timed(lambda: engine.smooth_joint(params, metrics), args.repeats)
     res["log_likelihood_s"] = timed(lambda: engine.log_likelihood(params, metrics), args.repeats)
     # the floor: the filter's counted arithmetic at this machine's matmul rate, measured in the same run
+    flops = filter_flops(spec, args.batch, args.steps)
     res["matmul_gflops"] = matmul_rate() / 1e9
-    res["filter_floor_s"] = filter_flops(spec, args.batch, args.steps) / (res["matmul_gflops"] * 1e9)
+    res["filter_floor_s"] = flops / (res["matmul_gflops"] * 1e9)
     res["filter_vs_floor"] = res["filter_s"] / res["filter_floor_s"]
-    print(f"floor  : {filter_flops(spec, args.batch, args.steps) / 1e9:.2f} GFLOP at {res['matmul_gflops']:.0f} "
+    print(f"floor  : {flops / 1e9:.2f} GFLOP at {res['matmul_gflops']:.0f} "
           f"GFLOP/s (2048^3 matmul) = {res['filter_floor_s'] * 1e3:.1f} ms; the filter takes "
           f"{res['filter_vs_floor']:.2f}x that")
     ll_ours = np.asarray(engine.log_likelihood(params, metrics))

@@ -107,6 +107,7 @@ def test_the_elimination_order_is_the_cheapest_of_every_order(spec, direction):
     ("acb,cb->a", [(2, 3, 4), (3, 4)]),
     ("ab,ba->ab", [(2, 3), (3, 2)]),                        # nothing to merge: plain einsum
     ("abc,cd->abd", [(2, 3, 4), (4, 5)]),
+    ("aabc,bc->a", [(3, 3, 4, 5), (4, 5)]),                # a diagonal: left to jnp.einsum
 ])
 def test_merged_einsum_is_the_einsum_and_so_is_its_vjp(subscripts, shapes):
     rng = np.random.default_rng(0)

@@ -302,8 +302,10 @@ def merged_einsum(subscripts: str, *operands):
     """
     inputs, output = subscripts.split("->")
     terms = inputs.split(",") + [output]
+    if "." in subscripts or any(len(set(t)) < len(t) for t in terms):
+        return jnp.einsum(subscripts, *operands)  # ellipses and diagonals: nothing to merge safely
     size = {}
-    for term, op in zip(terms, operands, strict=False):
+    for term, op in zip(terms[:-1], operands, strict=True):
         size.update(zip(term, op.shape, strict=True))
     letters = list(dict.fromkeys(c for t in terms for c in t))
 
@@ -325,7 +327,7 @@ def merged_einsum(subscripts: str, *operands):
     def short(t: str) -> str:
         return "".join(head[c][0] for c in t if c in head)
 
-    ops = [op.reshape(tuple(head[c][1] for c in t if c in head)) for t, op in zip(terms, operands, strict=False)]
+    ops = [op.reshape(tuple(head[c][1] for c in t if c in head)) for t, op in zip(terms[:-1], operands, strict=True)]
     y = jnp.einsum(",".join(short(t) for t in terms[:-1]) + "->" + short(output), *ops)
     return y.reshape(tuple(size[c] for c in output))
 
