@@ -28,6 +28,7 @@ import numpy as np
 from ..errors import QSRKError
 from . import messages
 from .engine import Engine
+from .precision import precise_jit
 
 
 class FilterResult(NamedTuple):
@@ -120,7 +121,7 @@ def _variables_bt(engine: Engine, kept) -> dict:
 
 
 # ---- the jitted implementations (engine and output form static) -----------------------------------------
-@functools.partial(jax.jit, static_argnames=("engine",))
+@functools.partial(precise_jit, static_argnames=("engine",))
 def _log_likelihood(engine: Engine, params, metrics, lengths, labels):
     tables = engine.tables(params)
     x, valid, lab = _time_major(metrics, lengths, labels)
@@ -131,7 +132,7 @@ def _log_likelihood(engine: Engine, params, metrics, lengths, labels):
     return exact, under
 
 
-@functools.partial(jax.jit, static_argnames=("engine", "joint"))
+@functools.partial(precise_jit, static_argnames=("engine", "joint"))
 def _filter(engine: Engine, params, metrics, lengths, labels, joint: bool):
     tables = engine.tables(params)
     x, valid, lab = _time_major(metrics, lengths, labels)
@@ -151,7 +152,7 @@ def _filter(engine: Engine, params, metrics, lengths, labels, joint: bool):
     return FilterResult(marg, ll, under)
 
 
-@functools.partial(jax.jit, static_argnames=("engine", "joint", "chunk"))
+@functools.partial(precise_jit, static_argnames=("engine", "joint", "chunk"))
 def _smooth(engine: Engine, params, metrics, lengths, labels, joint: bool, chunk: int | None = None):
     """chunk: steps per checkpoint chunk (messages.smooth_pass); None: messages.smooth_chunk_length."""
     tables = engine.tables(params)
@@ -171,7 +172,7 @@ def _smooth(engine: Engine, params, metrics, lengths, labels, joint: bool, chunk
     return SmoothResult(marg, ll, under)
 
 
-@functools.partial(jax.jit, static_argnames=("engine",))
+@functools.partial(precise_jit, static_argnames=("engine",))
 def _viterbi(engine: Engine, params, metrics, lengths, labels):
     tables = engine.tables(params)
     x, valid, lab = _time_major(metrics, lengths, labels)

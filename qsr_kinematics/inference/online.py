@@ -32,6 +32,7 @@ from ..params import Params
 from .engine import Engine, Tables, engine_for
 from .factored import log_sum_product, safe_log, safe_logsumexp
 from .messages import UNDERFLOW, _divide, _positive, lost_mass, variables_from_log, variables_in_carry
+from .precision import precise_jit
 
 
 class OnlineState(NamedTuple):
@@ -53,7 +54,7 @@ class OnlineStep(NamedTuple):
     log_space: jnp.ndarray
 
 
-@functools.partial(jax.jit, static_argnames=("engine",))
+@functools.partial(precise_jit, static_argnames=("engine",))
 def _tables_jit(engine: Engine, params: Params) -> Tables:
     """One compiled call (eager, the tables are a few hundred small ops, each compiled on first use)."""
     return engine.tables(params, pattern_tables=True)
@@ -108,7 +109,7 @@ def online_step(engine: Engine, tables: Tables | Params, state: OnlineState, met
                  labels)
 
 
-@functools.partial(jax.jit, static_argnames=("engine",))
+@functools.partial(precise_jit, static_argnames=("engine",))
 def _step(engine: Engine, tables: Tables, state: OnlineState, x, active, labels=None):
     """The fast linear-space step, or, if it may have lost mass that matters (see messages.forward_linear),
     the same step in log space; both from the exact log prior in the state."""

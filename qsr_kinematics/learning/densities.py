@@ -23,6 +23,7 @@ import optax
 import optax.tree_utils as otu
 
 from ..inference import kinds
+from ..inference.precision import precise_jit
 from ..params import Gaussian, Mixture, StudentT, Threshold, component_shape, group_config_shape
 
 RELATIVE_FLOOR = 1e-4   # variance floor, relative to the metric's variance
@@ -145,7 +146,7 @@ def _solver(key, group, log_density, steps: int):
         ll = log_density(to_group(group, u, floors, fixed), x)
         return -jnp.sum(w * jnp.where(w > 0, ll, 0.0)) / jnp.maximum(jnp.sum(w), 1e-30)
 
-    @jax.jit
+    @precise_jit
     def run(u0, fixed, floors, x, w):
         fun = functools.partial(objective, fixed=fixed, floors=floors, x=x, w=w)
         value_and_grad = optax.value_and_grad_from_state(fun)

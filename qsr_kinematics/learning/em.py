@@ -27,6 +27,7 @@ from tqdm.auto import tqdm
 from ..errors import QSRKError
 from ..inference import Engine, check_inputs, emissions, engine_for
 from ..inference.devices import batch_mesh, batch_sharding, gather, pad_batch, place
+from ..inference.precision import precise_jit
 from ..params import Params, full_covariance, group_config_shape
 from ..spec import ModelSpec
 from .densities import fit_group, floors_for
@@ -122,7 +123,7 @@ def array_source(metrics, lengths=None, labels=None, batch_size: int = 256) -> C
 # ---- the E-step -------------------------------------------------------------------------------------------
 @functools.lru_cache(maxsize=16)
 def _estep_jit(engine: Engine):
-    return jax.jit(functools.partial(chunk_statistics, engine), static_argnames=("patterns", "robust"))
+    return precise_jit(functools.partial(chunk_statistics, engine), static_argnames=("patterns", "robust"))
 
 
 def _as_host(tree):

@@ -25,6 +25,7 @@ from tqdm.auto import tqdm
 
 from ..errors import QSRKError
 from ..inference import Engine, check_inputs, engine_for, log_likelihood
+from ..inference.precision import precise_jit
 from ..params import (
     Params,
     initial_zero_masks,
@@ -100,7 +101,7 @@ def _chunk_objective(engine: Engine, spec, u, metrics, lengths, labels, objectiv
 @functools.lru_cache(maxsize=16)
 def _value_and_grad(engine: Engine, objective: str):
     fn = functools.partial(_chunk_objective, engine, engine.spec)
-    return jax.jit(jax.value_and_grad(lambda u, m, n, lab: fn(u, m, n, lab, objective)))
+    return precise_jit(jax.value_and_grad(lambda u, m, n, lab: fn(u, m, n, lab, objective)))
 
 
 @functools.lru_cache(maxsize=16)
@@ -108,7 +109,7 @@ def _prior_value_and_grad(engine: Engine, prior: PriorOptions):
     """(u, hyper) -> (log p(theta), its gradient wrt u), compiled once per spec and prior (run eagerly, it
     costs a fraction of a second per call)."""
     spec = engine.spec
-    return jax.jit(jax.value_and_grad(lambda u, hyper: log_prior(spec, to_params(spec, u), hyper, prior)))
+    return precise_jit(jax.value_and_grad(lambda u, hyper: log_prior(spec, to_params(spec, u), hyper, prior)))
 
 
 @functools.lru_cache(maxsize=16)
@@ -121,7 +122,7 @@ def _adam_step(learning_rate: float):
         updates, state = tx.update(jax.tree.map(lambda g: scale * g, grad), state, u)
         return optax.apply_updates(u, updates), state
 
-    return tx, jax.jit(step)
+    return tx, precise_jit(step)
 
 
 def objective_value(spec, u, source, prepared, opt: GradientOptions, engine=None):
