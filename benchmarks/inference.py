@@ -3,8 +3,8 @@
     OPENBLAS_NUM_THREADS=1 python benchmarks/inference.py [--batch 1000] [--steps 120] [--repeats 3]
 
 Times, after JIT warm-up (medians): filter end to end (emissions included), smoothed marginals, and one
-OnlineFilter step for 20 pairs; the calculi preset's filter against the Gaussian preset's, timed in turn within
-each repeat, in wall and process-CPU time. Checks both engines give the same log-likelihoods and the same
+OnlineFilter step for 20 pairs, in wall and process-CPU time; ours and dynamax's rows timed in turn within each
+repeat (and, in a loop of their own, the calculi preset's filter against the Gaussian preset's). Checks both engines give the same log-likelihoods and the same
 filtered and smoothed joint marginals (loglik_match, marginals_match). The filter against its arithmetic
 floor (filter_flops at the rate of a 2048^3 float32 matmul in the same run): filter_vs_floor. Last line: one
 JSON object.
@@ -47,15 +47,20 @@ def timed(fn, repeats):
     return statistics.median(times)
 
 
-def timed_alternating(fns: dict, repeats):
+def timed_alternating(fns: dict, repeats, settle: bool = False):
     """The median wall and process-CPU seconds of each fn, after a warm-up each, timed in turn within every
     repeat (a comparison on a shared machine: each repeat's load falls on every fn alike). Returns
-    {name: (wall_s, cpu_s)}; CPU time (all of XLA's threads) measures the work, wall time also the waiting."""
+    {name: (wall_s, cpu_s)}; CPU time (all of XLA's threads) measures the work, wall time also the waiting.
+    settle: one untimed call of the same fn just before each timed one, so that no fn is timed on the caches
+    and freed pages another fn left (measured: our 0.1 s filter timed right after dynamax's smoother took 1.2x
+    its time in a loop of its own)."""
     for fn in fns.values():
         jax.block_until_ready(fn())
     wall, cpu = {k: [] for k in fns}, {k: [] for k in fns}
     for _ in range(repeats):
         for k, fn in fns.items():
+            if settle:
+                jax.block_until_ready(fn())
             t0, c0 = time.perf_counter(), time.process_time()
             jax.block_until_ready(fn())
             wall[k].append(time.perf_counter() - t0)
@@ -144,12 +149,33 @@ def main(argv=None):
           f"{res['calculi_filter_cpu_s'] * 1e3:.0f} ms: {res['calculi_filter_cpu_vs_gaussian']:.2f}x); with two-scale "
           f"threshold noise {res['calculi_outliers_filter_s'] * 1e3:.1f} ms (CPU "
           f"{res['calculi_outliers_filter_cpu_vs_gaussian']:.2f}x the Gaussian's)")
-    # against dynamax every row is timed the same way: repeats of one call after its warm-up
-    res["filter_s"] = timed(lambda: engine.filter(params, metrics), args.repeats)
-    res["filter_joint_s"] = timed(lambda: engine.filter_joint(params, metrics), args.repeats)
-    res["smooth_s"] = timed(lambda: engine.smooth(params, metrics), args.repeats)
-    res["smooth_joint_s"] = timed(lambda: engine.smooth_joint(params, metrics), args.repeats)
-    res["log_likelihood_s"] = timed(lambda: engine.log_likelihood(params, metrics), args.repeats)
+    # ours and dynamax's rows timed in turn within every repeat (timed_alternating): this host's compute rate
+    # drifts over minutes (dynamax's filter measured 1.4 to 3.0 s in one day), so a ratio of medians taken
+    # minutes apart moved by up to 1.5x between runs; in turn, each repeat's state falls on both alike
+    ours = {"filter": lambda: engine.filter(params, metrics), "filter_joint": lambda: engine.filter_joint(params, metrics),
+            "smooth": lambda: engine.smooth(params, metrics), "smooth_joint": lambda: engine.smooth_joint(params, metrics),
+            "log_likelihood": lambda: engine.log_likelihood(params, metrics)}
+    peers = {}
+    if not args.no_dynamax:
+        from dynamax.hidden_markov_model.inference import hmm_two_filter_smoother
+
+        hmm, dparams, _ = dynamax_peer(spec, params)
+        x = jnp.asarray(metrics)
+        d_filter = jax.jit(jax.vmap(lambda e: hmm.filter(dparams, e).marginal_loglik))
+        d_filter_full = jax.jit(jax.vmap(lambda e: hmm.filter(dparams, e).filtered_probs))
+
+        # dynamax 1.0.3 jits this function without marking compute_trans_probs static, so call the
+        # undecorated function inside our own jit to get smoothed marginals without the K x K pairwise sums.
+        two_filter = hmm_two_filter_smoother.__wrapped__
+
+        def smooth_one(e):
+            post = two_filter(*hmm._inference_args(dparams, e, None), compute_trans_probs=False)
+            return post.smoothed_probs
+
+        d_smooth = jax.jit(jax.vmap(smooth_one))
+        peers = {"dynamax_filter": lambda: d_filter_full(x), "dynamax_smooth": lambda: d_smooth(x)}
+    for name, (wall, cpu) in timed_alternating({**ours, **peers}, args.repeats, settle=True).items():
+        res[f"{name}_s"], res[f"{name}_cpu_s"] = wall, cpu
     # the floor: the filter's counted arithmetic at this machine's matmul rate, measured in the same run
     flops = filter_flops(spec, args.batch, args.steps)
     res["matmul_gflops"] = matmul_rate() / 1e9
@@ -169,25 +195,7 @@ def main(argv=None):
         online.step(step_metrics)
     res["online_step_ms_20_pairs"] = (time.perf_counter() - t0) / n * 1e3
 
-    if not args.no_dynamax:
-        from dynamax.hidden_markov_model.inference import hmm_two_filter_smoother
-
-        hmm, dparams, _ = dynamax_peer(spec, params)
-        x = jnp.asarray(metrics)
-        d_filter = jax.jit(jax.vmap(lambda e: hmm.filter(dparams, e).marginal_loglik))
-        d_filter_full = jax.jit(jax.vmap(lambda e: hmm.filter(dparams, e).filtered_probs))
-
-        # dynamax 1.0.3 jits this function without marking compute_trans_probs static, so call the
-        # undecorated function inside our own jit to get smoothed marginals without the K x K pairwise sums.
-        two_filter = hmm_two_filter_smoother.__wrapped__
-
-        def smooth_one(e):
-            post = two_filter(*hmm._inference_args(dparams, e, None), compute_trans_probs=False)
-            return post.smoothed_probs
-
-        d_smooth = jax.jit(jax.vmap(smooth_one))
-        res["dynamax_filter_s"] = timed(lambda: d_filter_full(x), args.repeats)
-        res["dynamax_smooth_s"] = timed(lambda: d_smooth(x), args.repeats)
+    if peers:
         ll_dyn = np.asarray(d_filter(x))
         res["max_abs_loglik_diff"] = float(np.max(np.abs(ll_dyn - ll_ours)))
         res["max_rel_loglik_diff"] = float(np.max(np.abs(ll_dyn - ll_ours) / np.maximum(1.0, np.abs(ll_dyn))))
@@ -203,10 +211,13 @@ def main(argv=None):
             peer = res[f"dynamax_{name}_s"]
             res[f"{name}_speedup_vs_dynamax"] = peer / res[f"{name}_s"]
             res[f"{name}_joint_speedup_vs_dynamax"] = peer / res[f"{name}_joint_s"]
+            # the work, all threads counted (both engines use both cores; a ratio less moved by waiting)
+            res[f"{name}_cpu_speedup_vs_dynamax"] = res[f"dynamax_{name}_cpu_s"] / res[f"{name}_cpu_s"]
             print(f"{name:<7}: ours {res[f'{name}_s'] * 1e3:8.1f} ms (per-variable marginals), "
                   f"{res[f'{name}_joint_s'] * 1e3:8.1f} ms (joint [B,T,K]); dynamax {peer * 1e3:8.1f} ms (joint) "
                   f"-> speed-up {res[f'{name}_speedup_vs_dynamax']:.1f}x / "
-                  f"{res[f'{name}_joint_speedup_vs_dynamax']:.1f}x")
+                  f"{res[f'{name}_joint_speedup_vs_dynamax']:.1f}x (CPU time {res[f'{name}_cpu_s'] * 1e3:.0f} / "
+                  f"{res[f'dynamax_{name}_cpu_s'] * 1e3:.0f} ms: {res[f'{name}_cpu_speedup_vs_dynamax']:.1f}x)")
         print(f"log-likelihood: max |diff| {res['max_abs_loglik_diff']:.2e} (relative "
               f"{res['max_rel_loglik_diff']:.2e}) -> match = {res['loglik_match']}")
         print(f"marginals: max |diff| filter {res['max_abs_filter_marginal_diff']:.2e}, smooth "
