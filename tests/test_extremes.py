@@ -90,6 +90,34 @@ def test_smoother_confined_by_exact_zeros_is_not_nan():
     np.testing.assert_allclose(float(sm.log_likelihood[0]), lik, rtol=1e-5)
 
 
+# Three states, no exact zero: w is entered with probability 1e-20 only, and y with 1e-12 from x.
+COMEBACK = ModelSpec("comeback", (Variable("A", ("x", "y", "w"), ("A",), "a"),),
+                     (ObservationGroup("g", ("m1",), ("A",), "diag"),))
+
+
+def test_a_tiny_normaliser_beside_a_tiny_prediction_stays_fast_and_exact():
+    """A step whose normaliser is about 1e-12 (an observation at y, predicted 1e-12) while w's prediction is
+    1e-20, and then w explains the data: the prediction that matters is s_t p(w) = 1e-32 before
+    normalisation. The linear pass runs the predict on unnormalised messages scaled by 2^100 (messages
+    _linear_step), so it neither flushes that product nor needs the log-space pass here; without the scale a
+    test on s_t p(w) would have sent this data to the slower pass, and one on p(w) would not have seen flushed
+    products."""
+    trans = np.array([[1.0, 1e-12, 1e-20], [0.1, 0.9, 1e-20], [0.1, 0.1, 0.8]], np.float32)
+    params = Params((np.array([1.0, 1e-30, 1e-30], np.float32),), (trans,),
+                    (Gaussian(np.array([[0.0], [10.0], [20.0]], np.float32), np.ones((3, 1), np.float32)),))
+    x = np.concatenate([np.zeros(6), [10.0], np.full(5, 20.0)]).astype(np.float32).reshape(1, -1, 1)
+    (lik, alpha, gamma), _ = dense(COMEBACK, params, x)
+    assert alpha[6, 1] > 0.99 and alpha[-1, 2] > 0.99  # y takes over at the jump, then w comes back
+    engine = engine_for(COMEBACK)
+    filt = filter(engine, params, x, joint=True)
+    assert not bool(filt.log_space)
+    np.testing.assert_allclose(float(filt.log_likelihood[0]), lik, rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(filt.marginals[0]), alpha, atol=1e-5)
+    sm = smooth(engine, params, x, joint=True)
+    assert not bool(sm.log_space)
+    np.testing.assert_allclose(np.asarray(sm.marginals[0]), gamma, atol=1e-5)
+
+
 def test_online_filter_takes_its_log_space_step_and_stays_exact():
     params, x = trap_params(), trap_data()
     (lik, alpha, _), _ = dense(TRAP, params, x)
