@@ -120,6 +120,27 @@ def _variables_bt(engine: Engine, kept) -> dict:
     return {name: jnp.swapaxes(y, 0, 1) for name, y in zip(engine.variable_names, kept, strict=True)}
 
 
+def _fast_or_log(under, log_pass, fast, joint: bool):
+    """lax.cond(under, log_pass, lambda: fast); with joint outputs every array through the cond is 1-D.
+
+    With [B, T, K] results XLA gave the conditional the memory layout of the log branch's transpose and then
+    copied the fast branch's result into it and back out: two copies of the whole output (324 MB each at
+    B = 1000, T = 120, K = 675) on the common path. A 1-D array has one layout, so the fast result passes
+    through as it is and the rare log branch pays for its own transpose: the joint filter 181 -> 149 ms,
+    the joint smoother 271 -> 249 ms (B = 1000, T = 120). The per-variable outputs ([B, T, n_v]) are left
+    as they are: flattened, they measured 3 % slower."""
+    if not joint:
+        return jax.lax.cond(under, log_pass, lambda: fast)
+    leaves, tree = jax.tree.flatten(fast)
+    shapes = [leaf.shape for leaf in leaves]
+
+    def flat(fn):
+        return lambda: [leaf.reshape(-1) for leaf in jax.tree.leaves(fn())]
+
+    out = jax.lax.cond(under, flat(log_pass), flat(lambda: fast))
+    return jax.tree.unflatten(tree, [leaf.reshape(shape) for leaf, shape in zip(out, shapes, strict=True)])
+
+
 # ---- the jitted implementations (engine and output form static) -----------------------------------------
 @functools.partial(precise_jit, static_argnames=("engine",))
 def _log_likelihood(engine: Engine, params, metrics, lengths, labels):
@@ -148,7 +169,7 @@ def _filter(engine: Engine, params, metrics, lengths, labels, joint: bool):
 
     kept, logc, under, _ = messages.forward_linear(engine, tables, x, valid, lab, keep)
     fast = (finish_linear(kept), jnp.sum(logc, axis=0))
-    marg, ll = jax.lax.cond(under, log_pass, lambda: fast)
+    marg, ll = _fast_or_log(under, log_pass, fast, joint)
     return FilterResult(marg, ll, under)
 
 
@@ -168,7 +189,7 @@ def _smooth(engine: Engine, params, metrics, lengths, labels, joint: bool, chunk
 
     kept, logc, under = messages.smooth_pass(engine, tables, x, valid, lab, keep, False, c)
     fast = (engine.carry_to_joint(kept) if joint else _variables_bt(engine, kept), jnp.sum(logc, axis=0))
-    marg, ll = jax.lax.cond(under, log_pass, lambda: fast)
+    marg, ll = _fast_or_log(under, log_pass, fast, joint)
     return SmoothResult(marg, ll, under)
 
 
