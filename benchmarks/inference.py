@@ -4,8 +4,9 @@
 
 Times, after JIT warm-up (medians): filter end to end (emissions included), smoothed marginals, and one
 OnlineFilter step for 20 pairs, in wall and process-CPU time; ours and dynamax's rows timed in turn within each
-repeat (and, in a loop of their own, the calculi preset's filter against the Gaussian preset's). Checks both engines give the same log-likelihoods and the same
-filtered and smoothed joint marginals (loglik_match, marginals_match). The filter against its arithmetic
+repeat (and, in a loop of their own, the calculi preset's filter against the Gaussian preset's). Checks both
+engines give the same log-likelihoods and the same filtered and smoothed joint marginals (loglik_match,
+marginals_match). The filter against its arithmetic
 floor (filter_flops at the rate of a 2048^3 float32 matmul in the same run): filter_vs_floor. Last line: one
 JSON object.
 """
@@ -52,8 +53,8 @@ def timed_alternating(fns: dict, repeats, settle: bool = False):
     repeat (a comparison on a shared machine: each repeat's load falls on every fn alike). Returns
     {name: (wall_s, cpu_s)}; CPU time (all of XLA's threads) measures the work, wall time also the waiting.
     settle: one untimed call of the same fn just before each timed one, so that no fn is timed on the caches
-    and freed pages another fn left (measured: our 0.1 s filter timed right after dynamax's smoother took 1.2x
-    its time in a loop of its own)."""
+    and freed pages another fn left (timed in turn without it, our 0.1 s filter took 1.2x its time in a loop
+    of its own; with it, what is left of that could not be told apart from the host's drift)."""
     for fn in fns.values():
         jax.block_until_ready(fn())
     wall, cpu = {k: [] for k in fns}, {k: [] for k in fns}
@@ -150,8 +151,8 @@ def main(argv=None):
           f"threshold noise {res['calculi_outliers_filter_s'] * 1e3:.1f} ms (CPU "
           f"{res['calculi_outliers_filter_cpu_vs_gaussian']:.2f}x the Gaussian's)")
     # ours and dynamax's rows timed in turn within every repeat (timed_alternating): this host's compute rate
-    # drifts over minutes (dynamax's filter measured 1.4 to 3.0 s in one day), so a ratio of medians taken
-    # minutes apart moved by up to 1.5x between runs; in turn, each repeat's state falls on both alike
+    # drifts within seconds (dynamax's filter measured 1.4 to 3.0 s in one day), so a ratio of medians taken
+    # a minute apart moved by up to 1.5x between runs; in turn, each repeat's state falls on both alike
     ours = {"filter": lambda: engine.filter(params, metrics), "filter_joint": lambda: engine.filter_joint(params, metrics),
             "smooth": lambda: engine.smooth(params, metrics), "smooth_joint": lambda: engine.smooth_joint(params, metrics),
             "log_likelihood": lambda: engine.log_likelihood(params, metrics)}

@@ -134,13 +134,13 @@ def lost_mass(engine: Engine, s, pred, support=None, scale=None):
     fell below UNDERFLOW (pred / scale, scale [B], where the prediction is unnormalised: the batch filter's).
     support [*carry] in {0, 1}: the reachable states; None: every allowed state (no CPT entry is an exact
     zero). Shared by the batch passes and the online step."""
-    floor = UNDERFLOW if scale is None else UNDERFLOW * scale
+    floor = UNDERFLOW if scale is None else UNDERFLOW * scale  # [B]: compared after the reduction
     if support is None:
         low = pred if engine.state_mask is None else jnp.where(engine.states_in_carry(engine.state_mask) > 0,
                                                                 pred, jnp.inf)
         return (s < UNDERFLOW) | (jnp.min(low, axis=engine.state_axes) < floor)
-    floor = floor if scale is None else engine.per_sequence(floor)
-    return (s < UNDERFLOW) | (jnp.max(jnp.where(pred < floor, support, 0.0), axis=engine.state_axes) > 0)
+    floor_per_state = floor if scale is None else engine.per_sequence(floor)  # broadcast against [*carry]
+    return (s < UNDERFLOW) | (jnp.max(jnp.where(pred < floor_per_state, support, 0.0), axis=engine.state_axes) > 0)
 
 
 # ---- the steps of each pass (one definition each, shared by the filters and the smoother) ---------------
