@@ -12,8 +12,9 @@ _EXPORTS = {
     ".baseline": ("baseline_labels",),
     ".calculi": ("QDC_LABELS", "QTC27", "RCC5", "Thresholds", "threshold_labels"),
     ".errors": ("QSRKError",),
-    ".inference": ("Engine", "FilterResult", "OnlineFilter", "OnlineResult", "engine_for"),
+    ".inference": ("Engine", "FilterResult", "OnlineFilter", "OnlineFilterSet", "OnlineResult", "engine_for"),
     ".model_io": ("Model", "load_model", "save_model"),
+    ".model_set": ("ModelSet", "fit_by"),
     ".params": ("Gaussian", "Params"),
     ".learning": ("fit",),
     ".pipeline": ("baseline_predict", "evaluate", "predict", "sample_tracks", "thresholds_predict"),
@@ -26,7 +27,8 @@ _EXPORTS = {
 
 __all__ = [
     "QDC_LABELS", "QTC27", "RCC5", "Thresholds", "threshold_labels", "QSRKError", "Engine", "FilterResult",
-    "engine_for", "Model", "load_model", "save_model", "OnlineFilter", "OnlineResult", "Gaussian", "Params",
+    "engine_for", "Model", "ModelSet", "fit_by", "load_model", "save_model", "OnlineFilter", "OnlineFilterSet",
+    "OnlineResult", "Gaussian", "Params",
     "baseline_labels", "baseline_predict", "evaluate", "fit", "predict", "sample_tracks", "thresholds_predict", "random_params", "sample", "ModelSpec",
     "ObservationGroup", "StateZero", "TransitionZero", "Variable", "independent_hmms", "qsrnet", "TrackBatch",
     "read_tracks", "tracks_to_batch", "validate_tracks", "write_tracks", "smooth_rates",

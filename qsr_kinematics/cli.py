@@ -58,6 +58,8 @@ def _cmd_fit(args) -> int:
     from .outputs import Output, check_outputs
 
     check_outputs([Output("--out", args.out, "model")], {"--tracks": args.tracks, "--spec": args.spec})
+    if args.by is not None and args.coordinator is not None:
+        raise QSRKError("fit: --by fits one model per value in this process; it does not take --coordinator")
     if args.method != "em" and args.coordinator is not None:
         raise QSRKError(f"fit: --coordinator applies to --method em (its E-step is split over the processes), "
                         f"got --method {args.method}")
@@ -76,7 +78,7 @@ def _cmd_fit(args) -> int:
         for name in ITERATIVE_ONLY:
             if getattr(args, name) is not None:
                 raise QSRKError(f"fit: {_flag(name)} applies to --method em|gradient|bayes")
-        model = fit(spec, args.tracks, source=args.tracks, supervised=SupervisedOptions(**settings))
+        kwargs = {"supervised": SupervisedOptions(**settings)}
     else:
         for name in ("max_iters", "restarts", "samples", "warmup"):
             value = getattr(args, name)
@@ -93,7 +95,18 @@ def _cmd_fit(args) -> int:
         if args.method == "bayes":
             kwargs["bayes_samples"] = 200 if args.samples is None else args.samples
             kwargs["bayes_warmup"] = 200 if args.warmup is None else args.warmup
-        model = fit(spec, args.tracks, source=args.tracks, method=args.method, **kwargs)
+    if args.by is not None:
+        from .model_set import fit_by
+        from .tracks import read_tracks
+
+        model_set = fit_by(spec, read_tracks(args.tracks), args.by, args.method, source=args.tracks, **kwargs)
+        save_model(model_set, args.out)
+        fitted = ", ".join(f"{value}: {m.info['sequences']} tracks, {m.info['steps']} steps"
+                           for value, m in model_set.models.items())
+        print(f"fitted {spec.name} ({spec.num_states} joint states, {args.method}) per {args.by}, "
+              f"{len(model_set.models)} models ({fitted}) -> {args.out}")
+        return 0
+    model = fit(spec, args.tracks, source=args.tracks, method=args.method, **kwargs)
     writer = not joined or args.process_id == 0  # every process holds the same parameters; process 0 writes
     if writer:
         save_model(model, args.out)  # atomic: an interrupted fit leaves no model file
@@ -115,7 +128,11 @@ def _cmd_show(args) -> int:
 
     if args.top < 0:
         raise QSRKError(f"show: --top: expected an integer >= 0, got {args.top}")
-    print(describe_model(load_model(args.model), top=args.top, all_configurations=args.all))
+    from .model_set import ModelSet, describe_set
+
+    model = load_model(args.model)
+    describe = lambda m: describe_model(m, top=args.top, all_configurations=args.all)  # noqa: E731
+    print(describe_set(model, describe) if isinstance(model, ModelSet) else describe(model))
     return 0
 
 
@@ -212,7 +229,9 @@ def _cmd_sample(args) -> int:
     if args.save_model:
         save_model(model, args.save_model)
     write_tracks(df, args.out)
-    print(f"sampled {args.sequences} sequences x {args.steps} steps -> {args.out}")
+    per = f" from each of {len(model.models)} models ({model.by} {', '.join(model.models)})" \
+        if hasattr(model, "models") else ""
+    print(f"sampled {args.sequences} sequences x {args.steps} steps{per} -> {args.out}")
     return 0
 
 
@@ -277,6 +296,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "--num-processes, --process-id; --method em); docs/distributed.md")
     p.add_argument("--num-processes", type=int, help="processes of the multi-process run")
     p.add_argument("--process-id", type=int, help="this process's index, 0 .. --num-processes - 1 (0 writes --out)")
+    p.add_argument("--by", metavar="COLUMN", help="one model per value of this column of the table (one value "
+                   "per pair, e.g. subject): a model set that filter, smooth, viterbi, show and sample take like a "
+                   "model; each pair is predicted by its value's model (docs/learning.md, 'One model per kind of pair')")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_fit)
     p = sub.add_parser("show", help="a model's spec, sample counts, each observation group's means and standard "

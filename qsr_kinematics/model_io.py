@@ -1,4 +1,5 @@
-"""Self-describing model files: spec + parameters + format version in one .npz, written atomically."""
+"""Self-describing model files: spec + parameters + format version in one .npz, written atomically; a model
+set (one model per value of a column, model_set.py) as its members' entries in one file."""
 
 from __future__ import annotations
 
@@ -30,15 +31,34 @@ class Model:
         validate_params(self.spec, self.params, "model.params")  # validated when built, like the spec
 
 
-def save_model(model: Model, path: str | os.PathLike) -> None:
-    """Write `model` to `path` (.npz) atomically (outputs.atomic_output: nothing half-written).
+def save_model(model, path: str | os.PathLike) -> None:
+    """Write a Model or a ModelSet (model_set.py) to `path` (.npz) atomically (outputs.atomic_output: nothing
+    half-written).
 
-    The model is first checked as load_model checks a file (validate_model), so no file is written that
-    load_model, and hence no command, would refuse."""
+    The model (each member of a set) is first checked as load_model checks a file (validate_model), so no
+    file is written that load_model, and hence no command, would refuse. A set's file holds its column and
+    values under "set" and each member's entries under "member.<i>."."""
+    from .model_set import ModelSet
+
     path = Path(path)
-    validate_model(model, source=str(path))
-    arrays = {"format": np.array(MODEL_FORMAT), "spec": np.array(model.spec.to_json(indent=None)),
-              "info": np.array(json.dumps(_jsonable(model.info)))}
+    if isinstance(model, ModelSet):
+        arrays = {"format": np.array(MODEL_FORMAT), "info": np.array(json.dumps(_jsonable(model.info))),
+                  "set": np.array(json.dumps({"by": model.by, "values": list(model.models)}))}
+        for i, (value, member) in enumerate(model.models.items()):
+            validate_model(member, source=f"{path}: {model.by} {value}")
+            arrays.update(_model_entries(member, f"member.{i}."))
+    elif isinstance(model, Model):
+        validate_model(model, source=str(path))
+        arrays = {"format": np.array(MODEL_FORMAT), **_model_entries(model, "")}
+    else:
+        raise QSRKError(f"{path}: expected a Model or a ModelSet to save, got {type(model).__name__}")
+    with atomic_output(path) as tmp:
+        np.savez(tmp, **arrays)
+
+
+def _model_entries(model: Model, prefix: str) -> dict:
+    """The archive entries of one model: spec, info and one array per parameter, each name after `prefix`."""
+    arrays = {"spec": np.array(model.spec.to_json(indent=None)), "info": np.array(json.dumps(_jsonable(model.info)))}
     for i, a in enumerate(model.params.initial):
         arrays[f"initial.{i}"] = np.asarray(a)
     for v, a in enumerate(model.params.transitions):
@@ -46,8 +66,7 @@ def save_model(model: Model, path: str | os.PathLike) -> None:
     for g, gp in enumerate(model.params.observations):  # one array per field of the group's kind
         for name, a in zip(GROUP_TYPES[model.spec.observations[g].kind]._fields, gp, strict=True):
             arrays[f"observations.{g}.{name}"] = np.asarray(a)
-    with atomic_output(path) as tmp:
-        np.savez(tmp, **arrays)
+    return {prefix + k: a for k, a in arrays.items()}
 
 
 def validate_model(model: Model, source: str = "model") -> None:
@@ -67,9 +86,10 @@ def _group_array(data, key: str, kind_type, field: str):
     return data[key]
 
 
-def load_model(path: str | os.PathLike) -> Model:
-    """Read a model written by `save_model`; parameters come back bit-identical. Raises QSRKError for anything
-    that is not a valid model file (never unpickles: model files hold plain arrays only)."""
+def load_model(path: str | os.PathLike):
+    """Read a Model (or a ModelSet: model_set.py) written by `save_model`; parameters come back bit-identical.
+    Raises QSRKError for anything that is not a valid model file (never unpickles: model files hold plain
+    arrays only)."""
     path = Path(path)
     if not path.is_file():
         raise QSRKError(f"{path}: no such model file")
@@ -88,7 +108,7 @@ def load_model(path: str | os.PathLike) -> Model:
         # numpy's own messages here may suggest allow_pickle=True: never for a file of unknown origin
         reason = "it holds Python objects" if "pickle" in str(exc) else " ".join(str(exc).split())
         raise QSRKError(f"{not_a_model}; {reason})") from None
-    if "format" not in data or "spec" not in data:
+    if "format" not in data or ("spec" not in data and "set" not in data):
         raise QSRKError(f"{not_a_model}; it has no format/spec entries)")
     try:
         fmt = int(data["format"])
@@ -96,34 +116,63 @@ def load_model(path: str | os.PathLike) -> Model:
         raise QSRKError(f"{path}: format: expected an integer, got {data['format']!r}") from None
     if fmt != MODEL_FORMAT:
         raise QSRKError(f"{path}: model format {fmt} is not supported (expected {MODEL_FORMAT})")
+    for name in data:
+        dtype = data[name].dtype
+        if name.rsplit(".", 1)[-1] not in ("format", "spec", "info", "set") and dtype not in PARAM_DTYPES \
+                and dtype.kind not in "iu":
+            raise QSRKError(f"{path}: {name}: expected float32 or float64 numbers, got dtype {dtype}")
+    if "set" not in data:
+        return _model_from_entries(data, "", str(path))
+    from .model_set import ModelSet
+
+    layout = _json_entry(data, "set", path)
+    if not (isinstance(layout, dict) and isinstance(layout.get("by"), str) and isinstance(layout.get("values"), list)
+            and layout["values"] and all(isinstance(v, str) for v in layout["values"])):
+        raise QSRKError(f"{path}: set: expected {{\"by\": column, \"values\": [text, ...]}}, got {layout!r}")
+    members = {value: _model_from_entries(data, f"member.{i}.", f"{path}: {layout['by']} {value}")
+               for i, value in enumerate(layout["values"])}
+    info = _json_entry(data, "info", path)
+    if not isinstance(info, dict):
+        raise QSRKError(f"{path}: info: expected a JSON object, got {type(info).__name__}")
     try:
-        spec = ModelSpec.from_json(str(data["spec"]))
+        return ModelSet(layout["by"], members, info)
     except QSRKError as exc:
-        raise QSRKError(f"{path}: spec: {exc}") from None
+        raise QSRKError(f"{path}: {exc}") from None
+
+
+def _json_entry(data: dict, key: str, path) -> object:
+    try:
+        return json.loads(str(data.get(key, "{}")))
+    except ValueError as exc:
+        raise QSRKError(f"{path}: {key}: expected JSON, got {exc}") from None
+
+
+def _model_from_entries(data: dict, prefix: str, source: str) -> Model:
+    """One model from the entries named `prefix`spec, `prefix`initial.0, ... of a model file (_model_entries)."""
+    if prefix + "spec" not in data:
+        raise QSRKError(f"{source}: model file lacks the entry {prefix + 'spec'!r}")
+    try:
+        spec = ModelSpec.from_json(str(data[prefix + "spec"]))
+    except QSRKError as exc:
+        raise QSRKError(f"{source}: spec: {exc}") from None
     except Exception as exc:  # a damaged spec entry: whatever from_json trips over
-        raise QSRKError(f"{path}: spec: not a valid model spec ({type(exc).__name__}: {exc})") from None
+        raise QSRKError(f"{source}: spec: not a valid model spec ({type(exc).__name__}: {exc})") from None
     n_init = 1 if spec.initial == "joint" else len(spec.variables)
     try:
         params = Params(
-            tuple(data[f"initial.{i}"] for i in range(n_init)),
-            tuple(data[f"transitions.{v}"] for v in range(len(spec.variables))),
-            tuple(GROUP_TYPES[group.kind](*(_group_array(data, f"observations.{g}.{name}", GROUP_TYPES[group.kind],
-                                                         name) for name in GROUP_TYPES[group.kind]._fields))
+            tuple(data[f"{prefix}initial.{i}"] for i in range(n_init)),
+            tuple(data[f"{prefix}transitions.{v}"] for v in range(len(spec.variables))),
+            tuple(GROUP_TYPES[group.kind](*(_group_array(data, f"{prefix}observations.{g}.{name}",
+                                                         GROUP_TYPES[group.kind], name)
+                                            for name in GROUP_TYPES[group.kind]._fields))
                   for g, group in enumerate(spec.observations)),
         )
     except KeyError as exc:
-        raise QSRKError(f"{path}: model file lacks the array {exc}") from exc
-    for name in data:
-        dtype = data[name].dtype
-        if name not in ("format", "spec", "info") and dtype not in PARAM_DTYPES and dtype.kind not in "iu":
-            raise QSRKError(f"{path}: {name}: expected float32 or float64 numbers, got dtype {dtype}")
-    validate_params(spec, params, source=str(path))
-    try:
-        info = json.loads(str(data.get("info", "{}")))
-    except ValueError as exc:
-        raise QSRKError(f"{path}: info: expected JSON, got {exc}") from None
+        raise QSRKError(f"{source}: model file lacks the array {exc}") from exc
+    validate_params(spec, params, source=source)
+    info = _json_entry(data, prefix + "info", source)
     if not isinstance(info, dict):
-        raise QSRKError(f"{path}: info: expected a JSON object, got {type(info).__name__}")
+        raise QSRKError(f"{source}: info: expected a JSON object, got {type(info).__name__}")
     return Model(spec, params, info)
 
 

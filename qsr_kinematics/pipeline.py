@@ -21,6 +21,7 @@ from .tracks import KEY_COLUMNS, TrackBatch, tracks_to_batch, validate_tracks
 
 if TYPE_CHECKING:
     from .model_io import Model
+    from .model_set import ModelSet
 
 MODES = ("filter", "smooth", "viterbi")
 
@@ -35,14 +36,20 @@ def batch_for(spec: ModelSpec, tracks: pd.DataFrame, source: str = "tracks") -> 
     return tracks_to_batch(tracks, spec.metric_columns, spec.label_sets, source)
 
 
-def predict(model: Model, tracks: pd.DataFrame, mode: str = "filter", source: str = "tracks") -> pd.DataFrame:
+def predict(model: Model | ModelSet, tracks: pd.DataFrame, mode: str = "filter", source: str = "tracks") -> pd.DataFrame:
     """Per-row relations: key columns, MAP label per variable, and (filter/smooth) p(<column>=<label>) columns.
+
+    A ModelSet (model_set.py) predicts each track with the member of its value of the set's column.
 
     filter: p(z_t | m_1:t) (online); smooth: p(z_t | m_1:T); viterbi: the joint MAP path (labels only).
     The label of filter/smooth is the argmax of each variable's marginal.
     """
     if mode not in MODES:
         raise QSRKError(f"mode: expected one of {list(MODES)}, got {mode!r}")
+    from .model_set import ModelSet, apply_by
+
+    if isinstance(model, ModelSet):  # each track by the member of its value of model.by
+        return apply_by(model, tracks, lambda member, rows, src: predict(member, rows, mode, src), source)
     from .inference import engine_for
     from .inference.devices import gather, on_devices
 
@@ -291,9 +298,24 @@ def _check_vocabulary(column: str, guess: pd.Series, true: pd.Series, pred: pd.D
                         f"the truth or the calculus, e.g. {sorted(known - {''})[:8]}")
 
 
-def sample_tracks(model: Model, sequences: int, steps: int, seed: int = 0, dt: float = 0.25,
+def sample_tracks(model: Model | ModelSet, sequences: int, steps: int, seed: int = 0, dt: float = 0.25,
                   subject: str = "subject", object_: str = "object") -> pd.DataFrame:
-    """A labelled track table drawn from a model: sequences seq000.., t = k dt, with label columns."""
+    """A labelled track table drawn from a model: sequences seq000.., t = k dt, with label columns.
+
+    A ModelSet: `sequences` from each member (seed + its index), its value in the set's column; where that
+    column is not subject or object, the sequence names get the value as a prefix (value/seq0000), so that
+    each track keeps one value."""
+    from .model_set import ModelSet
+
+    if isinstance(model, ModelSet):
+        parts = []
+        for i, (value, member) in enumerate(model.models.items()):
+            part = sample_tracks(member, sequences, steps, seed + i, dt, subject, object_)
+            part[model.by] = value
+            if model.by not in ("subject", "object"):
+                part["sequence"] = value + "/" + part["sequence"]
+            parts.append(part)
+        return pd.concat(parts, ignore_index=True)
     from .sampling import sample
 
     spec = model.spec

@@ -18,6 +18,7 @@ from .functional import (
 )
 from .online import (
     OnlineFilter,
+    OnlineFilterSet,
     OnlineResult,
     OnlineState,
     OnlineStep,
@@ -28,6 +29,6 @@ from .online import (
 
 __all__ = [
     "Engine", "Tables", "engine_for", "FilterResult", "SmoothResult", "ViterbiResult", "check_inputs", "filter",
-    "log_likelihood", "smooth", "viterbi", "OnlineFilter", "OnlineResult", "OnlineState", "OnlineStep",
+    "log_likelihood", "smooth", "viterbi", "OnlineFilter", "OnlineFilterSet", "OnlineResult", "OnlineState", "OnlineStep",
     "online_init", "online_reset", "online_step",
 ]

@@ -8,7 +8,8 @@ Pure (jit / vmap friendly; the state is a pytree you own):
     out.marginals["R"]            # [pairs, n_R] = p(R_t | m_1:t)
     state = online_reset(engine, tables, state, pairs)                       # pairs: [pairs] bool
 
-Convenience: `OnlineFilter(model, num_pairs).step(metrics)` keeps the state and maps label indices to names.
+Convenience: `OnlineFilter(model, num_pairs).step(metrics)` keeps the state and maps label indices to names;
+`OnlineFilterSet(model_set, groups)` does the same for a model set (one model per subject class, ...).
 
 The state holds log p(z_t+1 | m_1:t) per pair, exactly, in log space. A step runs in linear space when that
 is exact to float32 precision and in log space (log-sum-exp contractions) when it may not be (a normaliser
@@ -176,6 +177,9 @@ class OnlineFilter:
     """
 
     def __init__(self, model, num_pairs: int):
+        if hasattr(model, "models") and hasattr(model, "by"):  # a model_set.ModelSet
+            raise QSRKError(f"OnlineFilter: expected one Model, got a model set (one model per {model.by!r}); use "
+                            f"OnlineFilterSet(model_set, groups) with each pair's value of {model.by!r}")
         self.model = model
         self.engine = engine_for(model.spec)
         self.tables = _tables_jit(self.engine, jax.tree.map(jnp.asarray, model.params))
@@ -237,3 +241,60 @@ class OnlineFilter:
             np.asarray(logc),
             bool(used),
         )
+
+
+class OnlineFilterSet:
+    """OnlineFilter for a model set (model_set.ModelSet): pair i is filtered by the member of groups[i], its
+    value of the set's column (e.g. groups = ["hand", "human", ...] for a set fitted per subject).
+
+    One OnlineFilter per member that has pairs; step, reset and the result are those of OnlineFilter, over
+    all pairs in the given order."""
+
+    def __init__(self, model_set, groups):
+        groups = np.asarray([str(g) for g in groups], dtype=object)
+        unknown = sorted(set(groups) - set(model_set.models))
+        if len(groups) == 0 or unknown:
+            raise QSRKError(f"groups: expected each pair's value of {model_set.by!r}, one of "
+                            f"{sorted(model_set.models)}, got {len(groups)} values with {unknown} unknown")
+        self.model_set, self.num_pairs = model_set, len(groups)
+        self.members = {v: np.flatnonzero(groups == v) for v in dict.fromkeys(groups)}  # value -> its pairs
+        self.filters = {v: OnlineFilter(model_set.models[v], len(idx)) for v, idx in self.members.items()}
+
+    def _split(self, x, v):
+        return None if x is None else np.asarray(x)[self.members[v]]
+
+    def reset(self, pairs=None) -> None:
+        """Forget the past of the given pairs ([pairs] bool or a list of indices; default all)."""
+        mask = np.ones(self.num_pairs, bool)
+        if pairs is not None:
+            given = np.asarray(pairs)
+            if given.dtype != bool:
+                idx = given.astype(int).reshape(-1)
+                if idx.size and (idx.min() < 0 or idx.max() >= self.num_pairs):
+                    raise QSRKError(f"pairs: indices must be in 0..{self.num_pairs - 1}, got {idx.tolist()}")
+                given = np.zeros(self.num_pairs, bool)
+                given[idx] = True
+            mask = given
+        for v, f in self.filters.items():
+            f.reset(mask[self.members[v]])
+
+    def step(self, metrics, active=None, observed=None) -> OnlineResult:
+        """Advance the active pairs by one step (as OnlineFilter.step, over all pairs of every member)."""
+        x = np.asarray(metrics, dtype=np.float32)
+        if x.ndim != 2 or x.shape[0] != self.num_pairs:
+            raise QSRKError(f"metrics: expected [{self.num_pairs} pairs, metrics], got shape {list(x.shape)}")
+        outs = {v: f.step(x[idx], self._split(active, v),
+                          None if observed is None else {c: self._split(list(col), v) for c, col in observed.items()})
+                for (v, f), idx in zip(self.filters.items(), self.members.values(), strict=True)}
+        first = next(iter(outs.values()))
+        marginals = {n: np.empty((self.num_pairs,) + m.shape[1:], m.dtype) for n, m in first.marginals.items()}
+        labels = {c: np.empty(self.num_pairs, object) for c in first.labels}
+        loglik = np.empty(self.num_pairs, first.log_likelihood.dtype)
+        for v, out in outs.items():
+            idx = self.members[v]
+            for n in marginals:
+                marginals[n][idx] = out.marginals[n]
+            for c in labels:
+                labels[c][idx] = out.labels[c]
+            loglik[idx] = out.log_likelihood
+        return OnlineResult(marginals, labels, loglik, any(out.log_space for out in outs.values()))

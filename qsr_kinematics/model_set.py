@@ -1,0 +1,127 @@
+"""One model per value of a column: a ModelSet is fitted on, and applied to, each value's tracks apart.
+
+Pairs of different kinds follow different laws: a hand moves where a table does not, and a table's items at
+rest touch it (PO) where the refrigerator's contents are inside it (PPi), with the same surface metrics. One
+model per subject class (`fit_by(spec, tracks, "subject")`, `qsrk fit --by subject`) lets each kind keep its
+own dynamics and observation densities: on the perceived SimKitchen protocol (docs/spec.md) RCC 88.7 -> 98.1 %,
+QDC 84.2 -> 85.7 % for the calculi preset with visibility. The members share one spec, so one engine runs
+them all; each track (sequence, subject, object) is filtered by the model of its value of the column, which
+must therefore be one value per track.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
+
+import numpy as np
+import pandas as pd
+
+from .errors import QSRKError
+from .tracks import KEY_COLUMNS
+
+if TYPE_CHECKING:
+    from .spec import ModelSpec
+
+@dataclass
+class ModelSet:
+    """models: {value of the column `by`: Model}, every member of one spec; info: free-form (how it was fitted)."""
+
+    by: str
+    models: dict
+    info: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        from .model_io import Model
+
+        if not isinstance(self.by, str) or not self.by or self.by in ("t", "sequence"):
+            raise QSRKError(f"model set: by: expected the name of a column that is one value per pair, such as "
+                            f"'subject' (not 't' or 'sequence'), got {self.by!r}")
+        if not isinstance(self.models, dict) or not self.models:
+            raise QSRKError(f"model set: models: expected a non-empty {{value: Model}} dict, got {self.models!r}")
+        for value, model in self.models.items():
+            if not isinstance(value, str) or not value:
+                raise QSRKError(f"model set: models: expected non-empty text keys (values of column {self.by!r}), "
+                                f"got {value!r}")
+            if not isinstance(model, Model):
+                raise QSRKError(f"model set: models[{value!r}]: expected a Model, got {type(model).__name__}")
+        first, *rest = self.models.items()
+        for value, model in rest:
+            if model.spec != first[1].spec:
+                raise QSRKError(f"model set: models[{value!r}]: expected the spec of models[{first[0]!r}] "
+                                f"({first[1].spec.name!r}), got a different spec ({model.spec.name!r})")
+
+    @property
+    def spec(self) -> ModelSpec:
+        """The members' common spec."""
+        return next(iter(self.models.values())).spec
+
+
+def split_by(tracks: pd.DataFrame, by: str, source: str = "tracks") -> dict:
+    """{value (as text): rows of `tracks` with that value of column `by`}, in order of first appearance.
+
+    The column must be present, without empty cells, and one value per track (sequence, subject, object): a
+    track split between two models would lose its past at every switch."""
+    if by not in tracks.columns:
+        raise QSRKError(f"{source}: one model per value of {by!r}: no such column (the columns are "
+                        f"{list(tracks.columns)})")
+    values = tracks[by]
+    empty = values.isna() | (values.astype(str).str.strip() == "")
+    if empty.any():
+        row = int(np.flatnonzero(empty.to_numpy())[0])
+        raise QSRKError(f"{source}: column {by!r}: expected a value on every row (one model per value), got an "
+                        f"empty cell in row {row}")
+    text = values.astype(str)
+    per_track = text.groupby([tracks[c] for c in KEY_COLUMNS], sort=False).nunique()
+    mixed = per_track[per_track > 1]
+    if len(mixed):
+        seq, sub, obj = mixed.index[0]
+        found = sorted(text[(tracks["sequence"] == seq) & (tracks["subject"] == sub) & (tracks["object"] == obj)]
+                       .unique())
+        raise QSRKError(f"{source}: column {by!r}: expected one value per track (sequence, subject, object), got "
+                        f"{found} in track ({seq}, {sub}, {obj}); {len(mixed)} track(s) have more than one")
+    return {value: tracks[text == value] for value in text.unique()}
+
+
+def fit_by(spec: ModelSpec, tracks: pd.DataFrame, by: str, method: str = "supervised", *,
+           source: str = "tracks", **options) -> ModelSet:
+    """A ModelSet: `learning.fit(spec, rows, method, **options)` on the rows of each value of column `by`
+    (split_by's checks); `options` as for learning.fit (supervised settings, EM's init, restarts, ...)."""
+    from .learning import fit
+
+    if not isinstance(tracks, pd.DataFrame):
+        raise QSRKError(f"{source}: one model per value of {by!r} needs the table in memory (a DataFrame; "
+                        f"read a file with qsr_kinematics.read_tracks), got {type(tracks).__name__}")
+    groups = split_by(tracks, by, source)
+    models = {value: fit(spec, rows, method, source=f"{source}, {by} {value}", **options)
+              for value, rows in sorted(groups.items())}
+    return ModelSet(by, models, {"by": by, "method": method,
+                                 "tracks": {value: int(rows[list(KEY_COLUMNS)].drop_duplicates().shape[0])
+                                            for value, rows in sorted(groups.items())}})
+
+
+def apply_by(model_set: ModelSet, tracks: pd.DataFrame, run, source: str = "tracks") -> pd.DataFrame:
+    """run(member Model, its rows, source) -> a table of those rows, for each value; the parts in the rows'
+    order of `tracks`. Every value in the table needs a member (QSRKError naming the missing ones)."""
+    groups = split_by(tracks, model_set.by, source)
+    unknown = sorted(set(groups) - set(model_set.models))
+    if unknown:
+        raise QSRKError(f"{source}: column {model_set.by!r}: no model for {unknown}; the model set has models for "
+                        f"{sorted(model_set.models)}")
+    position = pd.Series(np.arange(len(tracks)), index=tracks.index)
+    parts = [run(model_set.models[value], rows, f"{source}, {model_set.by} {value}")
+             .set_axis(position[rows.index].to_numpy()) for value, rows in groups.items()]
+    return pd.concat(parts).sort_index().reset_index(drop=True)
+
+
+def describe_set(model_set: ModelSet, describe) -> str:
+    """A set's summary: one line for the set, then describe(member) for each value, indented under it."""
+    lines = [f"model set: one {model_set.spec.name} model per value of column {model_set.by!r} "
+             f"({len(model_set.models)} models: {', '.join(model_set.models)})"]
+    for value, model in model_set.models.items():
+        lines.append(f"\n[{model_set.by} = {value}]")
+        lines.append(describe(model))
+    return "\n".join(lines)
+
+
+__all__ = ["ModelSet", "split_by", "fit_by", "apply_by", "describe_set"]
