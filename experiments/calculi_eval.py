@@ -30,6 +30,7 @@ from pathlib import Path
 import pandas as pd
 
 from qsr_kinematics.learning import fit
+from qsr_kinematics.model_set import fit_by
 from qsr_kinematics.pipeline import evaluate, predict, thresholds_predict
 from qsr_kinematics.spec import load_spec, qsrnet
 
@@ -79,7 +80,6 @@ def main(argv=None) -> int:
 
 def _perceived(args) -> int:
     from experiments.estimators.observation_models import calculi_visibility_spec
-    from experiments.estimators.qsrnet import fit_per_value, predict_per_value
     from experiments.occlusion_eval import ensure_videos, unseen_rows
     from perception import CarryOptions, PerceptionOptions, load_default, pair_set, perceive, visibility
 
@@ -114,8 +114,8 @@ def _perceived(args) -> int:
     preds = {name: predict(m, test, "filter") for name, m in models.items()}
     for name, spec in (("qsrnet, per subject", qsrnet()),
                        ("calculi-visibility, per s.", load_spec("qsrnet-calculi-visibility"))):
-        per_subject = fit_per_value(spec, train, "subject", f"{name} training videos")
-        preds[name] = predict_per_value(per_subject, test, "filter", "subject", f"{name} test videos")
+        per_subject = fit_by(spec, train, "subject", source=f"{name} training videos")
+        preds[name] = predict(per_subject, test, "filter", source=f"{name} test videos")
     preds["thresholds baseline"] = thresholds_predict(test)
     for name, pred in preds.items():
         for label, rows in (("all", slice(None)), ("seen", ~unseen), ("unseen", unseen), ("hand u.", hand_unseen)):

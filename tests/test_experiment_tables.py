@@ -409,37 +409,3 @@ def test_carrying_sources_perceive_with_their_options_and_get_their_own_caches()
     assert len(attached) == 4 and all(make_estimator(n).source == "segmenter-carry-attached" for n in attached)
     per_subject = [n for n in TABLES["observations"].rows if n.endswith("one model per subject class")]
     assert len(per_subject) == 4 and all(make_estimator(n).by == "subject" for n in per_subject)
-
-
-def test_one_model_per_subject_is_each_subjects_own_model():
-    """fit_per_value / predict_per_value: each row is predicted by the model fitted on its subject's rows
-    alone (the same marginals as fitting and filtering that subset by hand), in the table's row order."""
-    from experiments.estimators.qsrnet import fit_per_value, predict_per_value
-    from qsr_kinematics.learning import fit
-    from qsr_kinematics.model_io import Model
-    from qsr_kinematics.pipeline import predict, sample_tracks
-    from qsr_kinematics.sampling import random_params
-    from qsr_kinematics.spec import qsrnet
-
-    spec = qsrnet()
-    tables = []
-    for k, (subject, seed) in enumerate((("hand", 0), ("human", 1), ("hand", 2))):
-        t = sample_tracks(Model(spec, random_params(spec, seed)), 6, 15, seed=seed)
-        tables.append(t.assign(sequence=t["sequence"].astype(str) + f"_{k}", subject=subject))
-    table = pd.concat(tables, ignore_index=True)
-    order = np.random.default_rng(0).permutation(table["sequence"].unique())  # the subjects' sequences interleaved
-    table = pd.concat([table[table["sequence"] == s] for s in order])
-    half = set(order[: len(order) // 2])
-    train, test = table[table["sequence"].isin(half)], table[~table["sequence"].isin(half)]
-    models = fit_per_value(spec, train, "subject", "train")
-    assert sorted(models) == ["hand", "human"]
-    got = predict_per_value(models, test, "filter", "subject", "test")
-    assert len(got) == len(test) and (got["sequence"].to_numpy() == test["sequence"].to_numpy()).all()
-    for subject in ("hand", "human"):
-        rows = (test["subject"] == subject).to_numpy()
-        alone = predict(fit(spec, train[train["subject"] == subject]), test[rows], "filter")
-        pd.testing.assert_frame_equal(got[rows].reset_index(drop=True), alone.reset_index(drop=True))
-    with pytest.raises(QSRKError, match=r"no model for subject \['table'\]: the models are for \['hand', 'human'\]"):
-        predict_per_value(models, test.assign(subject="table"), "filter", "subject", "test")
-    with pytest.raises(QSRKError, match="one model per 'pair': no such column"):
-        fit_per_value(spec, train, "pair", "train")

@@ -10,8 +10,6 @@ from dataclasses import dataclass
 
 import pandas as pd
 
-from qsr_kinematics.errors import QSRKError
-
 from . import as_predictions, input_tables
 
 
@@ -32,15 +30,16 @@ class DBNEstimator:
     def fit(self, train: list):
         """A qsr_kinematics Model: supervised counting (Dirichlet-smoothed transitions, Gaussian moments of the
         metrics per joint state) over every training video's steps; NaN metrics (an unseen object) are
-        missing observations. With `by`: {value: Model}, each fitted on the rows of that value."""
+        missing observations. With `by`: a ModelSet, each member fitted on the rows of its value."""
         spec = self.spec()
         return fit_per_value(spec, self._inputs(spec, train), self.by, f"{self.name} training videos")
 
     def predict(self, fitted, test: list, mode: str = "filter") -> pd.DataFrame:
         """The MAP label of each variable's marginal per step: p(z_t | m_1:t) (filter) or p(z_t | m_1:T)."""
-        spec = next(iter(fitted.values())).spec if isinstance(fitted, dict) else fitted.spec
-        table = self._inputs(spec, test)
-        return as_predictions(table, predict_per_value(fitted, table, mode, self.by, f"{self.name} test videos"))
+        from qsr_kinematics.pipeline import predict
+
+        table = self._inputs(fitted.spec, test)  # a Model, or a ModelSet (by): pipeline.predict routes each pair
+        return as_predictions(table, predict(fitted, table, mode, source=f"{self.name} test videos"))
 
     def _inputs(self, spec, videos: list) -> pd.DataFrame:
         table = input_tables(videos, self.source)
@@ -56,31 +55,12 @@ class DBNEstimator:
 
 
 def fit_per_value(spec, table: pd.DataFrame, by: str | None, source: str):
-    """One supervised Model of `spec` on the table, or with `by` a column name, {value: Model} fitted on the rows
-    of each value of that column (e.g. one model for the hand's pairs, one for the human's, ...)."""
+    """One supervised Model of `spec` on the table, or with `by` a column name the core's ModelSet of one model
+    per value (qsr_kinematics.model_set.fit_by: e.g. one model for the hand's pairs, one for the human's, ...)."""
     from qsr_kinematics.learning import fit
+    from qsr_kinematics.model_set import fit_by
 
-    if by is None:
-        return fit(spec, table, source=source)
-    if by not in table.columns:
-        raise QSRKError(f"{source}: one model per {by!r}: no such column (the columns are {list(table.columns)})")
-    return {value: fit(spec, rows, source=f"{source}, {by} {value}") for value, rows in table.groupby(by, sort=True)}
-
-
-def predict_per_value(fitted, table: pd.DataFrame, mode: str, by: str | None, source: str) -> pd.DataFrame:
-    """pipeline.predict with one Model, or with a {value: Model} from fit_per_value each row's value's model;
-    rows in the table's order."""
-    from qsr_kinematics.pipeline import predict
-
-    if by is None:
-        return predict(fitted, table, mode, source=source)
-    unknown = sorted(set(table[by].unique()) - set(fitted))
-    if unknown:
-        raise QSRKError(f"{source}: no model for {by} {unknown}: the models are for {sorted(fitted)}")
-    position = pd.Series(range(len(table)), index=table.index)
-    parts = [predict(fitted[value], rows, mode, source=f"{source}, {by} {value}").set_axis(position[rows.index].to_numpy())
-             for value, rows in table.groupby(by, sort=False)]
-    return pd.concat(parts).sort_index().reset_index(drop=True)
+    return fit(spec, table, source=source) if by is None else fit_by(spec, table, by, source=source)
 
 
 def qsrnet_estimator() -> DBNEstimator:
