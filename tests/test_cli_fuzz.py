@@ -51,7 +51,8 @@ def tiny_spec() -> ModelSpec:
 @pytest.fixture(scope="module")
 def base(tmp_path_factory):
     """Valid inputs: train.csv / test.csv (qsrnet labels), tiny.npz (a tiny fitted model), qsrnet.npz, pred.csv
-    (qsrnet filter of test.csv), tiny.json (a spec file) and a 4-frame video folder."""
+    (qsrnet filter of test.csv), tiny.json (a spec file), train_two.csv / test_two.csv (the same with subjects
+    hand and human), tiny_set.npz (tiny.json fitted per subject) and a 4-frame video folder."""
     from experiments.simkitchen.dataset import generate_dataset
 
     d = tmp_path_factory.mktemp("fuzz")
@@ -62,6 +63,12 @@ def base(tmp_path_factory):
     assert main(["fit", "--spec", str(d / "tiny.json"), "--tracks", str(d / "train.csv"), "--out",
                  str(d / "tiny.npz")]) == 0
     assert main(["fit", "--spec", "qsrnet", "--tracks", str(d / "train.csv"), "--out", str(d / "qsrnet.npz")]) == 0
+    for name in ("train", "test"):  # two pair classes, for a model set (one model per subject)
+        table = read_tracks(d / f"{name}.csv")
+        table["subject"] = np.where(table["sequence"].str[-1].astype(int) % 2 == 0, "hand", "human")
+        write_tracks(table, d / f"{name}_two.csv")
+    assert main(["fit", "--spec", str(d / "tiny.json"), "--tracks", str(d / "train_two.csv"), "--by", "subject",
+                 "--out", str(d / "tiny_set.npz")]) == 0
     assert main(["filter", "--model", str(d / "qsrnet.npz"), "--tracks", str(d / "test.csv"),
                  "--out", str(d / "pred.csv")]) == 0
     summary = generate_dataset(d / "sk", videos=1, seed=3, fps=2.0, duration=2.0, width=96, height=72,
@@ -185,7 +192,7 @@ def corrupted_model(draw, path: Path) -> bytes:
     """The bytes of a damaged model file: raw damage, or a valid archive with one entry changed or deleted."""
     raw = path.read_bytes()
     kind = draw(st.sampled_from(["truncate", "flip", "garbage", "array", "array", "array", "spec", "entry",
-                                 "format", "info"]))
+                                 "format", "info", "set"]))
     if kind == "truncate":
         return raw[:draw(st.integers(0, len(raw) - 1))]
     if kind == "flip":
@@ -197,8 +204,12 @@ def corrupted_model(draw, path: Path) -> bytes:
         arrays = {k: z[k] for k in z.files}
     if kind == "entry":
         arrays.pop(draw(st.sampled_from(sorted(arrays))))
-    elif kind == "spec":
-        arrays["spec"] = np.array(draw(corrupted_json(str(arrays["spec"]))).decode("utf-8", "replace"))
+    elif kind == "spec":  # a model's spec, or one member's in a set's file
+        key = draw(st.sampled_from(sorted(k for k in arrays if k.endswith("spec"))))
+        arrays[key] = np.array(draw(corrupted_json(str(arrays[key]))).decode("utf-8", "replace"))
+    elif kind == "set":
+        text = str(arrays["set"]) if "set" in arrays else '{"by": "subject", "values": ["hand"]}'
+        arrays["set"] = np.array(draw(corrupted_json(text)).decode("utf-8", "replace"))
     elif kind in ("format", "info"):
         arrays[kind] = draw(st.sampled_from([np.array(2), np.array("x"), np.array("[1, 2]"), np.zeros(3),
                                              np.array([object()], dtype=object)]))
@@ -271,14 +282,15 @@ def test_evaluate_on_damaged_tables(base, capsys, data, which):
 
 # ---- commands on damaged model files and specs ------------------------------------------------------------
 @FUZZ
-@given(data=st.data(), command=st.sampled_from(["show", "filter", "sample"]))
-def test_commands_on_damaged_model_files(base, capsys, data, command):
+@given(data=st.data(), command=st.sampled_from(["show", "filter", "sample"]), which=st.sampled_from(["", "_set"]))
+def test_commands_on_damaged_model_files(base, capsys, data, command, which):
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        model = write(tmp / "m.npz", data.draw(corrupted_model(base / "tiny.npz")))
+        model = write(tmp / "m.npz", data.draw(corrupted_model(base / f"tiny{which}.npz")))
         out = tmp / "o.csv"
+        tracks = base / ("test_two.csv" if which else "test.csv")
         argv = {"show": ["show", model],
-                "filter": ["filter", "--model", model, "--tracks", base / "test.csv", "--out", out],
+                "filter": ["filter", "--model", model, "--tracks", tracks, "--out", out],
                 "sample": ["sample", "--model", model, "--sequences", 2, "--steps", 3, "--out", out]}[command]
         check_run(capsys, argv, [model], {} if command == "show" else {out: "table"})
 
