@@ -183,3 +183,24 @@ def test_every_command_that_takes_a_model_takes_a_set(table, tmp_path, capsys):
     err = capsys.readouterr().err
     assert "no such column" in err and len(err.strip().splitlines()) == 1
     assert not (tmp_path / "none.npz").exists()
+
+
+def test_em_per_value_from_the_cli_and_refusals(table, tmp_path, capsys):
+    """--by with --method em: each member is EM on its rows (the same as fit_by with those options); --by
+    does not join a multi-process run."""
+    tracks, model = tmp_path / "tracks.csv", tmp_path / "em_set.npz"
+    table.to_csv(tracks, index=False)
+    assert main(["fit", "--spec", "qsrnet", "--tracks", str(tracks), "--by", "subject", "--method", "em",
+                 "--max-iters", "2", "--no-progress", "--out", str(model)]) == 0
+    got = load_model(model)
+    want = fit_by(qsrnet(), pd.read_csv(tracks, keep_default_na=False, na_values=[""]), "subject", "em",
+                  max_iters=2, progress=False, init="thresholds")
+    for value in ("hand", "human"):
+        assert got.models[value].info["method"] == "em"
+        for a, b in zip(jax_leaves(got.models[value].params), jax_leaves(want.models[value].params), strict=True):
+            np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+    capsys.readouterr()
+    assert main(["fit", "--spec", "qsrnet", "--tracks", str(tracks), "--by", "subject", "--method", "em",
+                 "--coordinator", "localhost:1", "--num-processes", "2", "--process-id", "0",
+                 "--out", str(tmp_path / "none.npz")]) == 2
+    assert "does not take --coordinator" in capsys.readouterr().err and not (tmp_path / "none.npz").exists()
