@@ -158,8 +158,11 @@ def threshold_loglik(m, boundaries, sigma, tails):
     lower = _log_exponential_tail((boundaries[0] - m) / sigma, sigma / tails[0], -jnp.log(tails[0]))
     upper = _log_exponential_tail((m - boundaries[-1]) / sigma, sigma / tails[1], -jnp.log(tails[1]))
     parts = [lower]
-    if boundaries.shape[0] > 1:
-        a, b = boundaries[:-1], boundaries[1:]
+    # one bounded interval at a time ([..., 1] each), not all of them as one [..., n_b - 1] array: XLA on CPU
+    # compiled the latter into a loop about 6x slower (QDC's three bounded intervals, 47 x 1000 rows: 7.1 ms
+    # against 1.1 ms; the same values to 2e-6)
+    for k in range(boundaries.shape[0] - 1):
+        a, b = boundaries[k], boundaries[k + 1]
         parts.append(_log_ndtr_difference((b - m) / sigma, (a - m) / sigma) - jnp.log(b - a))
     parts.append(upper)
     ll = jnp.concatenate(parts, axis=-1)
