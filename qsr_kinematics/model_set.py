@@ -11,6 +11,7 @@ must therefore be one value per track.
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
@@ -36,7 +37,8 @@ class ModelSet:
 
         if not isinstance(self.by, str) or not self.by or self.by in ("t", "sequence"):
             raise QSRKError(f"model set: by: expected the name of a column that is one value per pair, such as "
-                            f"'subject' (not 't' or 'sequence'), got {self.by!r}")
+                            f"'subject' (not 't', nor 'sequence': a model per recording predicts no other "
+                            f"recording), got {self.by!r}")
         if not isinstance(self.models, dict) or not self.models:
             raise QSRKError(f"model set: models: expected a non-empty {{value: Model}} dict, got {self.models!r}")
         for value, model in self.models.items():
@@ -83,15 +85,21 @@ def split_by(tracks: pd.DataFrame, by: str, source: str = "tracks") -> dict:
     return {value: tracks[text == value] for value in text.unique()}
 
 
-def fit_by(spec: ModelSpec, tracks: pd.DataFrame, by: str, method: str = "supervised", *,
+def fit_by(spec: ModelSpec, tracks: pd.DataFrame | str | os.PathLike, by: str, method: str = "supervised", *,
            source: str = "tracks", **options) -> ModelSet:
     """A ModelSet: `learning.fit(spec, rows, method, **options)` on the rows of each value of column `by`
-    (split_by's checks); `options` as for learning.fit (supervised settings, EM's init, restarts, ...)."""
+    (split_by's checks); `options` as for learning.fit (supervised settings, EM's init, restarts, ...). A path
+    is read whole (read_tracks): each value's rows are fitted from memory, not streamed."""
     from .learning import fit
 
+    if isinstance(tracks, str | os.PathLike):
+        from .tracks import read_tracks
+
+        source = str(tracks) if source == "tracks" else source
+        tracks = read_tracks(tracks)
     if not isinstance(tracks, pd.DataFrame):
-        raise QSRKError(f"{source}: one model per value of {by!r} needs the table in memory (a DataFrame; "
-                        f"read a file with qsr_kinematics.read_tracks), got {type(tracks).__name__}")
+        raise QSRKError(f"{source}: one model per value of {by!r}: expected a track table (a DataFrame or a "
+                        f".csv / .parquet path), got {type(tracks).__name__}")
     groups = split_by(tracks, by, source)
     models = {value: fit(spec, rows, method, source=f"{source}, {by} {value}", **options)
               for value, rows in sorted(groups.items())}

@@ -101,6 +101,8 @@ def test_a_damaged_member_is_named(model_set, tmp_path):
 def test_bad_columns_and_sets_are_refused_with_the_field_named(table, model_set):
     with pytest.raises(QSRKError, match="no such column"):
         fit_by(qsrnet(), table, "camera")
+    with pytest.raises(QSRKError, match="expected a track table"):
+        fit_by(qsrnet(), table.to_numpy(), "subject")
     with pytest.raises(QSRKError, match="empty cell in row 3"):
         split_by(table.assign(kind=["a", "b", "a", ""] + ["a"] * (len(table) - 4)), "kind")
     # a value that changes within a track would split its past between two models
@@ -109,7 +111,7 @@ def test_bad_columns_and_sets_are_refused_with_the_field_named(table, model_set)
         fit_by(qsrnet(), mixed, "kind")
     with pytest.raises(QSRKError, match=r"no model for \['robot'\]"):
         predict(model_set, table.assign(subject=np.where(table.subject == "hand", "robot", table.subject)))
-    with pytest.raises(QSRKError, match="not 't' or 'sequence'"):
+    with pytest.raises(QSRKError, match="not 't', nor 'sequence'"):
         ModelSet("t", dict(model_set.models))
     with pytest.raises(QSRKError, match="a different spec"):
         ModelSet("subject", {"hand": model_set.models["hand"],
@@ -164,6 +166,11 @@ def test_every_command_that_takes_a_model_takes_a_set(table, tmp_path, capsys):
     assert "per subject, 2 models" in capsys.readouterr().out
     loaded = load_model(model)
     assert isinstance(loaded, ModelSet)
+    from_path = fit_by(qsrnet(), tracks, "subject")  # a path is read as the CLI reads it
+    for value in loaded.models:
+        for got, want in zip(jax_leaves(from_path.models[value].params), jax_leaves(loaded.models[value].params),
+                             strict=True):
+            np.testing.assert_array_equal(got, want)
     for mode in ("filter", "smooth", "viterbi"):
         out = tmp_path / f"{mode}.csv"
         assert main([mode, "--model", str(model), "--tracks", str(tracks), "--out", str(out)]) == 0
