@@ -127,8 +127,10 @@ def load_model(path: str | os.PathLike):
 
     layout = _json_entry(data, "set", path)
     if not (isinstance(layout, dict) and isinstance(layout.get("by"), str) and isinstance(layout.get("values"), list)
-            and layout["values"] and all(isinstance(v, str) for v in layout["values"])):
-        raise QSRKError(f"{path}: set: expected {{\"by\": column, \"values\": [text, ...]}}, got {layout!r}")
+            and layout["values"] and all(isinstance(v, str) for v in layout["values"])
+            and len(set(layout["values"])) == len(layout["values"])):
+        raise QSRKError(f"{path}: set: expected {{\"by\": column, \"values\": [distinct text, ...]}}, got "
+                        f"{layout!r}")
     members = {value: _model_from_entries(data, f"member.{i}.", f"{path}: {layout['by']} {value}")
                for i, value in enumerate(layout["values"])}
     info = _json_entry(data, "info", path)

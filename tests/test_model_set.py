@@ -92,6 +92,10 @@ def test_a_damaged_member_is_named(model_set, tmp_path):
     np.savez(tmp_path / "bad.npz", **data)
     with pytest.raises(QSRKError, match="subject human"):
         load_model(tmp_path / "bad.npz")
+    twice = dict(data, set=np.array(json.dumps({"by": "subject", "values": ["hand", "hand"]})))
+    np.savez(tmp_path / "twice.npz", **twice)
+    with pytest.raises(QSRKError, match="distinct text"):  # one value twice would drop a member in silence
+        load_model(tmp_path / "twice.npz")
     del data["member.0.spec"]
     np.savez(tmp_path / "bad2.npz", **data)
     with pytest.raises(QSRKError, match="member.0.spec"):
