@@ -229,8 +229,10 @@ def _cmd_sample(args) -> int:
     if args.save_model:
         save_model(model, args.save_model)
     write_tracks(df, args.out)
+    from .model_set import ModelSet
+
     per = f" from each of {len(model.models)} models ({model.by} {', '.join(model.models)})" \
-        if hasattr(model, "models") else ""
+        if isinstance(model, ModelSet) else ""
     print(f"sampled {args.sequences} sequences x {args.steps} steps{per} -> {args.out}")
     return 0
 
@@ -298,7 +300,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--process-id", type=int, help="this process's index, 0 .. --num-processes - 1 (0 writes --out)")
     p.add_argument("--by", metavar="COLUMN", help="one model per value of this column of the table (one value "
                    "per pair, e.g. subject): a model set that filter, smooth, viterbi, show and sample take like a "
-                   "model; each pair is predicted by its value's model (docs/learning.md, 'One model per kind of pair')")
+                   "model; each pair is predicted by its value's model (docs/learning.md, 'One model per pair class')")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_fit)
     p = sub.add_parser("show", help="a model's spec, sample counts, each observation group's means and standard "

@@ -169,6 +169,21 @@ class OnlineResult(NamedTuple):
     log_space: bool             # this step ran in log space (exactness fallback)
 
 
+def pairs_mask(pairs, num_pairs: int) -> np.ndarray:
+    """[num_pairs] bool from pairs: None (all), a [num_pairs] bool mask, or a list of indices (checked)."""
+    if pairs is None:
+        return np.ones(num_pairs, bool)
+    mask = np.asarray(pairs)
+    if mask.dtype == bool:
+        return mask
+    idx = mask.astype(int).reshape(-1)
+    if idx.size and (idx.min() < 0 or idx.max() >= num_pairs):
+        raise QSRKError(f"pairs: indices must be in 0..{num_pairs - 1}, got {idx.tolist()}")
+    mask = np.zeros(num_pairs, bool)
+    mask[idx] = True
+    return mask
+
+
 class OnlineFilter:
     """Exact filtering p(z_t | m_1:t) for `num_pairs` independent object pairs sharing one fitted model.
 
@@ -213,17 +228,7 @@ class OnlineFilter:
 
     def reset(self, pairs=None) -> None:
         """Forget the past of the given pairs ([pairs] bool or a list of indices; default all)."""
-        if pairs is None:
-            mask = np.ones(self.num_pairs, bool)
-        else:
-            mask = np.asarray(pairs)
-            if mask.dtype != bool:
-                idx = mask.astype(int).reshape(-1)
-                if idx.size and (idx.min() < 0 or idx.max() >= self.num_pairs):
-                    raise QSRKError(f"pairs: indices must be in 0..{self.num_pairs - 1}, got {idx.tolist()}")
-                mask = np.zeros(self.num_pairs, bool)
-                mask[idx] = True
-        self.state = online_reset(self.engine, self.tables, self.state, mask)
+        self.state = online_reset(self.engine, self.tables, self.state, pairs_mask(pairs, self.num_pairs))
 
     def step(self, metrics, active=None, observed=None) -> OnlineResult:
         """Advance the active pairs by one step. metrics [pairs, M] in the spec's metric column order;
@@ -265,16 +270,7 @@ class OnlineFilterSet:
 
     def reset(self, pairs=None) -> None:
         """Forget the past of the given pairs ([pairs] bool or a list of indices; default all)."""
-        mask = np.ones(self.num_pairs, bool)
-        if pairs is not None:
-            given = np.asarray(pairs)
-            if given.dtype != bool:
-                idx = given.astype(int).reshape(-1)
-                if idx.size and (idx.min() < 0 or idx.max() >= self.num_pairs):
-                    raise QSRKError(f"pairs: indices must be in 0..{self.num_pairs - 1}, got {idx.tolist()}")
-                given = np.zeros(self.num_pairs, bool)
-                given[idx] = True
-            mask = given
+        mask = pairs_mask(pairs, self.num_pairs)
         for v, f in self.filters.items():
             f.reset(mask[self.members[v]])
 
