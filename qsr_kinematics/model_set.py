@@ -111,19 +111,18 @@ def fit_by(spec: ModelSpec, tracks: pd.DataFrame | str | os.PathLike, by: str, m
 def apply_by(model_set: ModelSet, tracks: pd.DataFrame, run, source: str = "tracks") -> pd.DataFrame:
     """run(member Model, its rows, source) -> a table of those rows, for each value; the parts in the rows'
     order of `tracks`. Every value in the table needs a member (QSRKError naming the missing ones)."""
-    groups = split_by(tracks, model_set.by, source)
+    groups = split_by(tracks.reset_index(drop=True), model_set.by, source)  # the index: row positions
     unknown = sorted(set(groups) - set(model_set.models))
     if unknown:
         raise QSRKError(f"{source}: column {model_set.by!r}: no model for {unknown}; the model set has models for "
                         f"{sorted(model_set.models)}")
-    position = pd.Series(np.arange(len(tracks)), index=tracks.index)
-    parts = [run(model_set.models[value], rows, f"{source}, {model_set.by} {value}")
-             .set_axis(position[rows.index].to_numpy()) for value, rows in groups.items()]
+    parts = [run(model_set.models[value], rows, f"{source}, {model_set.by} {value}").set_axis(rows.index)
+             for value, rows in groups.items()]
     return pd.concat(parts).sort_index().reset_index(drop=True)
 
 
 def describe_set(model_set: ModelSet, describe) -> str:
-    """A set's summary: one line for the set, then describe(member) for each value, indented under it."""
+    """A set's summary: one line for the set, then for each value a "[column = value]" line and describe(member)."""
     lines = [f"model set: one {model_set.spec.name} model per value of column {model_set.by!r} "
              f"({len(model_set.models)} models: {', '.join(model_set.models)})"]
     for value, model in model_set.models.items():

@@ -60,6 +60,9 @@ def test_each_track_is_predicted_by_its_member_in_the_tables_row_order(table, mo
         rows = table.subject == value
         want = predict(member, table[rows], mode).reset_index(drop=True)
         pd.testing.assert_frame_equal(got[rows.to_numpy()].reset_index(drop=True), want)
+    # any index: repeated labels (a concatenation without ignore_index) route by position all the same
+    repeated = table.set_axis(np.zeros(len(table), int))
+    pd.testing.assert_frame_equal(predict(model_set, repeated, mode), got)
     # the two members differ, so routing matters: the hand's model on the human's rows gives other marginals
     if mode == "filter":
         rows = table.subject == "human"
