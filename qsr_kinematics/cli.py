@@ -128,11 +128,7 @@ def _cmd_show(args) -> int:
 
     if args.top < 0:
         raise QSRKError(f"show: --top: expected an integer >= 0, got {args.top}")
-    from .model_set import ModelSet, describe_set
-
-    model = load_model(args.model)
-    describe = lambda m: describe_model(m, top=args.top, all_configurations=args.all)  # noqa: E731
-    print(describe_set(model, describe) if isinstance(model, ModelSet) else describe(model))
+    print(describe_model(load_model(args.model), top=args.top, all_configurations=args.all))  # a model or a set
     return 0
 
 

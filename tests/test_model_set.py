@@ -127,6 +127,15 @@ def test_bad_columns_and_sets_are_refused_with_the_field_named(table, model_set)
         ModelSet("subject", {"hand": "model.npz"})
 
 
+def test_a_set_is_described_member_by_member(model_set):
+    from qsr_kinematics.learning import describe_model
+
+    text = describe_model(model_set, top=1)
+    assert text.startswith("model set: one qsrnet model per value of column 'subject' (2 models: hand, human)")
+    for value, member in model_set.models.items():
+        assert f"[subject = {value}]\n" + describe_model(member, top=1) in text
+
+
 def test_a_set_samples_each_members_pairs_under_its_value(model_set):
     by_subject = sample_tracks(model_set, 3, 10, seed=5)
     assert sorted(by_subject.subject.unique()) == ["hand", "human"] and len(by_subject) == 2 * 3 * 10

@@ -355,7 +355,12 @@ def describe_model(model: Model, top: int = 5, all_configurations: bool = False)
     Fit information: sample counts and the metric scaling. Per observation group, each configuration's mean and
     standard deviation of every metric in the user's units (the `top` configurations with the most (expected)
     samples, or all of them). Per variable the `top` most likely changes P(v' = b | parents), i.e. entries where
-    v' differs from v's own previous value (all entries if v is not its own parent)."""
+    v' differs from v's own previous value (all entries if v is not its own parent). A ModelSet: a line for
+    the set, then each member's summary under its value."""
+    from ..model_set import ModelSet, describe_set
+
+    if isinstance(model, ModelSet):
+        return describe_set(model, lambda member: describe_model(member, top, all_configurations))
     spec, params, info = model.spec, model.params, model.info
     lines = [f"model {spec.name}: {spec.num_states} joint states, initial {spec.initial}"]
     for v in spec.variables:
