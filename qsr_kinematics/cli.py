@@ -97,9 +97,8 @@ def _cmd_fit(args) -> int:
             kwargs["bayes_warmup"] = 200 if args.warmup is None else args.warmup
     if args.by is not None:
         from .model_set import fit_by
-        from .tracks import read_tracks
 
-        model_set = fit_by(spec, read_tracks(args.tracks), args.by, args.method, source=args.tracks, **kwargs)
+        model_set = fit_by(spec, args.tracks, args.by, args.method, source=args.tracks, **kwargs)  # reads the file
         save_model(model_set, args.out)
         fitted = ", ".join(f"{value}: {m.info['sequences']} tracks, {m.info['steps']} steps"
                            for value, m in model_set.models.items())

@@ -24,6 +24,7 @@ from .tracks import KEY_COLUMNS
 if TYPE_CHECKING:
     from .spec import ModelSpec
 
+
 @dataclass
 class ModelSet:
     """models: {value of the column `by`: Model}, every member of one spec; info: free-form (how it was fitted)."""
@@ -100,12 +101,9 @@ def fit_by(spec: ModelSpec, tracks: pd.DataFrame | str | os.PathLike, by: str, m
     if not isinstance(tracks, pd.DataFrame):
         raise QSRKError(f"{source}: one model per value of {by!r}: expected a track table (a DataFrame or a "
                         f".csv / .parquet path), got {type(tracks).__name__}")
-    groups = split_by(tracks, by, source)
     models = {value: fit(spec, rows, method, source=f"{source}, {by} {value}", **options)
-              for value, rows in sorted(groups.items())}
-    return ModelSet(by, models, {"by": by, "method": method,
-                                 "tracks": {value: int(rows[list(KEY_COLUMNS)].drop_duplicates().shape[0])
-                                            for value, rows in sorted(groups.items())}})
+              for value, rows in sorted(split_by(tracks, by, source).items())}
+    return ModelSet(by, models, {"by": by, "method": method})  # tracks and steps: in each member's info
 
 
 def apply_by(model_set: ModelSet, tracks: pd.DataFrame, run, source: str = "tracks") -> pd.DataFrame:

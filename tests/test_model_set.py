@@ -39,7 +39,7 @@ def model_set(table):
 
 def test_each_member_is_the_fit_of_its_rows_alone(table, model_set):
     assert model_set.by == "subject" and sorted(model_set.models) == ["hand", "human"]
-    assert model_set.info["tracks"] == {"hand": 8, "human": 6}
+    assert {value: member.info["sequences"] for value, member in model_set.models.items()} == {"hand": 8, "human": 6}
     for value, member in model_set.models.items():
         alone = fit(qsrnet(), table[table.subject == value])
         for got, want in zip(jax_leaves(member.params), jax_leaves(alone.params), strict=True):

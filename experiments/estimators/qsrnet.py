@@ -31,8 +31,12 @@ class DBNEstimator:
         """A qsr_kinematics Model: supervised counting (Dirichlet-smoothed transitions, Gaussian moments of the
         metrics per joint state) over every training video's steps; NaN metrics (an unseen object) are
         missing observations. With `by`: a ModelSet, each member fitted on the rows of its value."""
+        from qsr_kinematics.learning import fit
+        from qsr_kinematics.model_set import fit_by
+
         spec = self.spec()
-        return fit_per_value(spec, self._inputs(spec, train), self.by, f"{self.name} training videos")
+        table, source = self._inputs(spec, train), f"{self.name} training videos"
+        return fit(spec, table, source=source) if self.by is None else fit_by(spec, table, self.by, source=source)
 
     def predict(self, fitted, test: list, mode: str = "filter") -> pd.DataFrame:
         """The MAP label of each variable's marginal per step: p(z_t | m_1:t) (filter) or p(z_t | m_1:T)."""
@@ -52,15 +56,6 @@ class DBNEstimator:
             else:
                 table["visibility"] = "seen"
         return table
-
-
-def fit_per_value(spec, table: pd.DataFrame, by: str | None, source: str):
-    """One supervised Model of `spec` on the table, or with `by` a column name the core's ModelSet of one model
-    per value (qsr_kinematics.model_set.fit_by: e.g. one model for the hand's pairs, one for the human's, ...)."""
-    from qsr_kinematics.learning import fit
-    from qsr_kinematics.model_set import fit_by
-
-    return fit(spec, table, source=source) if by is None else fit_by(spec, table, by, source=source)
 
 
 def qsrnet_estimator() -> DBNEstimator:
