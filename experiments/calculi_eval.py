@@ -12,10 +12,11 @@ one-scale threshold noise; the visibility column from the since_seen columns, pe
 
     python -m experiments.calculi_eval [--videos 12] [--seed 0] [--out out/calculi_eval]
     python -m experiments.calculi_eval --perceived [--perceived-videos 4] [--carry none|forward|both|attached]
-        [--out out/calculi_eval]
+        [--mode filter|smooth|viterbi] [--out out/calculi_eval]
 --carry perceives both parts with occlusion carrying (CarryOptions(), forward; CarryOptions(backward=True), both
 ways, offline; attached: both ways and the hand carried with the human, CarryOptions(attached=(("hand",
-"human"),))); the steps scored as unseen are still those where an object is not seen. The perceived rows end
+"human"),))); the steps scored as unseen are still those where an object is not seen. --mode: how the held-out steps
+are labelled (filter: online, as the paper; smooth or viterbi: offline), the same for every estimator. The perceived rows end
 with the one-Gaussian and the visibility preset fitted once per subject class (one model for the human's pairs,
 one for the hand's, ...; each pair filtered by its subject's model).
 """
@@ -46,6 +47,9 @@ def main(argv=None) -> int:
     ap.add_argument("--carry", choices=["none", "forward", "both", "attached"], default="none",
                     help="--perceived: occlusion carrying (perception.occlusion): none (default), forward (causal), "
                          "both ways (offline), or both ways with the hand attached to the human")
+    ap.add_argument("--mode", choices=["filter", "smooth", "viterbi"], default="filter",
+                    help="how the models label the held-out steps: filter (online, default), smooth (offline "
+                         "marginals) or viterbi (offline, the most likely joint path)")
     args = ap.parse_args(argv)
     if args.perceived:
         return _perceived(args)
@@ -70,7 +74,7 @@ def main(argv=None) -> int:
               "qsrnet-calculi": fit(qsrnet(observations="calculi"), train)}
     for label, test in tests.items():
         print(f"\nSimKitchen exact metrics, {label}\n{'estimator':<24} {'RCC':>8} {'QTC':>8} {'QDC':>8}")
-        rows = {name: evaluate(predict(m, test, "filter"), test) for name, m in models.items()}
+        rows = {name: evaluate(predict(m, test, args.mode), test) for name, m in models.items()}
         rows["thresholds baseline"] = evaluate(thresholds_predict(test), test)
         for name, acc in rows.items():
             print(f"{name:<24} {acc['rcc']:7.2f}% {acc['qtc']:7.2f}% {acc['qdc']:7.2f}%")
@@ -111,11 +115,11 @@ def _perceived(args) -> int:
     print(f"\nSimKitchen perceived metrics (carrying: {args.carry}), {test['sequence'].nunique()} held-out set-A videos "
           f"({100 * unseen.mean():.1f} % of pair-steps with an object unseen)")
     print(f"{'estimator':<26} {'steps':<7} {'RCC':>8} {'QTC':>8} {'QDC':>8}")
-    preds = {name: predict(m, test, "filter") for name, m in models.items()}
+    preds = {name: predict(m, test, args.mode) for name, m in models.items()}
     for name, spec in (("qsrnet, per subject", qsrnet()),
                        ("calculi-visibility, per s.", load_spec("qsrnet-calculi-visibility"))):
         per_subject = fit_by(spec, train, "subject", source=f"{name} training videos")
-        preds[name] = predict(per_subject, test, "filter", source=f"{name} test videos")
+        preds[name] = predict(per_subject, test, args.mode, source=f"{name} test videos")
     preds["thresholds baseline"] = thresholds_predict(test)
     for name, pred in preds.items():
         for label, rows in (("all", slice(None)), ("seen", ~unseen), ("unseen", unseen), ("hand u.", hand_unseen)):
