@@ -2,7 +2,7 @@
 
     OPENBLAS_NUM_THREADS=1 python benchmarks/inference.py [--batch 1000] [--steps 120] [--repeats 3]
 
-Times, after JIT warm-up (medians): filter end to end (emissions included), smoothed marginals, and one
+Times, after JIT warm-up (medians): filter end to end (emissions included), smoothed marginals, Viterbi, and one
 OnlineFilter step for 20 pairs, in wall and process-CPU time; ours and dynamax's rows timed in turn within each
 repeat (and, in a loop of their own, the calculi preset's filter against the Gaussian preset's). Checks both
 engines give the same log-likelihoods and the same filtered and smoothed joint marginals (loglik_match,
@@ -155,7 +155,8 @@ def main(argv=None):
     # a minute apart moved by up to 1.5x between runs; in turn, each repeat's state falls on both alike
     ours = {"filter": lambda: engine.filter(params, metrics), "filter_joint": lambda: engine.filter_joint(params, metrics),
             "smooth": lambda: engine.smooth(params, metrics), "smooth_joint": lambda: engine.smooth_joint(params, metrics),
-            "log_likelihood": lambda: engine.log_likelihood(params, metrics)}
+            "log_likelihood": lambda: engine.log_likelihood(params, metrics),
+            "viterbi": lambda: engine.viterbi(params, metrics)}  # no peer row: dynamax's takes minutes at B = 1000
     peers = {}
     if not args.no_dynamax:
         from dynamax.hidden_markov_model.inference import hmm_two_filter_smoother
@@ -223,6 +224,7 @@ def main(argv=None):
               f"{res['max_rel_loglik_diff']:.2e}) -> match = {res['loglik_match']}")
         print(f"marginals: max |diff| filter {res['max_abs_filter_marginal_diff']:.2e}, smooth "
               f"{res['max_abs_smooth_marginal_diff']:.2e} -> match = {res['marginals_match']}")
+    print(f"viterbi: ours {res['viterbi_s'] * 1e3:.1f} ms (CPU {res['viterbi_cpu_s'] * 1e3:.0f} ms)")
     print(f"online step, 20 pairs: {res['online_step_ms_20_pairs']:.3f} ms")
     print(json.dumps(res))
     return 0

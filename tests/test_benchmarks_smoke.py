@@ -13,7 +13,7 @@ BENCH = pathlib.Path(__file__).parent.parent / "benchmarks"
 TIMES = {
     "inference.py": ["filter_s", "calculi_filter_s", "calculi_filter_cost_vs_gaussian", "pair_gaussian_filter_cpu_s",
                      "calculi_filter_cpu_s", "calculi_filter_cpu_vs_gaussian", "calculi_outliers_filter_cpu_vs_gaussian", "filter_joint_s", "smooth_s",
-                     "smooth_joint_s", "log_likelihood_s",
+                     "smooth_joint_s", "log_likelihood_s", "viterbi_s", "viterbi_cpu_s",
                      "online_step_ms_20_pairs", "dynamax_filter_s", "dynamax_smooth_s", "filter_speedup_vs_dynamax",
                      "filter_joint_speedup_vs_dynamax", "smooth_speedup_vs_dynamax",
                      "smooth_joint_speedup_vs_dynamax", "filter_cpu_s", "dynamax_filter_cpu_s",

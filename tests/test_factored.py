@@ -10,6 +10,7 @@ from specs import ALL_SMALL, scaling_benchmark
 
 from qsr_kinematics.inference import engine_for
 from qsr_kinematics.inference.factored import (
+    first_argmax,
     make_plan,
     make_schedule,
     max_product,
@@ -73,6 +74,17 @@ def test_messages_equal_the_dense_product(spec, fuse):
     full = log_msg[:, :, None] + np.log(dense)[None]
     np.testing.assert_allclose(np.asarray(best).reshape(3, k), full.max(1), rtol=1e-5, atol=1e-5)
     np.testing.assert_array_equal(np.asarray(pointer).reshape(3, k), full.argmax(1))
+
+
+def test_first_argmax_is_argmax_with_ties_and_impossible_rows():
+    rng = np.random.default_rng(1)
+    x = rng.integers(0, 3, size=(40, 7, 25)).astype(np.float32)  # many ties: the first maximum wins
+    x[3] = -np.inf  # a row without a possible state: index 0, as argmax
+    x[5, :, 4:] = -np.inf
+    fn = jax.jit(lambda a: first_argmax(a, jnp.max(a, axis=-1)))
+    np.testing.assert_array_equal(np.asarray(fn(jnp.asarray(x))), np.argmax(x, axis=-1))
+    x[7, 2, 9] = np.nan  # out of range never comes back
+    assert 0 <= int(fn(jnp.asarray(x))[7, 2]) < 25
 
 
 def test_random_params_follow_the_spec():

@@ -429,6 +429,18 @@ def log_sum_product(plan: Plan, log_factors: tuple, log_message: jnp.ndarray) ->
     return _to_out_axes(x, axes, plan)
 
 
+def first_argmax(x, x_max):
+    """The index of the first maximum of x [..., n] along its last axis, given x_max = max(x, axis=-1) [...].
+
+    jnp.argmax's result, computed as min(where(x == x_max, index, n)): a plain reduction that XLA on CPU fuses
+    with x's producer and vectorises, where argmax's (value, index) reduction is neither (measured: one
+    Viterbi step of qsrnet() at B = 1000, 79 -> 16 ms). Clipped to n - 1 so that a NaN row still gives an
+    index in range."""
+    n = x.shape[-1]
+    index = jax.lax.broadcasted_iota(jnp.int32, x.shape, x.ndim - 1)
+    return jnp.minimum(jnp.min(jnp.where(x == x_max[..., None], index, n), axis=-1), n - 1)
+
+
 def max_product(plan: Plan, log_factors: tuple, log_message: jnp.ndarray):
     """(max, +) predict: log_message [B, *state sizes] -> ([B, *out sizes], backpointers [B, *out sizes]).
 
@@ -440,8 +452,8 @@ def max_product(plan: Plan, log_factors: tuple, log_message: jnp.ndarray):
     for st, f in zip(plan.stages, log_factors, strict=True):
         flat, keep = _stage_input(plan, st, f, x, axes)
         if st.eliminate:
-            pointers.append(jnp.argmax(flat, axis=-1).astype(jnp.int32))
             x = jnp.max(flat, axis=-1)
+            pointers.append(first_argmax(flat, x))
         else:
             pointers.append(None)
             x = flat.reshape(flat.shape[:-1])
