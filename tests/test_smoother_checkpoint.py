@@ -42,7 +42,7 @@ def test_chunk_length_choice():
     assert messages.smooth_chunk_length(120, 1000, 675) == 120  # the short-sequence path: one chunk
     c = messages.smooth_chunk_length(1_000_000, 1, 675)
     assert 900 <= c <= 1100 and -(-1_000_000 // c) * c - 1_000_000 < -(-1_000_000 // c)
-    assert messages.smooth_chunk_length(200_000, 1000, 675) * 1000 * 675 * 4 <= messages.CHECKPOINT_BYTES
+    assert messages.smooth_chunk_length(200_000, 1000, 675) * 1000 * 675 * 4 <= messages.CHUNK_BYTES
 
 
 # the state-zeros spec's data take the log-space pass (a reachable state's prediction falls below UNDERFLOW,

@@ -23,12 +23,7 @@ from .engine import Engine, Tables
 from .factored import log_sum_product, max_product, safe_log, safe_logsumexp
 
 UNDERFLOW = 1e-30          # a normaliser below this may have dropped float32-denormal mass: redo in log space
-# Emissions of one chunk of time, [C, B, K] float32, kept below this: small enough that a chunk's evidence
-# is still in the last-level cache when the scan reads it (B = 1000, T = 120: 8 MiB, 3 steps, took the filter
-# 0.85-0.89x the time of 128 MiB, 40 steps, in processes where the host ran fast; docs/performance.md).
-CHUNK_BYTES = 8 * 2**20
-# the smoother's checkpoint chunks of long recordings, [C, B, K] float32, at most this (see smooth_chunk_length)
-CHECKPOINT_BYTES = 128 * 2**20
+CHUNK_BYTES = 128 * 2**20  # emissions of one chunk of time, [C, B, K] float32, kept below this
 
 
 def chunk_length(t_len: int, batch: int, num_states: int) -> int:
@@ -358,12 +353,12 @@ def smooth_chunk_length(t_len: int, batch: int, num_states: int) -> int:
     a plain forward-backward (the short-sequence path, e.g. T = 120, B = 1000: 324 MB), its working set about
     five such arrays (evidence, alphas, their transposes and temporaries). Longer: about sqrt(T) steps, where
     the memory (T / C) B K (boundary carries) + C B K (one chunk's evidence and alphas) is least, at most
-    CHECKPOINT_BYTES of [C, B, K], evened out as in `chunk_length` (padding < one step per chunk); the price is
+    CHUNK_BYTES of [C, B, K], evened out as in `chunk_length` (padding < one step per chunk); the price is
     one more forward pass (measured +40 % at T = 1e5, B = 1, against a 2.5x smaller peak).
     """
     if t_len * batch * num_states * 4 <= SMOOTH_BYTES:
         return t_len
-    most = max(1, min(math.isqrt(t_len - 1) + 1, CHECKPOINT_BYTES // (4 * batch * num_states)))
+    most = max(1, min(math.isqrt(t_len - 1) + 1, CHUNK_BYTES // (4 * batch * num_states)))
     chunks = -(-t_len // most)
     return -(-t_len // chunks)
 
