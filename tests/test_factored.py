@@ -15,6 +15,7 @@ from qsr_kinematics.inference.factored import (
     make_schedule,
     max_product,
     merged_einsum,
+    previous_state,
     stage_factors,
     sum_product,
 )
@@ -69,8 +70,9 @@ def test_messages_equal_the_dense_product(spec, fuse):
         np.testing.assert_allclose(np.asarray(out).reshape(3, k), expect, rtol=2e-5, atol=1e-7)
     plan = make_plan(spec, "forward", fuse)
     log_msg = np.log(rng.random((3, k))).astype(np.float32)
-    best, pointer = max_product(plan, stage_factors(plan, spec, tuple(map(jnp.asarray, transitions)), log=True),
-                                jnp.asarray(log_msg.reshape((3,) + sizes)))
+    best, stage_pointers = max_product(plan, stage_factors(plan, spec, tuple(map(jnp.asarray, transitions)), log=True),
+                                       jnp.asarray(log_msg.reshape((3,) + sizes)))
+    pointer = previous_state(plan, stage_pointers, jnp.broadcast_to(jnp.arange(k), (3, k)))
     full = log_msg[:, :, None] + np.log(dense)[None]
     np.testing.assert_allclose(np.asarray(best).reshape(3, k), full.max(1), rtol=1e-5, atol=1e-5)
     np.testing.assert_array_equal(np.asarray(pointer).reshape(3, k), full.argmax(1))

@@ -442,9 +442,14 @@ def first_argmax(x, x_max):
 
 
 def max_product(plan: Plan, log_factors: tuple, log_message: jnp.ndarray):
-    """(max, +) predict: log_message [B, *state sizes] -> ([B, *out sizes], backpointers [B, *out sizes]).
+    """(max, +) predict: log_message [B, *state sizes] -> ([B, *out sizes], stage pointers).
 
-    The backpointer is the joint index (C order over the state axes) of the maximising previous state.
+    The stage pointers (one per stage, None where a stage eliminates nothing) hold, for each entry of the
+    stage's result [B, *result axes], the index (C order over its eliminated axes) of the maximiser, in the
+    smallest integer type that holds it; `previous_state` turns them into the maximising previous joint state
+    of any out-state. Kept per stage, not composed into [B, K] joint indices here: a Viterbi backtrack needs one
+    state per sequence and step, and the composition for all K states was a [B, K] gather per step (measured
+    7 of 27 ms of a `qsrnet()` step at B = 1000), its int32 result 2-4x the memory of the stage pointers.
     """
     axes = list(plan.state_axes)
     x = log_message
@@ -453,30 +458,34 @@ def max_product(plan: Plan, log_factors: tuple, log_message: jnp.ndarray):
         flat, keep = _stage_input(plan, st, f, x, axes)
         if st.eliminate:
             x = jnp.max(flat, axis=-1)
-            pointers.append(first_argmax(flat, x))
+            n = flat.shape[-1]
+            pointers.append(first_argmax(flat, x).astype(jnp.int8 if n <= 127 else jnp.int16 if n <= 32767
+                                                         else jnp.int32))
         else:
             pointers.append(None)
             x = flat.reshape(flat.shape[:-1])
         axes = keep
-    x = _to_out_axes(x, axes, plan)
-    # Compose the stage pointers into one joint backpointer per output state.
-    out_shape = tuple(plan.size(a) for a in plan.out_axes)
-    batch = x.shape[0]
-    grids = jnp.meshgrid(*[jnp.arange(n, dtype=jnp.int32) for n in out_shape], indexing="ij")
-    known = {a: jnp.broadcast_to(g, (batch,) + out_shape) for a, g in zip(plan.out_axes, grids, strict=True)}
-    b_idx = jnp.arange(batch, dtype=jnp.int32).reshape((batch,) + (1,) * len(out_shape))
+    return _to_out_axes(x, axes, plan), tuple(pointers)
+
+
+def previous_state(plan: Plan, pointers: tuple, out_state: jnp.ndarray) -> jnp.ndarray:
+    """The maximising previous joint state (C order over the state axes) of each joint out-state (C order over
+    the out axes): out_state [B, ...] int -> [B, ...] int32, from `max_product`'s stage pointers of one step."""
+    batch = out_state.shape[0]
+    b_idx = jnp.arange(batch, dtype=jnp.int32).reshape((batch,) + (1,) * (out_state.ndim - 1))
+    known, rest = {}, out_state.astype(jnp.int32)
+    for a in reversed(plan.out_axes):
+        known[a], rest = rest % plan.size(a), rest // plan.size(a)
     for st, ptr in zip(reversed(plan.stages), reversed(pointers), strict=True):
         if ptr is None:
             continue
-        flat = ptr[(b_idx,) + tuple(known[a] for a in st.result_axes)]
+        flat = ptr[(b_idx,) + tuple(known[a] for a in st.result_axes)].astype(jnp.int32)
         for a in reversed(st.eliminate):
-            n = plan.size(a)
-            known[a] = flat % n
-            flat = flat // n
-    joint = jnp.zeros((batch,) + out_shape, jnp.int32)
+            known[a], flat = flat % plan.size(a), flat // plan.size(a)
+    joint = jnp.zeros_like(out_state, dtype=jnp.int32)
     for a in plan.state_axes:
         joint = joint * plan.size(a) + known[a]
-    return x, joint
+    return joint
 
 
 def _expand_batched(x, axes, target, plan):

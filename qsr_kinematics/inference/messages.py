@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 
 from .engine import Engine, Tables
-from .factored import log_sum_product, max_product, safe_log, safe_logsumexp
+from .factored import log_sum_product, max_product, previous_state, safe_log, safe_logsumexp
 
 UNDERFLOW = 1e-30          # a normaliser below this may have dropped float32-denormal mass: redo in log space
 CHUNK_BYTES = 128 * 2**20  # emissions of one chunk of time, [C, B, K] float32, kept below this
@@ -461,20 +461,19 @@ def viterbi_log(engine: Engine, tables: Tables, metrics_tb, valid_tb, labels_tb)
         mx = jnp.where(jnp.isfinite(mx), mx, 0.0)  # keeps float32 precision over long sequences
         delta = jnp.where(valid[:, None], new - mx[:, None], delta_prev)
         logp = logp + jnp.where(valid, mx, 0.0)
-        best, pointer = max_product(engine.forward_plan, tables.log_factors,
-                                    (delta.reshape((b,) + engine.sizes) + log_inv_norm))
-        return (best.reshape(b, k) + log_mask, delta, logp), pointer.reshape(b, k)
+        best, pointers = max_product(engine.forward_plan, tables.log_factors,
+                                     (delta.reshape((b,) + engine.sizes) + log_inv_norm))
+        return (best.reshape(b, k) + log_mask, delta, logp), pointers
 
     carry0 = (init, init, jnp.zeros(b, init.dtype))
     (_, delta, logp), pointers = scan_chunks(engine, tables, step, carry0, metrics_tb, valid_tb, labels_tb, True)
     last = jnp.argmax(delta, axis=-1).astype(jnp.int32)
-    identity = jnp.broadcast_to(jnp.arange(k, dtype=jnp.int32), (b, k))
-    # pointer t maps a state at t+1 to its best predecessor at t; padding steps hold the last state
-    pointers = jnp.where(valid_tb[1:, :, None], pointers[:-1], identity)
 
-    def back(z, pointer):
-        prev = jnp.take_along_axis(pointer, z[:, None], axis=1)[:, 0]
+    # the pointers of step t map a state at t+1 to its best predecessor at t; padding steps hold the state
+    def back(z, xs):
+        pointers_t, valid_next = xs
+        prev = jnp.where(valid_next, previous_state(engine.forward_plan, pointers_t, z[:, None])[:, 0], z)
         return prev, prev
 
-    _, path = jax.lax.scan(back, last, pointers, reverse=True)
+    _, path = jax.lax.scan(back, last, (jax.tree.map(lambda p: p[:-1], pointers), valid_tb[1:]), reverse=True)
     return jnp.concatenate([path, last[None]], axis=0), logp + jnp.max(delta, axis=-1)
