@@ -71,10 +71,10 @@ def test_messages_equal_the_dense_product(spec, fuse):
     plan = make_plan(spec, "forward", fuse)
     log_msg = np.log(rng.random((3, k))).astype(np.float32)
     best, stage_pointers = max_product(plan, stage_factors(plan, spec, tuple(map(jnp.asarray, transitions)), log=True),
-                                       jnp.asarray(log_msg.reshape((3,) + sizes)))
+                                       jnp.asarray(log_msg.T.reshape(sizes + (3,))))  # batch last
     pointer = previous_state(plan, stage_pointers, jnp.broadcast_to(jnp.arange(k), (3, k)))
     full = log_msg[:, :, None] + np.log(dense)[None]
-    np.testing.assert_allclose(np.asarray(best).reshape(3, k), full.max(1), rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(best).reshape(k, 3).T, full.max(1), rtol=1e-5, atol=1e-5)
     np.testing.assert_array_equal(np.asarray(pointer).reshape(3, k), full.argmax(1))
 
 
@@ -85,6 +85,8 @@ def test_first_argmax_is_argmax_with_ties_and_impossible_rows():
     x[5, :, 4:] = -np.inf
     fn = jax.jit(lambda a: first_argmax(a, jnp.max(a, axis=-1)))
     np.testing.assert_array_equal(np.asarray(fn(jnp.asarray(x))), np.argmax(x, axis=-1))
+    middle = jax.jit(lambda a: first_argmax(a, jnp.max(a, axis=1), axis=1))  # the axis Viterbi reduces
+    np.testing.assert_array_equal(np.asarray(middle(jnp.asarray(x))), np.argmax(x, axis=1))
     x[7, 2, 9] = np.nan  # out of range never comes back
     assert 0 <= int(fn(jnp.asarray(x))[7, 2]) < 25
 

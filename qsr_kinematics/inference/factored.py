@@ -375,24 +375,36 @@ def best_carry(forward: Plan, backward: Plan, nvar: int) -> tuple[int | str, ...
     return best[1]
 
 
-def _to_out_axes(x, axes, plan):
-    """[B, *axes] -> [B, *out_axes]; an axis no factor touches is broadcast (the message is constant on it)."""
+def _to_out_axes(x, axes, plan, batch_last: bool = False):
+    """[B, *axes] -> [B, *out_axes] ([*axes, B] -> [*out_axes, B] with batch_last); an axis no factor touches
+    is broadcast (the message is constant on it)."""
     for a in plan.out_axes:
         if a not in axes:
-            x = jnp.broadcast_to(x[..., None], x.shape + (plan.size(a),))
+            x = jnp.expand_dims(x, x.ndim - batch_last)
+            x = jnp.broadcast_to(x, x.shape[:x.ndim - 1 - batch_last] + (plan.size(a),) + x.shape[x.ndim - batch_last:])
             axes = list(axes) + [a]
-    perm = [0] + [1 + axes.index(a) for a in plan.out_axes]
-    return jnp.transpose(x, perm)
+    perm = [axes.index(a) for a in plan.out_axes]
+    return jnp.transpose(x, perm + [len(axes)] if batch_last else [0] + [1 + i for i in perm])
 
 
-def _stage_input(plan: Plan, st: Stage, f, x, axes):
-    """One (sum or max, +) stage's operand: [B, *kept axes, *eliminated axes] = x (+ the stage's log factor)."""
+def _stage_input(plan: Plan, st: Stage, f, x, axes, batch_last: bool = False):
+    """One (sum or max, +) stage's operand: [B, *kept axes, *eliminated axes] = x (+ the stage's log factor),
+    the eliminated axes merged into one; [*kept axes, eliminated, B] with batch_last (x then [*axes, B])."""
     keep = list(st.result_axes)
     union = keep + list(st.eliminate)
+    sizes = tuple(plan.size(a) for a in union)
+    if batch_last:
+        b = x.shape[-1]
+        perm = [axes.index(a) for a in union if a in axes] + [len(axes)]
+        xb = jnp.transpose(x, perm).reshape(tuple(plan.size(a) if a in axes else 1 for a in union) + (b,))
+        if f is not None:
+            xb = xb + _expand(f, st.factor_axes, union, plan)[..., None]
+        xb = jnp.broadcast_to(xb, sizes + (b,))
+        return xb.reshape(xb.shape[:len(keep)] + (-1, b)), keep
     xb = _expand_batched(x, axes, union, plan)
     if f is not None:
         xb = xb + _expand(f, st.factor_axes, union, plan)[None]
-    xb = jnp.broadcast_to(xb, (x.shape[0],) + tuple(plan.size(a) for a in union))
+    xb = jnp.broadcast_to(xb, (x.shape[0],) + sizes)
     return xb.reshape(xb.shape[: 1 + len(keep)] + (-1,)), keep
 
 
@@ -429,43 +441,46 @@ def log_sum_product(plan: Plan, log_factors: tuple, log_message: jnp.ndarray) ->
     return _to_out_axes(x, axes, plan)
 
 
-def first_argmax(x, x_max):
-    """The index of the first maximum of x [..., n] along its last axis, given x_max = max(x, axis=-1) [...].
+def first_argmax(x, x_max, axis: int = -1):
+    """The index of the first maximum of x along `axis`, given x_max = max(x, axis) (that axis removed).
 
     jnp.argmax's result, computed as min(where(x == x_max, index, n)): a plain reduction that XLA on CPU fuses
     with x's producer and vectorises, where argmax's (value, index) reduction is neither (measured: one
     Viterbi step of qsrnet() at B = 1000, 79 -> 16 ms). Clipped to n - 1 so that a NaN row still gives an
     index in range."""
-    n = x.shape[-1]
-    index = jax.lax.broadcasted_iota(jnp.int32, x.shape, x.ndim - 1)
-    return jnp.minimum(jnp.min(jnp.where(x == x_max[..., None], index, n), axis=-1), n - 1)
+    axis = axis % x.ndim
+    n = x.shape[axis]
+    index = jax.lax.broadcasted_iota(jnp.int32, x.shape, axis)
+    return jnp.minimum(jnp.min(jnp.where(x == jnp.expand_dims(x_max, axis), index, n), axis=axis), n - 1)
 
 
 def max_product(plan: Plan, log_factors: tuple, log_message: jnp.ndarray):
-    """(max, +) predict: log_message [B, *state sizes] -> ([B, *out sizes], stage pointers).
+    """(max, +) predict, batch axis last: log_message [*state sizes, B] -> ([*out sizes, B], stage pointers).
 
     The stage pointers (one per stage, None where a stage eliminates nothing) hold, for each entry of the
-    stage's result [B, *result axes], the index (C order over its eliminated axes) of the maximiser, in the
+    stage's result [*result axes, B], the index (C order over its eliminated axes) of the maximiser, in the
     smallest integer type that holds it; `previous_state` turns them into the maximising previous joint state
-    of any out-state. Kept per stage, not composed into [B, K] joint indices here: a Viterbi backtrack needs one
+    of any out-state. Kept per stage, not composed into [K, B] joint indices here: a Viterbi backtrack needs one
     state per sequence and step, and the composition for all K states was a [B, K] gather per step (measured
-    7 of 27 ms of a `qsrnet()` step at B = 1000), its int32 result 2-4x the memory of the stage pointers.
+    7 of 27 ms of a `qsrnet()` step at B = 1000), its int32 result 2-4x the memory of the stage pointers. The
+    batch axis is last (minor) so that the max runs across rows of B contiguous values: 0.65x the time of
+    the batch-major layout, whose maxima ran along the 25 or 27 values of the eliminated axes.
     """
     axes = list(plan.state_axes)
     x = log_message
     pointers = []
     for st, f in zip(plan.stages, log_factors, strict=True):
-        flat, keep = _stage_input(plan, st, f, x, axes)
+        flat, keep = _stage_input(plan, st, f, x, axes, batch_last=True)
         if st.eliminate:
-            x = jnp.max(flat, axis=-1)
-            n = flat.shape[-1]
-            pointers.append(first_argmax(flat, x).astype(jnp.int8 if n <= 127 else jnp.int16 if n <= 32767
-                                                         else jnp.int32))
+            x = jnp.max(flat, axis=-2)
+            n = flat.shape[-2]
+            pointers.append(first_argmax(flat, x, axis=-2).astype(jnp.int8 if n <= 127 else jnp.int16 if n <= 32767
+                                                                  else jnp.int32))
         else:
             pointers.append(None)
-            x = flat.reshape(flat.shape[:-1])
+            x = flat.reshape(flat.shape[:-2] + flat.shape[-1:])
         axes = keep
-    return _to_out_axes(x, axes, plan), tuple(pointers)
+    return _to_out_axes(x, axes, plan, batch_last=True), tuple(pointers)
 
 
 def previous_state(plan: Plan, pointers: tuple, out_state: jnp.ndarray) -> jnp.ndarray:
@@ -479,7 +494,7 @@ def previous_state(plan: Plan, pointers: tuple, out_state: jnp.ndarray) -> jnp.n
     for st, ptr in zip(reversed(plan.stages), reversed(pointers), strict=True):
         if ptr is None:
             continue
-        flat = ptr[(b_idx,) + tuple(known[a] for a in st.result_axes)].astype(jnp.int32)
+        flat = ptr[tuple(known[a] for a in st.result_axes) + (b_idx,)].astype(jnp.int32)
         for a in reversed(st.eliminate):
             known[a], flat = flat % plan.size(a), flat // plan.size(a)
     joint = jnp.zeros_like(out_state, dtype=jnp.int32)

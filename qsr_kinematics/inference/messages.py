@@ -449,25 +449,28 @@ def viterbi_log(engine: Engine, tables: Tables, metrics_tb, valid_tb, labels_tb)
     """The joint MAP path: (joint state indices [T, B], max_z log p(z_1:T, m_1:T) [B])."""
     t_len, b = metrics_tb.shape[:2]
     k = engine.num_states
-    log_mask = jnp.reshape(engine.log_mask(), (1, -1)) if engine.state_mask is not None else 0.0
+    # messages [K, B] (batch last, as factored.max_product takes them); the evidence comes batch-major
+    log_mask = jnp.reshape(engine.log_mask(), (-1, 1)) if engine.state_mask is not None else 0.0
     log_inv_norm = engine.log_inv_norm(tables)
-    init = jnp.broadcast_to(safe_log(engine.from_carry(tables.initial)).reshape(1, k), (b, k))
+    if not isinstance(log_inv_norm, float):
+        log_inv_norm = jnp.moveaxis(log_inv_norm, 0, -1)
+    init = jnp.broadcast_to(safe_log(engine.from_carry(tables.initial)).reshape(k, 1), (k, b))
 
     def step(carry, xs):
         lprior, delta_prev, logp = carry
         le, _, valid = xs
-        new = lprior + le.reshape(b, k)
-        mx = jnp.max(new, axis=-1)
+        new = lprior + jnp.moveaxis(le, 0, -1).reshape(k, b)
+        mx = jnp.max(new, axis=0)
         mx = jnp.where(jnp.isfinite(mx), mx, 0.0)  # keeps float32 precision over long sequences
-        delta = jnp.where(valid[:, None], new - mx[:, None], delta_prev)
+        delta = jnp.where(valid[None, :], new - mx[None, :], delta_prev)
         logp = logp + jnp.where(valid, mx, 0.0)
         best, pointers = max_product(engine.forward_plan, tables.log_factors,
-                                     (delta.reshape((b,) + engine.sizes) + log_inv_norm))
-        return (best.reshape(b, k) + log_mask, delta, logp), pointers
+                                     (delta.reshape(engine.sizes + (b,)) + log_inv_norm))
+        return (best.reshape(k, b) + log_mask, delta, logp), pointers
 
     carry0 = (init, init, jnp.zeros(b, init.dtype))
     (_, delta, logp), pointers = scan_chunks(engine, tables, step, carry0, metrics_tb, valid_tb, labels_tb, True)
-    last = jnp.argmax(delta, axis=-1).astype(jnp.int32)
+    last = jnp.argmax(delta, axis=0).astype(jnp.int32)
 
     # the pointers of step t map a state at t+1 to its best predecessor at t; padding steps hold the state
     def back(z, xs):
@@ -476,4 +479,4 @@ def viterbi_log(engine: Engine, tables: Tables, metrics_tb, valid_tb, labels_tb)
         return prev, prev
 
     _, path = jax.lax.scan(back, last, (jax.tree.map(lambda p: p[:-1], pointers), valid_tb[1:]), reverse=True)
-    return jnp.concatenate([path, last[None]], axis=0), logp + jnp.max(delta, axis=-1)
+    return jnp.concatenate([path, last[None]], axis=0), logp + jnp.max(delta, axis=0)
