@@ -451,9 +451,7 @@ def viterbi_log(engine: Engine, tables: Tables, metrics_tb, valid_tb, labels_tb)
     k = engine.num_states
     # messages [K, B] (batch last, as factored.max_product takes them); the evidence comes batch-major
     log_mask = jnp.reshape(engine.log_mask(), (-1, 1)) if engine.state_mask is not None else 0.0
-    log_inv_norm = engine.log_inv_norm(tables)
-    if not isinstance(log_inv_norm, float):
-        log_inv_norm = jnp.moveaxis(log_inv_norm, 0, -1)
+    log_inv_norm = 0.0 if tables.inv_norm is None else jnp.moveaxis(engine.log_inv_norm(tables), 0, -1)
     init = jnp.broadcast_to(safe_log(engine.from_carry(tables.initial)).reshape(k, 1), (k, b))
 
     def step(carry, xs):
