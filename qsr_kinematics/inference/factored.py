@@ -380,32 +380,28 @@ def _to_out_axes(x, axes, plan, batch_last: bool = False):
     is broadcast (the message is constant on it)."""
     for a in plan.out_axes:
         if a not in axes:
-            x = jnp.expand_dims(x, x.ndim - batch_last)
-            x = jnp.broadcast_to(x, x.shape[:x.ndim - 1 - batch_last] + (plan.size(a),) + x.shape[x.ndim - batch_last:])
+            if batch_last:
+                x = jnp.broadcast_to(x[..., None, :], x.shape[:-1] + (plan.size(a),) + x.shape[-1:])
+            else:
+                x = jnp.broadcast_to(x[..., None], x.shape + (plan.size(a),))
             axes = list(axes) + [a]
     perm = [axes.index(a) for a in plan.out_axes]
     return jnp.transpose(x, perm + [len(axes)] if batch_last else [0] + [1 + i for i in perm])
 
 
 def _stage_input(plan: Plan, st: Stage, f, x, axes, batch_last: bool = False):
-    """One (sum or max, +) stage's operand: [B, *kept axes, *eliminated axes] = x (+ the stage's log factor),
-    the eliminated axes merged into one; [*kept axes, eliminated, B] with batch_last (x then [*axes, B])."""
+    """One (sum or max, +) stage's operand: [B, *kept axes, eliminated] = x (+ the stage's log factor), the
+    eliminated axes merged into one; [*kept axes, eliminated, B] with batch_last (x then [*axes, B])."""
     keep = list(st.result_axes)
     union = keep + list(st.eliminate)
-    sizes = tuple(plan.size(a) for a in union)
-    if batch_last:
-        b = x.shape[-1]
-        perm = [axes.index(a) for a in union if a in axes] + [len(axes)]
-        xb = jnp.transpose(x, perm).reshape(tuple(plan.size(a) if a in axes else 1 for a in union) + (b,))
-        if f is not None:
-            xb = xb + _expand(f, st.factor_axes, union, plan)[..., None]
-        xb = jnp.broadcast_to(xb, sizes + (b,))
-        return xb.reshape(xb.shape[:len(keep)] + (-1, b)), keep
-    xb = _expand_batched(x, axes, union, plan)
+    xb = _expand_batched(x, axes, union, plan, batch_last)
     if f is not None:
-        xb = xb + _expand(f, st.factor_axes, union, plan)[None]
-    xb = jnp.broadcast_to(xb, (x.shape[0],) + sizes)
-    return xb.reshape(xb.shape[: 1 + len(keep)] + (-1,)), keep
+        factor = _expand(f, st.factor_axes, union, plan)
+        xb = xb + (factor[..., None] if batch_last else factor[None])
+    b, sizes = x.shape[-1 if batch_last else 0], tuple(plan.size(a) for a in union)
+    if batch_last:
+        return jnp.broadcast_to(xb, sizes + (b,)).reshape(sizes[:len(keep)] + (-1, b)), keep
+    return jnp.broadcast_to(xb, (b,) + sizes).reshape((b,) + sizes[:len(keep)] + (-1,)), keep
 
 
 def safe_logsumexp(x, axis):
@@ -503,8 +499,11 @@ def previous_state(plan: Plan, pointers: tuple, out_state: jnp.ndarray) -> jnp.n
     return joint
 
 
-def _expand_batched(x, axes, target, plan):
-    perm = [0] + [1 + axes.index(a) for a in target if a in axes]
-    x = jnp.transpose(x, perm)
-    shape = [x.shape[0]] + [plan.size(a) if a in axes else 1 for a in target]
-    return x.reshape(shape)
+def _expand_batched(x, axes, target, plan, batch_last: bool = False):
+    """x [B, *axes] ([*axes, B] with batch_last) -> the target axes in order, size 1 where x lacks one, the
+    batch axis where it was."""
+    order = [axes.index(a) for a in target if a in axes]
+    shape = [plan.size(a) if a in axes else 1 for a in target]
+    if batch_last:
+        return jnp.transpose(x, order + [len(axes)]).reshape(shape + [x.shape[-1]])
+    return jnp.transpose(x, [0] + [1 + i for i in order]).reshape([x.shape[0]] + shape)
