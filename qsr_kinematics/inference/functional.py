@@ -141,9 +141,37 @@ def _fast_or_log(under, log_pass, fast, joint: bool):
     return jax.tree.unflatten(tree, [leaf.reshape(shape) for leaf, shape in zip(out, shapes, strict=True)])
 
 
+def _in_batch_blocks(engine: Engine, run, metrics, lengths, labels):
+    """run(metrics, lengths, labels) over blocks of sequences (messages.batch_block) one after the other
+    (`lax.map`), or in one call where the batch is one block. Sequences are independent, so each block's
+    result is what the whole call gives for its rows; padding sequences are one missing step. Outputs with a
+    leading batch axis are stacked back; the scalar flags (log_space: a block ran the log-space pass) are
+    any over the blocks."""
+    b = metrics.shape[0]
+    block = messages.batch_block(b, engine.num_states)
+    if block >= b:
+        return run(metrics, lengths, labels)
+    blocks = -(-b // block)
+    pad = blocks * block - b
+
+    def split(x, fill):
+        if x is None:
+            return None
+        x = jnp.concatenate([x, jnp.full((pad,) + x.shape[1:], fill, x.dtype)]) if pad else x
+        return x.reshape((blocks, block) + x.shape[1:])
+
+    outs = jax.lax.map(lambda xs: run(*xs), (split(metrics, jnp.nan), split(lengths, 1), split(labels, -1)))
+    return jax.tree.map(lambda y: jnp.any(y) if y.ndim == 1 else y.reshape((-1,) + y.shape[2:])[:b], outs)
+
+
 # ---- the jitted implementations (engine and output form static) -----------------------------------------
 @functools.partial(precise_jit, static_argnames=("engine",))
 def _log_likelihood(engine: Engine, params, metrics, lengths, labels):
+    return _in_batch_blocks(engine, functools.partial(_log_likelihood_block, engine, params), metrics, lengths,
+                            labels)
+
+
+def _log_likelihood_block(engine: Engine, params, metrics, lengths, labels):
     tables = engine.tables(params)
     x, valid, lab = _time_major(metrics, lengths, labels)
     _, logc, under, _ = messages.forward_linear(engine, tables, x, valid, lab, "none")
@@ -155,6 +183,11 @@ def _log_likelihood(engine: Engine, params, metrics, lengths, labels):
 
 @functools.partial(precise_jit, static_argnames=("engine", "joint"))
 def _filter(engine: Engine, params, metrics, lengths, labels, joint: bool):
+    return _in_batch_blocks(engine, functools.partial(_filter_block, engine, params, joint=joint), metrics,
+                            lengths, labels)
+
+
+def _filter_block(engine: Engine, params, metrics, lengths, labels, joint: bool):
     tables = engine.tables(params)
     x, valid, lab = _time_major(metrics, lengths, labels)
     keep = "joint" if joint else "variables"
@@ -176,6 +209,11 @@ def _filter(engine: Engine, params, metrics, lengths, labels, joint: bool):
 @functools.partial(precise_jit, static_argnames=("engine", "joint", "chunk"))
 def _smooth(engine: Engine, params, metrics, lengths, labels, joint: bool, chunk: int | None = None):
     """chunk: steps per checkpoint chunk (messages.smooth_pass); None: messages.smooth_chunk_length."""
+    return _in_batch_blocks(engine, functools.partial(_smooth_block, engine, params, joint=joint, chunk=chunk),
+                            metrics, lengths, labels)
+
+
+def _smooth_block(engine: Engine, params, metrics, lengths, labels, joint: bool, chunk: int | None):
     tables = engine.tables(params)
     x, valid, lab = _time_major(metrics, lengths, labels)
     keep = "joint" if joint else "variables"
@@ -195,6 +233,10 @@ def _smooth(engine: Engine, params, metrics, lengths, labels, joint: bool, chunk
 
 @functools.partial(precise_jit, static_argnames=("engine",))
 def _viterbi(engine: Engine, params, metrics, lengths, labels):
+    return _in_batch_blocks(engine, functools.partial(_viterbi_block, engine, params), metrics, lengths, labels)
+
+
+def _viterbi_block(engine: Engine, params, metrics, lengths, labels):
     tables = engine.tables(params)
     x, valid, lab = _time_major(metrics, lengths, labels)
     path, logp = messages.viterbi_log(engine, tables, x, valid, lab)

@@ -33,6 +33,22 @@ def chunk_length(t_len: int, batch: int, num_states: int) -> int:
     return -(-t_len // chunks)
 
 
+BATCH_BLOCK_BYTES = 4 * 2**20  # one message [B, K] float32 of a batch block, kept below this
+
+
+def batch_block(batch: int, num_states: int) -> int:
+    """Sequences per batch block: all of them while one [B, K] float32 message fits BATCH_BLOCK_BYTES, else
+    as many as fit, evened out (padding < one sequence per block). A step's working set is a few such
+    messages; past the last-level cache each step streams them from memory (measured: qsrnet at B = 10 000,
+    T = 120, the filter 4.9 s in one block against 1.4 s in blocks of 1000; RCC-8 x QTC_C-81 x QDC-5 at B =
+    1000, 3.6 against 2.9 s in blocks of 250)."""
+    most = max(1, BATCH_BLOCK_BYTES // (4 * num_states))
+    if batch <= most:
+        return batch
+    blocks = -(-batch // most)
+    return -(-batch // blocks)
+
+
 def _chunked(x, c: int, fill):
     """[T, ...] -> [T_pad / c, c, ...], padded at the end with `fill`."""
     t_len = x.shape[0]
