@@ -1,17 +1,20 @@
-"""Large batches run in blocks of sequences (messages.batch_block, functional._in_batch_blocks, issue #14):
-every output of every pass equals the dense float64 brute force row by row, with a padded last block, ragged
-lengths, clamped labels and a block that needs the log-space pass beside blocks that do not."""
+"""Large batches run in blocks of sequences (messages.batch_block, functional._in_batch_blocks, issue #14), and
+each block with the layout that suits its size (Engine.for_batch): every output of every pass equals the dense
+float64 brute force row by row, with a padded last block, ragged lengths, clamped labels and a block that needs
+the log-space pass beside blocks that do not."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 import reference as ref
 from specs import ALL_SMALL
 from test_extremes import TRAP, dense, trap_data, trap_params
 
 from qsr_kinematics.inference import filter, log_likelihood, messages, smooth, viterbi
-from qsr_kinematics.inference.engine import Engine
+from qsr_kinematics.inference.engine import BATCH_LAST_FROM, Engine
 from qsr_kinematics.sampling import random_params, sample
+from qsr_kinematics.spec import ModelSpec, ObservationGroup, Variable
 
 
 def blocked_engine(spec, monkeypatch, block: int) -> Engine:
@@ -29,16 +32,37 @@ def test_block_size_choice():
     assert messages.batch_block(1, 10**9) == 1
 
 
-def test_blocks_match_brute_force_with_lengths_labels_and_padding(monkeypatch):
-    spec = ALL_SMALL[0]
-    engine = blocked_engine(spec, monkeypatch, 3)  # B = 7: blocks of 3, 3 and 1 + 2 padding sequences
-    assert messages.batch_block(7, engine.num_states) == 3
-    b, t_len = 7, 30
+# R(3) | R, Q; Q(3) | Q; D(5) | D, Q: its fewest-transposes layout is [Q, R, batch, D] (batch axis inside), so
+# from BATCH_LAST_FROM sequences on the engine runs its batch-last sibling (Engine.for_batch)
+BATCH_INSIDE = ModelSpec(
+    "batch-inside",
+    (Variable("R", ("DC", "PO", "PP"), ("R", "Q"), "rcc"), Variable("Q", ("-", "0", "+"), ("Q",), "qtc"),
+     Variable("D", ("d0", "d1", "d2", "d3", "d4"), ("D", "Q"), "qdc")),
+    (ObservationGroup("a", ("m1", "m2"), ("R", "D"), "full"), ObservationGroup("b", ("m3",), ("Q",), "diag")))
+
+
+def test_layout_for_the_batch_size():
+    engine = Engine(BATCH_INSIDE, True)
+    assert engine.carry_tokens[-1] != "a" and engine.for_batch(BATCH_LAST_FROM - 1) is engine
+    sibling = engine.for_batch(BATCH_LAST_FROM)
+    assert sibling.carry_tokens[-1] == "a" and engine.for_batch(1000) is sibling and sibling.for_batch(1000) is sibling
+
+
+@pytest.mark.parametrize("spec,b,block", [(ALL_SMALL[0], 7, 3), (BATCH_INSIDE, 7, None), (BATCH_INSIDE, 40, None),
+                                          (BATCH_INSIDE, 40, 20)],
+                         ids=["blocks-of-3", "batch-inside-layout", "batch-last-sibling", "sibling-in-blocks"])
+def test_blocks_and_layouts_match_brute_force(monkeypatch, spec, b, block):
+    """Blocks of 3 (the last one padded), or no blocks, with the searched layout (B = 7) or the batch-last
+    sibling (B = 40, in one block or two), with ragged lengths and clamped labels."""
+    engine = blocked_engine(spec, monkeypatch, block) if block else Engine(spec, True)
+    assert messages.batch_block(b, engine.num_states) == (block or b)
+    t_len = 30
     params = random_params(spec, 4)
     _, x, _ = sample(spec, params, b, t_len, seed=11)
     rng = np.random.default_rng(4)
     x[rng.random(x.shape) < 0.3] = np.nan
-    lengths = np.array([30, 5, 30, 17, 1, 30, 22])
+    lengths = rng.integers(1, t_len + 1, size=b)
+    lengths[:2] = (t_len, 1)
     labels = np.full((b, t_len, len(spec.sizes)), -1, np.int32)
     clamp = rng.random((b, t_len)) < 0.2
     labels[..., 1] = np.where(clamp, rng.integers(0, spec.sizes[1], size=(b, t_len)), -1)
@@ -56,15 +80,17 @@ def test_blocks_match_brute_force_with_lengths_labels_and_padding(monkeypatch):
         e = e + ref.clamp_log_evidence(states, labels[row, :n])
         lik, _, gamma = ref.forward_backward(init, trans, e)
         alpha = ref.scaled_messages(init, trans, e)[0]
-        np.testing.assert_allclose(float(ll[row]), lik, rtol=1e-5)
-        np.testing.assert_allclose(float(filt.log_likelihood[row]), lik, rtol=1e-5)
-        np.testing.assert_allclose(np.asarray(filt.marginals[row, :n]), alpha, atol=1e-4)
-        np.testing.assert_allclose(np.asarray(sm.marginals[row, :n]), gamma, atol=1e-4)
+        # rtol 1e-4, atol 5e-4: BATCH_INSIDE's random covariances are narrow (state log-densities down to -1e5,
+        # log-likelihoods about 100 in 30 steps): float32 emissions carry about 1e-5 of them, in either layout
+        np.testing.assert_allclose(float(ll[row]), lik, rtol=1e-4)
+        np.testing.assert_allclose(float(filt.log_likelihood[row]), lik, rtol=1e-4)
+        np.testing.assert_allclose(np.asarray(filt.marginals[row, :n]), alpha, atol=5e-4)
+        np.testing.assert_allclose(np.asarray(sm.marginals[row, :n]), gamma, atol=5e-4)
         first = np.asarray(per_var.marginals[spec.variables[0].name][row, :n])
-        np.testing.assert_allclose(first, alpha.reshape((n,) + spec.sizes).sum(axis=(2, 3)), atol=1e-4)
+        np.testing.assert_allclose(first, alpha.reshape((n,) + spec.sizes).sum(axis=(2, 3)), atol=5e-4)
         path, best = ref.viterbi(init, trans, e)
         np.testing.assert_array_equal(np.asarray(vit.states[row, :n]), path)
-        np.testing.assert_allclose(float(vit.log_probability[row]), best, rtol=1e-5)
+        np.testing.assert_allclose(float(vit.log_probability[row]), best, rtol=1e-4)
 
 
 def test_one_block_in_log_space_beside_linear_blocks(monkeypatch):

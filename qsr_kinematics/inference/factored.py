@@ -357,16 +357,19 @@ def sum_product(plan: Plan, schedule: Schedule, factors: tuple, message: jnp.nda
     return jnp.transpose(x, [layout.index(a) for a in schedule.target])
 
 
-def best_carry(forward: Plan, backward: Plan, nvar: int) -> tuple[int | str, ...]:
+def best_carry(forward: Plan, backward: Plan, nvar: int, batch_last: bool = False) -> tuple[int | str, ...]:
     """A layout of (batch "a", variables 0..V-1) that lets both directions run with fewest transposes.
 
     Returned in neutral tokens: "a" and variable indices; ties prefer the batch axis last (minor), where
-    emissions land without a transpose and per-sequence reductions vectorise.
+    emissions land without a transpose and per-sequence reductions vectorise. batch_last: only layouts with
+    the batch axis last (the fewest transposes among them).
     """
     import itertools
 
     best = None
     for perm in itertools.permutations(["a", *range(nvar)]):
+        if batch_last and perm[-1] != "a":
+            continue
         f = make_schedule(forward, tuple(x if x == "a" else f"p{x}" for x in perm))
         b = make_schedule(backward, tuple(x if x == "a" else f"n{x}" for x in perm))
         key = (f.transposes + b.transposes, -perm.index("a"))

@@ -141,14 +141,16 @@ def _fast_or_log(under, log_pass, fast, joint: bool):
     return jax.tree.unflatten(tree, [leaf.reshape(shape) for leaf, shape in zip(out, shapes, strict=True)])
 
 
-def _in_batch_blocks(engine: Engine, run, metrics, lengths, labels):
-    """run(metrics, lengths, labels) over blocks of sequences (messages.batch_block) one after the other
+def _in_batch_blocks(engine: Engine, run, metrics, lengths, labels, layout_for_batch: bool = True):
+    """run(engine, metrics, lengths, labels) over blocks of sequences (messages.batch_block) one after the other
     (`lax.map`), or in one call where the batch is one block. Sequences are independent, so each block's
     result is what the whole call gives for its rows; padding sequences are one missing step. Outputs with a
     leading batch axis are stacked back; the scalar flags (log_space: a block ran the log-space pass) are
-    any over the blocks."""
+    any over the blocks. The engine passed is engine.for_batch(block), whose layout suits the block's size
+    (with layout_for_batch; else the engine itself)."""
     b = metrics.shape[0]
     block = messages.batch_block(b, engine.num_states)
+    run = functools.partial(run, engine.for_batch(block) if layout_for_batch else engine)
     if block >= b:
         return run(metrics, lengths, labels)
     blocks = -(-b // block)
@@ -167,11 +169,11 @@ def _in_batch_blocks(engine: Engine, run, metrics, lengths, labels):
 # ---- the jitted implementations (engine and output form static) -----------------------------------------
 @functools.partial(precise_jit, static_argnames=("engine",))
 def _log_likelihood(engine: Engine, params, metrics, lengths, labels):
-    return _in_batch_blocks(engine, functools.partial(_log_likelihood_block, engine, params), metrics, lengths,
+    return _in_batch_blocks(engine, functools.partial(_log_likelihood_block, params=params), metrics, lengths,
                             labels)
 
 
-def _log_likelihood_block(engine: Engine, params, metrics, lengths, labels):
+def _log_likelihood_block(engine: Engine, metrics, lengths, labels, params):
     tables = engine.tables(params)
     x, valid, lab = _time_major(metrics, lengths, labels)
     _, logc, under, _ = messages.forward_linear(engine, tables, x, valid, lab, "none")
@@ -183,11 +185,11 @@ def _log_likelihood_block(engine: Engine, params, metrics, lengths, labels):
 
 @functools.partial(precise_jit, static_argnames=("engine", "joint"))
 def _filter(engine: Engine, params, metrics, lengths, labels, joint: bool):
-    return _in_batch_blocks(engine, functools.partial(_filter_block, engine, params, joint=joint), metrics,
+    return _in_batch_blocks(engine, functools.partial(_filter_block, params=params, joint=joint), metrics,
                             lengths, labels)
 
 
-def _filter_block(engine: Engine, params, metrics, lengths, labels, joint: bool):
+def _filter_block(engine: Engine, metrics, lengths, labels, params, joint: bool):
     tables = engine.tables(params)
     x, valid, lab = _time_major(metrics, lengths, labels)
     keep = "joint" if joint else "variables"
@@ -209,11 +211,11 @@ def _filter_block(engine: Engine, params, metrics, lengths, labels, joint: bool)
 @functools.partial(precise_jit, static_argnames=("engine", "joint", "chunk"))
 def _smooth(engine: Engine, params, metrics, lengths, labels, joint: bool, chunk: int | None = None):
     """chunk: steps per checkpoint chunk (messages.smooth_pass); None: messages.smooth_chunk_length."""
-    return _in_batch_blocks(engine, functools.partial(_smooth_block, engine, params, joint=joint, chunk=chunk),
+    return _in_batch_blocks(engine, functools.partial(_smooth_block, params=params, joint=joint, chunk=chunk),
                             metrics, lengths, labels)
 
 
-def _smooth_block(engine: Engine, params, metrics, lengths, labels, joint: bool, chunk: int | None):
+def _smooth_block(engine: Engine, metrics, lengths, labels, params, joint: bool, chunk: int | None):
     tables = engine.tables(params)
     x, valid, lab = _time_major(metrics, lengths, labels)
     keep = "joint" if joint else "variables"
@@ -233,10 +235,13 @@ def _smooth_block(engine: Engine, params, metrics, lengths, labels, joint: bool,
 
 @functools.partial(precise_jit, static_argnames=("engine",))
 def _viterbi(engine: Engine, params, metrics, lengths, labels):
-    return _in_batch_blocks(engine, functools.partial(_viterbi_block, engine, params), metrics, lengths, labels)
+    # Viterbi keeps its messages batch-last whatever the layout (messages.viterbi_log); the batch-last sibling
+    # only adds its transposes there (RCC-8 x QTC x QDC at B = 100: 216 -> 237 ms), so it keeps the searched one
+    return _in_batch_blocks(engine, functools.partial(_viterbi_block, params=params), metrics, lengths, labels,
+                            layout_for_batch=False)
 
 
-def _viterbi_block(engine: Engine, params, metrics, lengths, labels):
+def _viterbi_block(engine: Engine, metrics, lengths, labels, params):
     tables = engine.tables(params)
     x, valid, lab = _time_major(metrics, lengths, labels)
     path, logp = messages.viterbi_log(engine, tables, x, valid, lab)
