@@ -14,7 +14,7 @@ from test_extremes import TRAP, dense, trap_data, trap_params
 from qsr_kinematics.inference import filter, log_likelihood, messages, smooth, viterbi
 from qsr_kinematics.inference.engine import BATCH_LAST_FROM, Engine
 from qsr_kinematics.sampling import random_params, sample
-from qsr_kinematics.spec import ModelSpec, ObservationGroup, Variable
+from qsr_kinematics.spec import ModelSpec, ObservationGroup, Variable, independent_hmms
 
 
 def blocked_engine(spec, monkeypatch, block: int) -> Engine:
@@ -46,6 +46,9 @@ def test_layout_for_the_batch_size():
     assert engine.carry_tokens[-1] != "a" and engine.for_batch(BATCH_LAST_FROM - 1) is engine
     sibling = engine.for_batch(BATCH_LAST_FROM)
     assert sibling.carry_tokens[-1] == "a" and engine.for_batch(1000) is sibling and sibling.for_batch(1000) is sibling
+    # the independent-HMM spec's layout has Q's 27 values after the batch axis: it stays as searched
+    independent = Engine(independent_hmms(), True)
+    assert independent.carry_tokens[-1] != "a" and independent.for_batch(1000) is independent
 
 
 @pytest.mark.parametrize("spec,b,block", [(ALL_SMALL[0], 7, 3), (BATCH_INSIDE, 7, None), (BATCH_INSIDE, 40, None),

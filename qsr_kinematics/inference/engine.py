@@ -51,6 +51,7 @@ class Tables(NamedTuple):
 
 
 BATCH_LAST_FROM = 16  # sequences from which a layout with the batch axis last is used (Engine.for_batch)
+SHORT_MINOR = 16      # ... where the searched layout's axes after the batch axis hold fewer values than this
 
 
 class Engine:
@@ -87,13 +88,16 @@ class Engine:
 
     def for_batch(self, batch: int) -> Engine:
         """The engine to run `batch` sequences with: this one, or where its layout has the batch axis inside
-        (the fewest-transposes layout of some specs, e.g. [Q, R, batch, D] for RCC-8 x QTC x QDC) and batch >=
-        BATCH_LAST_FROM, a sibling of the same spec whose layout has it last. A minor batch axis lets every
-        element-wise pass and per-sequence reduction run along contiguous sequences instead of along a
-        variable of 5 values, which outweighs its two transposes per step from B of about 10 on (RCC-8 x
-        QTC x QDC at B = 100: filter 139 -> 102 ms, smoother 288 -> 238 ms); for one sequence the layout
-        without transposes is faster (2.8 against 7.0 ms). Both give the same numbers to float32 rounding."""
-        if batch < BATCH_LAST_FROM or self.carry_tokens[-1] == "a":
+        with fewer than SHORT_MINOR values after it (the fewest-transposes layout of some specs, e.g. [Q, R,
+        batch, D] for RCC-8 x QTC x QDC) and batch >= BATCH_LAST_FROM, a sibling of the same spec whose layout
+        has it last. A minor batch axis lets every element-wise pass and per-sequence reduction run along
+        contiguous sequences instead of along D's 5 values, which outweighs its two transposes per step from B
+        of about 10 on (RCC-8 x QTC x QDC at B = 100: filter 139 -> 102 ms, smoother 288 -> 238 ms); for one
+        sequence the layout without transposes is faster (2.8 against 7.0 ms), and so it is where 27 values
+        follow the batch axis (the independent-HMM spec's [R, D, batch, Q] at B = 1000: filter 222 against
+        294 ms batch-last). Both give the same numbers to float32 rounding."""
+        after = self.carry_tokens[self.batch_axis + 1:]
+        if batch < BATCH_LAST_FROM or not after or int(np.prod([self.sizes[v] for v in after])) >= SHORT_MINOR:
             return self
         if self._batch_last_sibling is None:
             self._batch_last_sibling = Engine(self.spec, self.fuse, batch_last=True)
