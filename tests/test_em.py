@@ -193,6 +193,22 @@ def test_estep_labels_and_zero_transitions_match_brute_force(case):
     _assert_stats_equal(st, _brute_stats(spec, params, m, lengths, prep.centres, labels))
 
 
+def test_estep_with_the_batch_last_sibling_matches_brute_force():
+    """A chunk of 20 sequences of a spec whose searched layout has the batch axis inside runs on the
+    batch-last sibling (Engine.for_batch): the statistics still equal the dense float64 ones."""
+    from test_batch_blocks import BATCH_INSIDE
+
+    from qsr_kinematics.inference.engine import Engine
+
+    assert Engine(BATCH_INSIDE, True).for_batch(20).carry_tokens[-1] == "a"
+    params, _, m = _data(BATCH_INSIDE, 8, b=20, t=6)
+    lengths = np.random.default_rng(8).integers(1, 7, size=20).astype(np.int32)
+    src = array_source(m, lengths, batch_size=20)
+    prep = prepare_source(BATCH_INSIDE, src)
+    st = estep(BATCH_INSIDE, params, src, prep.centres, shard=False)
+    _assert_stats_equal(st, _brute_stats(BATCH_INSIDE, params, m, lengths, prep.centres))
+
+
 def test_estep_underflowing_step_matches_brute_force():
     """At t = 2 only R = PP explains m1 = 40 m, but the model predicts PP with probability 1e-32: the fast
     pass underflows (flagged), the log-space rerun gives the exact statistics (ratios up to 1e32 inside)."""

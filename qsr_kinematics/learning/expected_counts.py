@@ -115,6 +115,7 @@ def chunk_statistics(engine: Engine, params: Params, metrics, lengths, labels, w
     sum_b w_b log p(m_b), underflowed, per non-conjugate group the posterior of its configurations [T, B, S]
     (weighted; for the generalised M-step, learning/densities.py)). With robust, the forward pass runs in log
     space."""
+    engine = engine.for_batch(metrics.shape[0])  # the layout for the chunk's size (the outputs do not depend on it)
     spec = engine.spec
     tables = engine.tables(params)
     x = jnp.swapaxes(metrics, 0, 1)
