@@ -3,6 +3,8 @@ each block with the layout that suits its size (Engine.for_batch): every output 
 float64 brute force row by row, with a padded last block, ragged lengths, clamped labels and a block that needs
 the log-space pass beside blocks that do not."""
 
+import math
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -14,13 +16,16 @@ from test_extremes import TRAP, dense, trap_data, trap_params
 from qsr_kinematics.inference import filter, log_likelihood, messages, smooth, viterbi
 from qsr_kinematics.inference.engine import BATCH_LAST_FROM, Engine
 from qsr_kinematics.sampling import random_params, sample
-from qsr_kinematics.spec import ModelSpec, ObservationGroup, Variable, independent_hmms
+from qsr_kinematics.spec import ModelSpec, ObservationGroup, Variable, independent_hmms, qsrnet
 
 
 def blocked_engine(spec, monkeypatch, block: int) -> Engine:
     """A fresh engine (jit caches key on the engine object) whose batches split into blocks of `block`."""
     engine = Engine(spec, True)
     monkeypatch.setattr(messages, "BATCH_BLOCK_BYTES", 4 * engine.num_states * block)
+    plan = engine.forward_plan
+    largest = max(math.prod(plan.size(a) for a in (*st.result_axes, *st.eliminate)) for st in plan.stages)
+    monkeypatch.setattr(messages, "VITERBI_BLOCK_BYTES", 4 * largest * block)
     return engine
 
 
@@ -30,6 +35,8 @@ def test_block_size_choice():
     blocks = -(-10_000 // block)
     assert block * 675 * 4 <= messages.BATCH_BLOCK_BYTES and blocks * block - 10_000 < blocks
     assert messages.batch_block(1, 10**9) == 1
+    # Viterbi: qsrnet's largest max-product operand is 27 x 25 x 27 values per sequence: blocks of 112
+    assert messages.viterbi_block(1000, Engine(qsrnet(), True).forward_plan) == 112
 
 
 # R(3) | R, Q; Q(3) | Q; D(5) | D, Q: its fewest-transposes layout is [Q, R, batch, D] (batch axis inside), so
@@ -58,7 +65,7 @@ def test_blocks_and_layouts_match_brute_force(monkeypatch, spec, b, block):
     """Blocks of 3 (the last one padded), or no blocks, with the searched layout (B = 7) or the batch-last
     sibling (B = 40, in one block or two), with ragged lengths and clamped labels."""
     engine = blocked_engine(spec, monkeypatch, block) if block else Engine(spec, True)
-    assert messages.batch_block(b, engine.num_states) == (block or b)
+    assert messages.batch_block(b, engine.num_states) == messages.viterbi_block(b, engine.forward_plan) == (block or b)
     t_len = 30
     params = random_params(spec, 4)
     _, x, _ = sample(spec, params, b, t_len, seed=11)

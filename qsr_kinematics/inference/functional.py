@@ -141,16 +141,22 @@ def _fast_or_log(under, log_pass, fast, joint: bool):
     return jax.tree.unflatten(tree, [leaf.reshape(shape) for leaf, shape in zip(out, shapes, strict=True)])
 
 
-def _in_batch_blocks(engine: Engine, run, metrics, lengths, labels, layout_for_batch: bool = True):
-    """run(engine, metrics, lengths, labels) over blocks of sequences (messages.batch_block) one after the other
+def _in_batch_blocks(engine: Engine, run, metrics, lengths, labels, max_product: bool = False):
+    """run(engine, metrics, lengths, labels) over blocks of sequences (messages.batch_block, or
+    messages.viterbi_block with max_product) one after the other
     (`lax.map`), or in one call where the batch is one block. Sequences are independent, so each block's
     result is what the whole call gives for its rows; padding sequences are one missing step. Outputs with a
     leading batch axis are stacked back; the scalar flags (log_space: a block ran the log-space pass) are
-    any over the blocks. The engine passed is engine.for_batch(block), whose layout suits the block's size
-    (with layout_for_batch; else the engine itself)."""
+    any over the blocks. The engine passed is engine.for_batch(block), whose layout suits the block's size;
+    Viterbi (max_product) keeps the engine itself: its messages are batch-last whatever the layout
+    (messages.viterbi_log), so the batch-last sibling only adds its transposes there (RCC-8 x QTC x QDC at
+    B = 100: 216 -> 237 ms)."""
     b = metrics.shape[0]
-    block = messages.batch_block(b, engine.num_states)
-    run = functools.partial(run, engine.for_batch(block) if layout_for_batch else engine)
+    if max_product:
+        block, run = messages.viterbi_block(b, engine.forward_plan), functools.partial(run, engine)
+    else:
+        block = messages.batch_block(b, engine.num_states)
+        run = functools.partial(run, engine.for_batch(block))
     if block >= b:
         return run(metrics, lengths, labels)
     blocks = -(-b // block)
@@ -235,10 +241,8 @@ def _smooth_block(engine: Engine, metrics, lengths, labels, params, joint: bool,
 
 @functools.partial(precise_jit, static_argnames=("engine",))
 def _viterbi(engine: Engine, params, metrics, lengths, labels):
-    # Viterbi keeps its messages batch-last whatever the layout (messages.viterbi_log); the batch-last sibling
-    # only adds its transposes there (RCC-8 x QTC x QDC at B = 100: 216 -> 237 ms), so it keeps the searched one
     return _in_batch_blocks(engine, functools.partial(_viterbi_block, params=params), metrics, lengths, labels,
-                            layout_for_batch=False)
+                            max_product=True)
 
 
 def _viterbi_block(engine: Engine, metrics, lengths, labels, params):

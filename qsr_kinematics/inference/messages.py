@@ -33,16 +33,32 @@ def chunk_length(t_len: int, batch: int, num_states: int) -> int:
     return -(-t_len // chunks)
 
 
-BATCH_BLOCK_BYTES = 4 * 2**20  # one message [B, K] float32 of a batch block, kept below this
+BATCH_BLOCK_BYTES = 4 * 2**20     # one message [B, K] float32 of a batch block, kept below this
+VITERBI_BLOCK_BYTES = 8 * 2**20   # Viterbi: its largest max-product operand of a block, kept below this
 
 
 def batch_block(batch: int, num_states: int) -> int:
-    """Sequences per batch block: all of them while one [B, K] float32 message fits BATCH_BLOCK_BYTES, else
-    as many as fit, evened out (padding < one sequence per block). A step's working set is a few such
-    messages; past the last-level cache each step streams them from memory (measured: qsrnet at B = 10 000,
-    T = 120, the filter 4.9 s in one block against 1.4 s in blocks of 1000; RCC-8 x QTC_C-81 x QDC-5 at B =
-    1000, 3.6 against 2.9 s in blocks of 250)."""
-    most = max(1, BATCH_BLOCK_BYTES // (4 * num_states))
+    """Sequences per batch block of the sum-product passes: all of them while one [B, K] float32 message fits
+    BATCH_BLOCK_BYTES, else as many as fit (`_evened`). A step's working set is a few such messages; past the
+    last-level cache each step streams them from memory (measured: qsrnet at B = 10 000, T = 120, the
+    filter 4.9 s in one block against 1.4 s in blocks of 1000; RCC-8 x QTC_C-81 x QDC-5 at B = 1000, 3.6
+    against 2.9 s in blocks of 250)."""
+    return _evened(batch, BATCH_BLOCK_BYTES // (4 * num_states))
+
+
+def viterbi_block(batch: int, plan) -> int:
+    """Sequences per batch block of Viterbi: its max-product materialises each stage's broadcast operand,
+    [*kept, *eliminated] per sequence (18 225 values for qsrnet's second stage), so that operand of a block is
+    kept within VITERBI_BLOCK_BYTES (`_evened`; qsrnet at B = 1000: blocks of 112; measured in one process,
+    blocks of 125 against one block 2.24 against 3.54 s)."""
+    largest = max(math.prod(plan.size(a) for a in (*st.result_axes, *st.eliminate)) for st in plan.stages)
+    return _evened(batch, VITERBI_BLOCK_BYTES // (4 * largest))
+
+
+def _evened(batch: int, most: int) -> int:
+    """batch if it is at most `most` (>= 1), else the block size of the fewest blocks of at most `most`,
+    evened out so that padding is < one sequence per block."""
+    most = max(1, most)
     if batch <= most:
         return batch
     blocks = -(-batch // most)
