@@ -3,8 +3,6 @@ each block with the layout that suits its size (Engine.for_batch): every output 
 float64 brute force row by row, with a padded last block, ragged lengths, clamped labels and a block that needs
 the log-space pass beside blocks that do not."""
 
-import math
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -23,9 +21,7 @@ def blocked_engine(spec, monkeypatch, block: int) -> Engine:
     """A fresh engine (jit caches key on the engine object) whose batches split into blocks of `block`."""
     engine = Engine(spec, True)
     monkeypatch.setattr(messages, "BATCH_BLOCK_BYTES", 4 * engine.num_states * block)
-    plan = engine.forward_plan
-    largest = max(math.prod(plan.size(a) for a in (*st.result_axes, *st.eliminate)) for st in plan.stages)
-    monkeypatch.setattr(messages, "VITERBI_BLOCK_BYTES", 4 * largest * block)
+    monkeypatch.setattr(messages, "VITERBI_BLOCK_BYTES", 4 * max(engine.forward_plan.operand_sizes()) * block)
     return engine
 
 

@@ -40,15 +40,21 @@ class Plan:
     def size(self, axis: str) -> int:
         return dict(self.sizes)[axis]
 
-    def cost(self) -> int:
-        """Multiply-adds per sequence and step."""
+    def operand_sizes(self) -> tuple[int, ...]:
+        """Per stage, the values per sequence of its operand: the product of the sizes of the axes it holds
+        (the message's and its factor's), what a sum-product stage multiplies and adds once each and what
+        the max-product materialises."""
         sizes = dict(self.sizes)
-        total = 0
+        out = []
         state = set(self.state_axes)
         for st in self.stages:
-            total += math.prod(sizes[a] for a in state | set(st.factor_axes))
+            out.append(math.prod(sizes[a] for a in state | set(st.factor_axes)))
             state = set(st.result_axes)
-        return total
+        return tuple(out)
+
+    def cost(self) -> int:
+        """Multiply-adds per sequence and step."""
+        return sum(self.operand_sizes())
 
 
 def factor_axes(spec: ModelSpec, v: int) -> tuple[str, ...]:

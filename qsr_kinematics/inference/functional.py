@@ -144,10 +144,9 @@ def _fast_or_log(under, log_pass, fast, joint: bool):
 def _in_batch_blocks(engine: Engine, run, metrics, lengths, labels, max_product: bool = False):
     """run(engine, metrics, lengths, labels) over blocks of sequences (messages.batch_block, or
     messages.viterbi_block with max_product) one after the other (`lax.map`), or in one call where the batch
-    is one block. Sequences are independent, so each block's
-    result is what the whole call gives for its rows; padding sequences are one missing step. Outputs with a
-    leading batch axis are stacked back; the scalar flags (log_space: a block ran the log-space pass) are
-    any over the blocks. The engine passed is engine.for_batch(block), whose layout suits the block's size;
+    is one block. Sequences are independent, so each block's result is what the whole call gives for its
+    rows; padding sequences are one missing step. Outputs with a leading batch axis are stacked back; the
+    scalar flags (log_space: a block ran the log-space pass) are any over the blocks. The engine passed is engine.for_batch(block), whose layout suits the block's size;
     Viterbi (max_product) keeps the engine itself: its messages are batch-last whatever the layout
     (messages.viterbi_log), so the batch-last sibling only adds its transposes there (RCC-8 x QTC x QDC at
     B = 100: 216 -> 237 ms)."""

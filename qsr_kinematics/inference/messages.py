@@ -28,9 +28,7 @@ CHUNK_BYTES = 128 * 2**20  # emissions of one chunk of time, [C, B, K] float32, 
 
 def chunk_length(t_len: int, batch: int, num_states: int) -> int:
     """Steps per chunk: as many as CHUNK_BYTES allows, then evened out so that padding is < one per chunk."""
-    most = max(1, min(t_len, CHUNK_BYTES // (4 * batch * num_states)))
-    chunks = -(-t_len // most)
-    return -(-t_len // chunks)
+    return _evened(t_len, CHUNK_BYTES // (4 * batch * num_states))
 
 
 BATCH_BLOCK_BYTES = 4 * 2**20     # one message [B, K] float32 of a batch block, kept below this
@@ -51,18 +49,14 @@ def viterbi_block(batch: int, plan) -> int:
     [*kept, *eliminated] per sequence (18 225 values for qsrnet's second stage), so that operand of a block is
     kept within VITERBI_BLOCK_BYTES (`_evened`; qsrnet at B = 1000: blocks of 112; measured in one process,
     blocks of 125 against one block 2.24 against 3.54 s)."""
-    largest = max(math.prod(plan.size(a) for a in (*st.result_axes, *st.eliminate)) for st in plan.stages)
-    return _evened(batch, VITERBI_BLOCK_BYTES // (4 * largest))
+    return _evened(batch, VITERBI_BLOCK_BYTES // (4 * max(plan.operand_sizes())))
 
 
-def _evened(batch: int, most: int) -> int:
-    """batch if it is at most `most` (>= 1), else the block size of the fewest blocks of at most `most`,
-    evened out so that padding is < one sequence per block."""
-    most = max(1, most)
-    if batch <= most:
-        return batch
-    blocks = -(-batch // most)
-    return -(-batch // blocks)
+def _evened(n: int, most: int) -> int:
+    """Items per piece when n items (steps or sequences) are cut into the fewest pieces of at most `most`
+    (>= 1), evened out so that padding is < one item per piece: n itself where it fits one piece."""
+    pieces = -(-n // max(1, most))
+    return -(-n // pieces)
 
 
 def _chunked(x, c: int, fill):
@@ -390,9 +384,7 @@ def smooth_chunk_length(t_len: int, batch: int, num_states: int) -> int:
     """
     if t_len * batch * num_states * 4 <= SMOOTH_BYTES:
         return t_len
-    most = max(1, min(math.isqrt(t_len - 1) + 1, CHUNK_BYTES // (4 * batch * num_states)))
-    chunks = -(-t_len // most)
-    return -(-t_len // chunks)
+    return _evened(t_len, min(math.isqrt(t_len - 1) + 1, CHUNK_BYTES // (4 * batch * num_states)))
 
 
 def smooth_pass(engine: Engine, tables: Tables, metrics_tb, valid_tb, labels_tb, keep: str, log_space: bool,
