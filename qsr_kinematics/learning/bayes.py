@@ -17,6 +17,7 @@ import numpyro
 import numpyro.distributions as dist
 from numpyro.infer import MCMC, NUTS
 
+from ..errors import QSRKError
 from ..inference import check_inputs, engine_for, log_likelihood
 from ..params import Params, initial_zero_masks, transition_zero_masks
 from ..spec import ModelSpec
@@ -33,6 +34,11 @@ class BayesOptions:
     progress: bool = True
     em_iters: int = 50   # MAP-EM first, for the fixed Gaussians and the chain's starting point
     tol: float = 1e-5
+
+    def __post_init__(self):
+        if self.num_samples < 1 or self.num_warmup < 0:
+            raise QSRKError(f"bayes: expected num_samples (bayes_samples) >= 1 and num_warmup (bayes_warmup) >= 0, "
+                            f"got {self.num_samples} and {self.num_warmup}")
 
 
 def _row_groups(mask: np.ndarray):

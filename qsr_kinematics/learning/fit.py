@@ -82,6 +82,10 @@ def as_source(spec: ModelSpec, data, batch_size: int = 256, source_name: str = "
     else:
         raise QSRKError(f"data: expected a track table, a TrackBatch, (metrics, lengths, labels) or a Parquet "
                         f"path, got {type(data).__name__}")
+    shape = np.shape(chunk.metrics)
+    if len(shape) != 3 or shape[-1] != len(spec.metric_columns):
+        raise QSRKError(f"metrics: expected [sequences, steps, {len(spec.metric_columns)}] (one column per spec metric "
+                        f"{list(spec.metric_columns)}), got shape {list(shape)}")
     if chunk.labels is not None and np.asarray(chunk.labels).shape[-1] != len(spec.variables):
         raise QSRKError(f"labels: expected one column per variable ({len(spec.variables)}), got "
                         f"{np.asarray(chunk.labels).shape[-1]}")
@@ -164,6 +168,8 @@ def _fit(spec: ModelSpec, data, method: str = "supervised", init="thresholds", r
         raise QSRKError(f"method: expected one of {list(METHODS)}, got {method!r}")
     if restarts < 1:
         raise QSRKError(f"restarts: expected >= 1, got {restarts}")
+    if isinstance(batch_size, bool) or not isinstance(batch_size, int | np.integer) or batch_size < 1:
+        raise QSRKError(f"batch_size: expected an integer >= 1, got {batch_size!r}")  # before any chunk is cut
     prior = prior or PriorOptions()
     raw_source, chunk = as_source(spec, data, batch_size, source_name)
     if method == "supervised":

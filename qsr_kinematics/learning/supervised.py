@@ -37,6 +37,17 @@ class SupervisedOptions:
     covariance_floor: float = 1e-4  # added to every variance, in the metrics' units squared (fit passes
     #                                 standardised metrics: a fraction of each column's squared robust scale)
 
+    def __post_init__(self):
+        # 0 is allowed (the plain maximum-likelihood moments); a configuration it leaves undefined is refused by
+        # name in fit_supervised. pseudo_count and backoff_strength are checked by PriorOptions.
+        for name in ("mean_strength", "cov_strength", "covariance_floor"):
+            value = getattr(self, name)
+            if value is None and name == "cov_strength":
+                continue
+            if isinstance(value, bool) or not isinstance(value, int | float | np.number) or not np.isfinite(value) \
+                    or value < 0:
+                raise QSRKError(f"supervised.{name}: expected a finite number >= 0, got {value!r}")
+
 
 def _labels_for(spec: ModelSpec, labels: np.ndarray) -> np.ndarray:
     if labels.shape[-1] != len(spec.variables):
@@ -120,8 +131,13 @@ def fit_supervised(spec: ModelSpec, labels: np.ndarray, metrics: np.ndarray, len
         ok = valid & ~np.isnan(x).any(-1) & (lab >= 0).all(-1)
         xs, ls = x[ok], lab[ok]
         if len(xs) < 2:
-            raise QSRKError(f"fit: observation group {group.name!r} has {len(xs)} complete labelled rows; "
-                            "need at least 2 (are all its metrics NaN?)")
+            with_metrics = int((valid & ~np.isnan(x).any(-1)).sum())
+            with_labels = int((valid & (lab >= 0).all(-1)).sum())
+            columns = [spec.variable(v).label_column for v in group.given]
+            raise QSRKError(f"fit: observation group {group.name!r} has {len(xs)} complete labelled rows (all of "
+                            f"metrics {list(group.metrics)} observed and labels {columns} of {list(group.given)} "
+                            f"present); expected at least 2 (rows with all its metrics: {with_metrics}, with all "
+                            f"those labels: {with_labels})")
         gp, n = _gaussian_moments(spec, g, xs, ls, opt)
         if non_conjugate(group):  # Student-t, mixture, threshold: weighted ML from the moments' Gaussian
             gp = _fit_non_conjugate(spec, g, gp, x, lab, valid & (lab >= 0).all(-1))
@@ -160,13 +176,24 @@ def _gaussian_moments(spec: ModelSpec, g: int, xs: np.ndarray, ls: np.ndarray, o
     backoff = _additive_backoff(xs, ls, cfg_shape, mu0).reshape(n_cfg, d)
     xbar = np.where(n[:, None] > 0, sums / np.maximum(n, 1)[:, None], backoff)
     k = opt.mean_strength
+    kc = opt.cov_strength if opt.cov_strength is not None else d + 2.0
+    singular = kc == 0 and opt.covariance_floor == 0 and group.covariance != "tied"  # tied: the pooled one
+    few = np.flatnonzero(n < (2 if singular else 1 if k == 0 else 0))
+    if len(few) and group.kind != "threshold":  # (a threshold's start does not use these moments)
+        # no shrinkage to fall back on: the moments of that configuration are undefined (or singular)
+        idx = np.unravel_index(few[0], cfg_shape) if cfg_shape else ()
+        cond = ", ".join(f"{x}={spec.variable(x).labels[i]}" for x, i in zip(group.given, idx, strict=True))
+        raise QSRKError(f"fit: observation group {group.name!r}: configuration ({cond or '-'}) has {int(n[few[0]])} "
+                        f"complete labelled rows ({len(few)} configuration(s) have too few) and mean_strength "
+                        f"{k:g}, cov_strength {kc:g}, covariance_floor {opt.covariance_floor:g} give it no "
+                        "back-off; expected mean_strength > 0 (and cov_strength > 0 or covariance_floor > 0), or "
+                        "at least 2 labelled rows of every configuration")
     mean = (n[:, None] * xbar + k * backoff) / (n[:, None] + k)
     resid = xs - xbar[flat]
     scatter = np.zeros((n_cfg, d, d))
     np.add.at(scatter, flat, resid[:, :, None] * resid[:, None, :])
     pooled = scatter.sum(0) / max(len(xs) - np.count_nonzero(n), 1)
     pooled = pooled + opt.covariance_floor * np.eye(d)
-    kc = opt.cov_strength if opt.cov_strength is not None else d + 2.0
     cov = (scatter + kc * pooled) / (n + kc)[:, None, None] + opt.covariance_floor * np.eye(d)
     kind = group.covariance
     if kind == "tied":
