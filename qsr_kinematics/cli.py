@@ -65,6 +65,8 @@ def _cmd_fit(args) -> int:
                         f"got --method {args.method}")
     # before anything imports JAX's backends: every process of a multi-process run joins first
     joined = join_processes(args.coordinator, args.num_processes, args.process_id)
+    if args.seed < 0:
+        raise QSRKError(f"fit: --seed: expected an integer >= 0, got {args.seed}")
     for name in BAYES_ONLY if args.method != "bayes" else ():
         if getattr(args, name) is not None:
             raise QSRKError(f"fit: {_flag(name)} applies to --method bayes, got --method {args.method}")
@@ -131,6 +133,15 @@ def _cmd_show(args) -> int:
     return 0
 
 
+def _keep_frame(out, tracks):
+    """The prediction `out` (one row per row of `tracks`, in its order) with the input's frame column after t,
+    when it has one: `qsrk overlay --tracks` places the relations by frame."""
+    if "frame" in tracks.columns and "frame" not in out.columns and len(out) == len(tracks):
+        out = out.copy()
+        out.insert(list(out.columns).index("t") + 1, "frame", tracks["frame"].to_numpy())
+    return out
+
+
 def _cmd_predict(args) -> int:
     from .outputs import Output, check_outputs
 
@@ -140,7 +151,8 @@ def _cmd_predict(args) -> int:
     from .tracks import read_tracks, write_tracks
 
     model = load_model(args.model)
-    out = predict(model, read_tracks(args.tracks), args.command, source=args.tracks)
+    tracks = read_tracks(args.tracks)
+    out = _keep_frame(predict(model, tracks, args.command, source=args.tracks), tracks)
     write_tracks(out, args.out)
     print(f"{args.command}: {len(out)} rows -> {args.out}")
     return 0
@@ -155,19 +167,35 @@ def _cmd_baseline(args) -> int:
     from .tracks import read_tracks_loose, write_tracks
 
     spec = load_spec(args.spec)
-    out = baseline_predict(spec, read_tracks_loose(args.tracks), skip_undeclared=args.skip_undeclared,
-                           source=args.tracks)
+    tracks = read_tracks_loose(args.tracks)
+    out = _keep_frame(baseline_predict(spec, tracks, skip_undeclared=args.skip_undeclared, source=args.tracks),
+                      tracks)
     write_tracks(out, args.out)  # atomic; the table needs only the key columns and those the rules read
-    columns = [c for c in out.columns if c not in ("sequence", "t", "subject", "object")]
+    columns = [c for c in out.columns if c not in ("sequence", "t", "subject", "object", "frame")]
     print(f"baseline {spec.name}: {len(out)} rows, columns {', '.join(columns)} -> {args.out}")
     return 0
+
+
+def _label_columns(text: str) -> list[str]:
+    """The label columns of `evaluate --columns` (comma-separated); QSRKError for none, a repeated one or a row key."""
+    columns = [c.strip() for c in text.split(",") if c.strip()]
+    if not columns:
+        raise QSRKError(f"evaluate: --columns: expected label column names separated by commas, got {text!r}")
+    repeated = sorted({c for c in columns if columns.count(c) > 1})
+    if repeated:
+        raise QSRKError(f"evaluate: --columns: expected each label column once, got {repeated} more than once")
+    keys = [c for c in columns if c in ("sequence", "t", "subject", "object")]
+    if keys:
+        raise QSRKError(f"evaluate: --columns: expected label columns, got the row key column(s) {keys} (rows are "
+                        "matched on sequence, t, subject, object)")
+    return columns
 
 
 def _cmd_evaluate(args) -> int:
     from .pipeline import evaluation
     from .tracks import read_tracks_loose
 
-    columns = [c.strip() for c in args.columns.split(",") if c.strip()] if args.columns else None
+    columns = None if args.columns is None else _label_columns(args.columns)
     result = evaluation(read_tracks_loose(args.pred), read_tracks_loose(args.truth), columns, per=args.per,
                         missing=args.missing)
     coverage = 100.0 * result.total_coverage
@@ -211,6 +239,8 @@ def _cmd_sample(args) -> int:
 
     if (args.model is None) == (args.spec is None):
         raise QSRKError("sample: give exactly one of --model MODEL or --spec NAME|FILE")
+    if args.seed < 0:
+        raise QSRKError(f"sample: --seed: expected an integer >= 0, got {args.seed}")
     if args.model is not None:
         if args.save_model:
             raise QSRKError("sample: --save-model goes with --spec (a model drawn from the seed)")

@@ -112,6 +112,8 @@ def load_model(path: str | os.PathLike):
         raise QSRKError(f"{not_a_model}; it has no format/spec entries)")
     try:
         fmt = int(data["format"])
+        if fmt != float(data["format"]):  # 1.7 is no format version, not format 1
+            raise ValueError
     except (TypeError, ValueError):
         raise QSRKError(f"{path}: format: expected an integer, got {data['format']!r}") from None
     if fmt != MODEL_FORMAT:

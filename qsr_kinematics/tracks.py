@@ -82,6 +82,10 @@ def write_tracks(df: pd.DataFrame, path: str | os.PathLike) -> None:
     if suffix not in TABLE_SUFFIXES:
         raise QSRKError(f"{path}: expected a .csv or .parquet file name, got suffix {suffix!r}")
 
+    if suffix == ".csv" and "t" in df.columns and df["t"].dtype.kind == "f" and df["t"].dtype != np.float64:
+        # a float32 time is written as its shortest decimal (0.33333334), which reads back as another float64
+        # than the float32 itself: the rows would no longer match their table's on (sequence, t, subject, object)
+        df = df.assign(t=df["t"].astype(np.float64))
     with atomic_output(path) as tmp:
         if suffix == ".csv":
             df.to_csv(tmp, index=False)
@@ -108,6 +112,8 @@ def read_tracks_loose(path: str | os.PathLike) -> pd.DataFrame:
     missing = [c for c in ("sequence", "t", "subject", "object") if c not in df.columns]
     if missing:
         raise QSRKError(f"{path}: missing column(s) {missing} (have {list(df.columns)})")
+    _check_key_cells(df, str(path))  # an empty key matches nothing, or every other empty key
+    _check_not_datetime(df["t"], "t", str(path))
     t = pd.to_numeric(df["t"], errors="coerce")
     bad = ~np.isfinite(t.to_numpy(dtype=float))
     if bad.any():
@@ -115,6 +121,23 @@ def read_tracks_loose(path: str | os.PathLike) -> pd.DataFrame:
         raise QSRKError(f"{path}: column 't', {_row_label(pos)}: expected a finite time in seconds, got "
                         f"{df['t'].iloc[pos]!r}")
     return df
+
+
+def _check_key_cells(df: pd.DataFrame, source: str) -> None:
+    """Refuse an empty (NaN, None or blank) sequence / subject / object cell, naming the column and row."""
+    for col in KEY_COLUMNS:
+        empty = df[col].isna().to_numpy() | (df[col].astype(object).astype(str).str.strip() == "").to_numpy()
+        if empty.any():
+            pos = int(np.flatnonzero(empty)[0])
+            raise QSRKError(f"{source}: column {col!r}, {_row_label(pos)}: expected a name, got an empty cell")
+
+
+def _check_not_datetime(column: pd.Series, col: str, source: str) -> None:
+    """Refuse a datetime or timedelta column where numbers are expected: pd.to_numeric would read it as
+    nanoseconds in silence (and a table written from it holds date strings that no reader takes back)."""
+    if column.dtype.kind in "mM":
+        what = "seconds (e.g. (t - t.min()).dt.total_seconds())" if col == "t" else "numbers"
+        raise QSRKError(f"{source}: column {col!r}: expected {what}, got dtype {column.dtype}")
 
 
 def _one_line(exc: BaseException) -> str:
@@ -150,12 +173,9 @@ def validate_tracks(
                             f"{metric_columns}; have {list(df.columns)})")
     if len(df) == 0:
         raise QSRKError(f"{source}: expected at least one row, got none (a header without data)")
-    for col in KEY_COLUMNS:
-        empty = df[col].isna().to_numpy() | (df[col].astype(object).astype(str).str.strip() == "").to_numpy()
-        if empty.any():
-            pos = int(np.flatnonzero(empty)[0])
-            raise QSRKError(f"{source}: column {col!r}, {_row_label(pos)}: expected a name, got an empty cell")
+    _check_key_cells(df, source)
     for col in ["t", *metric_columns]:
+        _check_not_datetime(df[col], col, source)
         try:
             values = pd.to_numeric(df[col], errors="coerce")
         except (TypeError, ValueError) as exc:  # e.g. nested values in a Parquet column
