@@ -35,10 +35,12 @@ def test_streaming_equals_in_memory(tmp_path):
     df = df.drop(columns=["rcc", "qtc", "qdc"])
     path = tmp_path / "tracks.parquet"
     write_tracks(df, path)
-    frames = list(iter_track_frames(path, list(df.columns), tracks_per_chunk=3, rows_per_read=10))
-    assert [f["sequence"].nunique() for f in frames] == [3, 3, 1] or sum(f["sequence"].nunique()
-                                                                         for f in frames) == 7
-    assert all(f["sequence"].nunique() <= 3 for f in frames)
+    order = list(dict.fromkeys(df["sequence"]))
+    for rows in (1, 4, 9, 10, 23, 1000):  # record batches ending inside tracks, on their ends, past them all
+        frames = list(iter_track_frames(path, list(df.columns), tracks_per_chunk=3, rows_per_read=rows))
+        assert [list(dict.fromkeys(f["sequence"])) for f in frames] == [order[:3], order[3:6], order[6:]], rows
+        pd.testing.assert_frame_equal(pd.concat(frames, ignore_index=True), df.reset_index(drop=True),
+                                      check_dtype=False)
     init = random_params(spec, 4)
     opt = EMOptions(max_iters=4, tol=0.0, progress=False)
     streamed, h1 = fit_em(spec, parquet_source(spec, path, tracks_per_chunk=3, rows_per_read=10), init, opt)
@@ -50,6 +52,31 @@ def test_streaming_equals_in_memory(tmp_path):
     for a, b in zip(streamed.transitions, memory.transitions, strict=True):
         np.testing.assert_allclose(a, b, atol=1e-4)
     np.testing.assert_allclose(streamed.observations[0].cov, memory.observations[0].cov, atol=1e-4)
+
+
+def test_a_fit_from_parquet_equals_the_fit_of_the_same_table_in_memory(tmp_path):
+    # the thresholds start is made from the first chunk: it must hold the same tracks streamed or not
+    spec = small_dbn("full")
+    df = _tracks(spec, n=9, t=11, seed=3).drop(columns=["rcc", "qtc", "qdc"])
+    path = tmp_path / "tracks.parquet"
+    write_tracks(df, path)
+    first_streamed = next(iter(parquet_source(spec, path, tracks_per_chunk=4, rows_per_read=7)()))
+    from qsr_kinematics.pipeline import batch_for
+
+    batch = batch_for(spec, df)
+    first_memory = next(iter(array_source(batch.metrics, batch.lengths, None, 4)()))
+    n = first_memory.metrics.shape[1]  # the streamed chunk may be padded further (NaN steps)
+    np.testing.assert_array_equal(first_streamed.lengths, first_memory.lengths)
+    np.testing.assert_array_equal(first_streamed.metrics[:, :n], first_memory.metrics)
+    assert np.isnan(first_streamed.metrics[:, n:]).all()
+
+
+def test_streaming_rejects_a_header_only_table(tmp_path):
+    spec = small_dbn("full")
+    path = tmp_path / "empty.parquet"
+    write_tracks(_tracks(spec, n=2, t=3).iloc[:0], path)
+    with pytest.raises(QSRKError, match="no rows|header without data"):
+        list(parquet_source(spec, path, tracks_per_chunk=2)())
 
 
 def test_streaming_rejects_split_tracks(tmp_path):

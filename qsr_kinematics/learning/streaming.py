@@ -35,7 +35,10 @@ def _pad_time(batch_metrics, labels, multiple=TIME_MULTIPLE):
 
 def iter_track_frames(path: str | os.PathLike, columns: list[str], tracks_per_chunk: int,
                       rows_per_read: int = 65536) -> Iterable[pd.DataFrame]:
-    """DataFrames of whole tracks, at most tracks_per_chunk tracks each, read with ParquetFile.iter_batches."""
+    """DataFrames of whole tracks, read with ParquetFile.iter_batches: tracks_per_chunk tracks each (the last
+    chunk fewer), in the file's order, whatever rows_per_read is. So chunk k holds the same tracks as chunk k
+    of the table read whole (`fit`'s in-memory path): a fit's start, made from the first chunk, does not
+    depend on the file format or on where the record batches end."""
     import pyarrow.parquet as pq
 
     path = Path(path)
@@ -49,9 +52,12 @@ def iter_track_frames(path: str | os.PathLike, columns: list[str], tracks_per_ch
     missing = [c for c in columns if c not in have and c in ("sequence", "t", "subject", "object")]
     if missing:
         raise QSRKError(f"{path}: missing column(s) {missing}")
+    if pf.metadata.num_rows == 0:
+        raise QSRKError(f"{path}: expected at least one row, got none (a header without data)")
     read_cols = [c for c in columns if c in have]
     pending = None
     closed: set[int] = set()
+    buffer, count = [], 0  # complete tracks not yet yielded (fewer than tracks_per_chunk)
     for rb in pf.iter_batches(batch_size=rows_per_read, columns=read_cols):
         df = rb.to_pandas()
         if pending is not None:
@@ -69,14 +75,21 @@ def iter_track_frames(path: str | os.PathLike, columns: list[str], tracks_per_ch
                             "object) track in one run of rows; sort the table by track and t)")
         closed.update(int(c) for c in track_codes)
         bounds = list(starts[:-1]) + [last]
-        for i in range(0, len(bounds) - 1, tracks_per_chunk):
-            lo, hi = bounds[i], bounds[min(i + tracks_per_chunk, len(bounds) - 1)]
-            yield complete.iloc[lo:hi].reset_index(drop=True)
+        i, n_complete = 0, len(bounds) - 1
+        while i < n_complete:
+            take = min(tracks_per_chunk - count, n_complete - i)
+            buffer.append(complete.iloc[bounds[i]:bounds[i + take]])
+            count, i = count + take, i + take
+            if count == tracks_per_chunk:
+                yield pd.concat(buffer, ignore_index=True)
+                buffer, count = [], 0
     if pending is not None and len(pending):
         if int(pd.util.hash_pandas_object(pending[list(KEY_COLUMNS)].astype(str).iloc[:1],
                                           index=False).iloc[0]) in closed:
             raise QSRKError(f"{path}: a track's rows are not contiguous (sort the table by track and t)")
-        yield pending
+        buffer.append(pending)  # count < tracks_per_chunk here: the last track joins the last chunk
+    if buffer:
+        yield pd.concat(buffer, ignore_index=True)
 
 
 def parquet_source(spec: ModelSpec, path: str | os.PathLike, tracks_per_chunk: int = 256,
