@@ -121,11 +121,12 @@ def full_covariance(kind: str, cov: jnp.ndarray, config_shape: tuple[int, ...], 
     """Any covariance kind as full matrices [*config_shape, d, d]."""
     if kind == "full":
         return cov
+    eye = jnp.eye(d, dtype=jnp.result_type(cov))  # the covariances' dtype (jnp.eye's default is float64 under x64)
     if kind == "diag":
-        return cov[..., :, None] * jnp.eye(d)
+        return cov[..., :, None] * eye
     if kind == "tied":
         return jnp.broadcast_to(cov, config_shape + (d, d))
-    return cov[..., None, None] * jnp.eye(d)
+    return cov[..., None, None] * eye
 
 
 def _labels(spec: ModelSpec, names, index) -> str:

@@ -68,7 +68,19 @@ def _concrete(x) -> bool:
 def check_inputs(engine: Engine, metrics, lengths=None, labels=None):
     """Validate shapes always and values when concrete; return (metrics [B, T, M] float32, lengths [B] int32,
     labels [B, T, V] int32 or None). Steps at or after a sequence's length are ignored by every function."""
-    m = metrics if isinstance(metrics, jax.Array) else np.asarray(metrics, dtype=np.float32)
+    if isinstance(metrics, jax.Array):
+        m = metrics
+    else:
+        try:  # a complex array would cast with a warning, dropping its imaginary part
+            m = np.asarray(metrics)
+            if not (np.issubdtype(m.dtype, np.floating) or np.issubdtype(m.dtype, np.integer) or m.dtype == object):
+                raise TypeError(m.dtype)
+            m = m.astype(np.float32)
+        except (TypeError, ValueError) as e:
+            raise QSRKError(f"metrics: expected real numbers [batch, time, {len(engine.metric_columns)}] (NaN = "
+                            f"missing), got {type(metrics).__name__} ({e})") from None
+    if jnp.issubdtype(m.dtype, jnp.complexfloating):
+        raise QSRKError(f"metrics: expected real numbers, got {m.dtype}")
     if m.ndim == 2:
         m = m[None]
     cols = list(engine.metric_columns)
@@ -78,8 +90,7 @@ def check_inputs(engine: Engine, metrics, lengths=None, labels=None):
     b, t_len = m.shape[:2]
     if b < 1 or t_len < 1:
         raise QSRKError(f"metrics: expected at least one sequence and one step, got shape {list(m.shape)}")
-    if _concrete(m) and np.isinf(np.asarray(m)).any():
-        raise QSRKError("metrics: contains inf; use NaN for a missing metric")
+    check_values(engine, m)
     m = jnp.asarray(m, jnp.float32)
     if lengths is None:
         lengths = jnp.full((b,), t_len, jnp.int32)
@@ -97,15 +108,23 @@ def check_inputs(engine: Engine, metrics, lengths=None, labels=None):
         if tuple(np.shape(labels)) != want or not jnp.issubdtype(jnp.result_type(labels), jnp.integer):
             raise QSRKError(f"labels: expected integers of shape {list(want)} (-1 = free), got "
                             f"{jnp.result_type(labels)} {list(np.shape(labels))}")
-        if _concrete(labels):
-            lab, high = np.asarray(labels), np.asarray(engine.sizes)
-            bad = (lab < -1) | (lab >= high)
-            if bad.any():
-                v = int(np.argwhere(bad)[0, -1])
-                raise QSRKError(f"labels: variable {engine.variable_names[v]} takes indices -1..{high[v] - 1}, "
-                                f"got {int(lab[..., v][bad[..., v]][0])}")
+        check_values(engine, labels=labels)
         labels = jnp.asarray(labels, jnp.int32)
     return m, lengths, labels
+
+
+def check_values(engine: Engine, metrics=None, labels=None) -> None:
+    """The value checks of concrete arrays (traced ones pass): metrics [..., M] without inf (NaN = missing),
+    labels [..., V] within each variable's -1..n_v - 1. Shared by check_inputs and the online step."""
+    if metrics is not None and _concrete(metrics) and np.isinf(np.asarray(metrics, np.float32)).any():
+        raise QSRKError("metrics: contains inf; use NaN for a missing metric")
+    if labels is not None and _concrete(labels):
+        lab, high = np.asarray(labels), np.asarray(engine.sizes)
+        bad = (lab < -1) | (lab >= high)
+        if bad.any():
+            v = int(np.argwhere(bad)[0, -1])
+            raise QSRKError(f"labels: variable {engine.variable_names[v]} takes indices -1..{high[v] - 1}, "
+                            f"got {int(lab[..., v][bad[..., v]][0])}")
 
 
 def _time_major(metrics, lengths, labels):

@@ -185,7 +185,7 @@ def _linear_start(engine: Engine, tables: Tables, b: int, track_support: bool):
     if not track_support:
         return init, scale, u_prev, jnp.zeros((), init.dtype)
     allowed = jnp.ones_like(init) if engine.state_mask is None else \
-        jnp.broadcast_to(engine.states_in_carry(engine.state_mask), init.shape)
+        jnp.broadcast_to(engine.states_in_carry(engine.state_mask), init.shape).astype(init.dtype)
     return init, scale, u_prev, jnp.where(init > 0, allowed, 0.0)
 
 
@@ -255,9 +255,10 @@ def _log_step(engine: Engine, tables: Tables, b: int, keep: str):
     return step
 
 
-def _linear_back_step(engine: Engine, tables: Tables, keep: str, shape: tuple):
+def _linear_back_step(engine: Engine, tables: Tables, keep: str, shape: tuple, dtype=jnp.float32):
     """One smoother step in linear space: (beta_t+1, (alpha_t, e_t+1, shift_t+1, valid_t+1, valid_t)) ->
-    (beta_t, (kept gamma_t, underflowed [])). shape: the carry's [*carry].
+    (beta_t, (kept gamma_t, underflowed [])). shape: the carry's [*carry]; dtype: the messages' (the filter
+    carry's, so that float64 parameters under jax_enable_x64 run in float64 throughout).
 
     beta_t = back_predict(v) / s_v with v = beta_t+1 exp(e_t+1 - shift_t+1) and s_v = sum_z' v (so beta_t
     <= 1 and its scale is reset every step), uniform after a sequence's last step; gamma_t = alpha_t beta_t
@@ -268,8 +269,7 @@ def _linear_back_step(engine: Engine, tables: Tables, keep: str, shape: tuple):
     per_seq = engine.per_sequence
     mask = 1.0 if engine.state_mask is None else engine.states_in_carry(engine.state_mask)
     b = shape[engine.batch_axis]
-    start = (jnp.zeros(shape, jnp.float32), jnp.zeros(b, jnp.float32),
-             jnp.full(b, 1.0 / engine.num_states, jnp.float32))
+    start = (jnp.zeros(shape, dtype), jnp.zeros(b, dtype), jnp.full(b, 1.0 / engine.num_states, dtype))
 
     def step(carry, xs):
         w_next, scale_next, offset_next = carry
@@ -280,7 +280,7 @@ def _linear_back_step(engine: Engine, tables: Tables, keep: str, shape: tuple):
         w = engine.back_predict(tables, v)
         # beta_t = w / s_v, or uniform after the sequence's end
         scale = jnp.where(valid_n, _divide(1.0, _positive(s_v)), 0.0)
-        offset = jnp.where(valid_n, 0.0, 1.0 / engine.num_states)
+        offset = jnp.where(valid_n, 0.0, 1.0 / engine.num_states).astype(dtype)
         g = alpha_t * (w * per_seq(scale) + per_seq(offset))
         if keep == "variables":  # z from one marginal, normalised after the reduction: [B, n_v], not [*carry]
             marginals = variables_in_carry(engine, g)
@@ -302,7 +302,7 @@ def _log_back_step(engine: Engine, tables: Tables, keep: str, b: int):
     """One smoother step in log space: (log beta_t+1, (log alpha_t, e_t+1, _, valid_t+1, _)) -> (log beta_t,
     (kept, False)); kept: per variable [B, n_v] or the joint probabilities [B, *sizes] of gamma_t."""
     log_mask, log_inv_norm = engine.log_mask(), engine.log_inv_norm(tables)
-    log_uniform = jnp.full((b,) + engine.sizes, -jnp.log(float(engine.num_states)), jnp.float32)
+    log_uniform = jnp.full((b,) + engine.sizes, -math.log(engine.num_states), tables.initial.dtype)
     ones = (b,) + (1,) * len(engine.sizes)
 
     def normalised(x):
@@ -427,7 +427,7 @@ def _smooth_chunks(engine: Engine, tables: Tables, metrics_tb, valid_tb, labels_
         start = _linear_start(engine, tables, b, track_support)
         filter_none = _linear_step(engine, tables, "none", track_support)
         filter_joint = _linear_step(engine, tables, "joint", track_support)
-        back, beta_last = _linear_back_step(engine, tables, keep, start[0].shape)
+        back, beta_last = _linear_back_step(engine, tables, keep, start[0].shape, start[0].dtype)
     xs = (_chunked(metrics_tb, c, jnp.nan), _chunked(valid_tb, c, False),
           None if labels_tb is None else _chunked(labels_tb, c, -1))
     n = xs[1].shape[0]

@@ -32,6 +32,7 @@ from ..errors import QSRKError
 from ..params import Params
 from .engine import Engine, Tables, engine_for
 from .factored import log_sum_product, safe_log, safe_logsumexp
+from .functional import check_values
 from .messages import UNDERFLOW, _divide, _positive, lost_mass, variables_from_log, variables_in_carry
 from .precision import precise_jit
 
@@ -91,12 +92,14 @@ def online_reset(engine: Engine, tables: Tables | Params, state: OnlineState, pa
 def online_step(engine: Engine, tables: Tables | Params, state: OnlineState, metrics, active=None, labels=None):
     """Advance every active pair by one step: metrics [pairs, M] (spec column order, NaN = missing),
     active [pairs] bool (default all), labels [pairs, V] int (-1 free) clamping variables at this step (e.g.
-    the spec's observed variables). Returns (new state, OnlineStep)."""
+    the spec's observed variables). Returns (new state, OnlineStep). Shapes are checked always; values (inf,
+    label indices) when the arrays are concrete, as functional.check_inputs does for the batch functions."""
     pairs = state.steps.shape[0]
     m = len(engine.metric_columns)
     if tuple(np.shape(metrics)) != (pairs, m):
         raise QSRKError(f"metrics: expected shape [{pairs}, {m}] (pairs, columns {list(engine.metric_columns)}), "
                         f"got {list(np.shape(metrics))}")
+    check_values(engine, metrics)
     if active is None:
         active = jnp.ones(pairs, bool)
     elif tuple(np.shape(active)) != (pairs,):
@@ -105,6 +108,9 @@ def online_step(engine: Engine, tables: Tables | Params, state: OnlineState, met
         if tuple(np.shape(labels)) != (pairs, len(engine.sizes)):
             raise QSRKError(f"labels: expected shape [{pairs}, {len(engine.sizes)}] (pairs, variables "
                             f"{list(engine.variable_names)}), got {list(np.shape(labels))}")
+        if not jnp.issubdtype(jnp.result_type(labels), jnp.integer):
+            raise QSRKError(f"labels: expected integers (-1 = free), got {jnp.result_type(labels)}")
+        check_values(engine, labels=labels)
         labels = jnp.asarray(labels, jnp.int32)
     return _step(engine, _tables(engine, tables), state, jnp.asarray(metrics, jnp.float32), jnp.asarray(active, bool),
                  labels)
@@ -136,6 +142,7 @@ def _linear_step(engine: Engine, tables: Tables, log_prior, le):
     flushed = jnp.any(jnp.isfinite(rel) & (rel < jnp.log(UNDERFLOW)), axis=-1)  # tiny states a log step left
     prior = engine.to_carry(jnp.exp(rel).reshape(shape))
     shift = jnp.max(le, axis=engine.state_axes)
+    shift = jnp.where(jnp.isfinite(shift), shift, 0.0)  # as messages._max_states: no state explains the step
     u = prior * jnp.exp(le - engine.per_sequence(shift))
     s = engine.sum_states(u)
     alpha = _divide(u, engine.per_sequence(_positive(s)))
