@@ -148,8 +148,9 @@ def test_online_step_survives_a_step_no_state_explains():
     engine = engine_for(spec)
     y = x.copy()
     y[0, 2, 0] = 1e19
-    assert not np.isfinite(np.asarray(engine.emission_log_likelihoods(params, y))[0, 2]).any()
-    assert np.isneginf(np.asarray(log_likelihood(engine, params, y))[0])
+    # beyond MAX_MAGNITUDE concrete metrics are refused (last test); traced ones, as here, cannot be checked
+    assert not np.isfinite(np.asarray(jax.jit(lambda m: engine.emission_log_likelihoods(params, m))(y))[0, 2]).any()
+    assert np.isneginf(np.asarray(jax.jit(lambda m: log_likelihood(engine, params, m))(y))[0])
     missing = x.copy()
     missing[0, 2] = np.nan
     reference = filter(engine, params, missing)
@@ -262,3 +263,18 @@ def test_online_equals_batch_with_clamps_missing_metrics_a_reset_and_many_pairs(
             np.testing.assert_allclose(got, want, atol=2e-5)
     head = np.asarray(filter(engine, params, x[:, :6], labels=labels[:, :6]).log_likelihood, np.float64)
     np.testing.assert_allclose(total, head, rtol=1e-5, atol=1e-3)
+
+
+@pytest.mark.parametrize("value", [1e16, -1e37])
+def test_metrics_beyond_the_tables_bound_are_refused_not_scored_as_impossible(value):
+    # beyond MAX_MAGNITUDE float32 squares overflow: the filter gave NaN marginals with a finite log-likelihood
+    spec = ALL_SMALL[0]
+    eng = engine_for(spec)
+    params = random_params(spec, 0)
+    x = np.zeros((1, 4, len(eng.metric_columns)), np.float32)
+    x[0, 2, 0] = value
+    with pytest.raises(QSRKError, match=r"metrics: expected \|value\| <= 1e\+15"):
+        filter(eng, params, x)
+    state = online_init(eng, params, 1)
+    with pytest.raises(QSRKError, match=r"expected \|value\| <= 1e\+15"):
+        online_step(eng, params, state, x[0, 2:3])

@@ -26,6 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..errors import QSRKError
+from ..tracks import MAX_MAGNITUDE
 from . import messages
 from .engine import Engine
 from .precision import precise_jit
@@ -114,10 +115,19 @@ def check_inputs(engine: Engine, metrics, lengths=None, labels=None):
 
 
 def check_values(engine: Engine, metrics=None, labels=None) -> None:
-    """The value checks of concrete arrays (traced ones pass): metrics [..., M] without inf (NaN = missing),
-    labels [..., V] within each variable's -1..n_v - 1. Shared by check_inputs and the online step."""
-    if metrics is not None and _concrete(metrics) and np.isinf(np.asarray(metrics, np.float32)).any():
-        raise QSRKError("metrics: contains inf; use NaN for a missing metric")
+    """The value checks of concrete arrays (traced ones pass): metrics [..., M] finite or NaN (missing) and
+    within +-MAX_MAGNITUDE, the track tables' bound (beyond it float32 squares overflow: a Gaussian's
+    log-density was -inf, as if the data were impossible, and at 1e37 the filter's normaliser NaN), labels
+    [..., V] within each variable's -1..n_v - 1. Shared by check_inputs and the online step."""
+    if metrics is not None and _concrete(metrics):
+        m = np.asarray(metrics, np.float32)
+        if np.isinf(m).any():
+            raise QSRKError("metrics: contains inf; use NaN for a missing metric")
+        with np.errstate(invalid="ignore"):
+            big = np.abs(m) > MAX_MAGNITUDE
+        if big.any():
+            raise QSRKError(f"metrics: expected |value| <= {MAX_MAGNITUDE:g}, got {float(m[big][0]):g}; rescale "
+                            "(e.g. metres, not nanometres) or mark the value missing (NaN)")
     if labels is not None and _concrete(labels):
         lab, high = np.asarray(labels), np.asarray(engine.sizes)
         bad = (lab < -1) | (lab >= high)
