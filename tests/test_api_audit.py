@@ -278,3 +278,24 @@ def test_metrics_beyond_the_tables_bound_are_refused_not_scored_as_impossible(va
     state = online_init(eng, params, 1)
     with pytest.raises(QSRKError, match=r"expected \|value\| <= 1e\+15"):
         online_step(eng, params, state, x[0, 2:3])
+
+
+def test_viterbi_log_probability_of_a_long_recording_matches_float64():
+    """T = 1e5 steps with 30 % of the steps unseen: the path's log-probability against the float64 dense
+    Viterbi. Its per-step maxima used to be added up one float32 step at a time (7e-6 relative off here)."""
+    import reference as ref
+
+    spec = ALL_SMALL[5]
+    params = random_params(spec, 1)
+    t_len = 100_000
+    _, x, _ = sample(spec, params, 1, t_len, seed=4)
+    x[0, np.random.default_rng(5).random(t_len) < 0.3] = np.nan
+    eng = engine_for(spec)
+    out = viterbi(eng, params, x)
+    states, init, trans = ref.dense_model(spec, params)
+    le = ref.emission_loglik(spec, params, states, x[0].astype(np.float64))
+    _, best = ref.viterbi(init, trans, le)
+    got = float(out.log_probability[0])
+    assert abs(got - best) <= 5e-7 * abs(best), (got, best, (got - best) / abs(best))
+    path = np.asarray(out.states[0])
+    assert abs(ref.path_log_prob(init, trans, le, path) - best) <= 5e-7 * abs(best)

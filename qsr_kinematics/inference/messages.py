@@ -479,19 +479,21 @@ def viterbi_log(engine: Engine, tables: Tables, metrics_tb, valid_tb, labels_tb)
     init = jnp.broadcast_to(safe_log(engine.from_carry(tables.initial)).reshape(k, 1), (k, b))
 
     def step(carry, xs):
-        lprior, delta_prev, logp = carry
+        lprior, delta_prev = carry
         le, _, valid = xs
         new = lprior + jnp.moveaxis(le, 0, -1).reshape(k, b)
         mx = jnp.max(new, axis=0)
         mx = jnp.where(jnp.isfinite(mx), mx, 0.0)  # keeps float32 precision over long sequences
         delta = jnp.where(valid[None, :], new - mx[None, :], delta_prev)
-        logp = logp + jnp.where(valid, mx, 0.0)
         best, pointers = max_product(engine.forward_plan, tables.log_factors,
                                      (delta.reshape(engine.sizes + (b,)) + log_inv_norm))
-        return (best.reshape(k, b) + log_mask, delta, logp), pointers
+        return (best.reshape(k, b) + log_mask, delta), (pointers, jnp.where(valid, mx, 0.0))
 
-    carry0 = (init, init, jnp.zeros(b, init.dtype))
-    (_, delta, logp), pointers = scan_chunks(engine, tables, step, carry0, metrics_tb, valid_tb, labels_tb, True)
+    # the per-step maxima are summed after the scan, as the filter's log-normalisers are: added up one step
+    # at a time in float32 they drifted by 7e-6 relative (1.9 nats) over T = 1e5 steps
+    (_, delta), (pointers, maxima) = scan_chunks(engine, tables, step, (init, init), metrics_tb, valid_tb,
+                                                 labels_tb, True)
+    logp = jnp.sum(maxima, axis=0)
     last = jnp.argmax(delta, axis=0).astype(jnp.int32)
 
     # the pointers of step t map a state at t+1 to its best predecessor at t; padding steps hold the state
