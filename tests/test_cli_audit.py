@@ -3,40 +3,17 @@ written (header-only Parquet fits, datetime times, empty keys in evaluate, bad -
 
 from __future__ import annotations
 
-import hashlib
-from pathlib import Path
-
 import pandas as pd
 import pytest
+import test_cli_safety
+from test_cli_safety import assert_refused, run
 
-from qsr_kinematics.cli import main
 from qsr_kinematics.model_io import Model
 from qsr_kinematics.pipeline import sample_tracks
 from qsr_kinematics.sampling import random_params
 from qsr_kinematics.spec import qsrnet
 
-
-def run(capsys, *argv):
-    code = main([str(a) for a in argv])
-    out = capsys.readouterr()
-    return code, out.out, out.err
-
-
-def digest(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
-
-
-def assert_refused(capsys, argv, message: str, keep=(), absent=()):
-    before = {p: digest(p) for p in keep}
-    code, out, err = run(capsys, *argv)
-    lines = err.strip().splitlines()
-    assert code == 2, (code, out, err)
-    assert len(lines) == 1 and lines[0].startswith(f"qsrk {argv[0]}: error: "), err
-    assert message in lines[0], lines[0]
-    assert {p: digest(p) for p in keep} == before
-    for p in absent:
-        assert not Path(p).exists(), p
-    return lines[0]
+video = test_cli_safety.video  # the same one-video SimKitchen fixture
 
 
 @pytest.fixture(scope="module")
@@ -144,17 +121,6 @@ def test_a_fractional_model_format_is_refused(tmp_path, capsys):
     entries["format"] = np.array(1.7)  # int() made it format 1
     np.savez(path, **entries)
     assert_refused(capsys, ["show", path], "format: expected an integer, got array(1.7)", keep=[path])
-
-
-@pytest.fixture(scope="module")
-def video(tmp_path_factory):
-    """A SimKitchen data set of one 4-frame 160 x 120 video; returns the video folder."""
-    from experiments.simkitchen.dataset import generate_dataset
-
-    out = tmp_path_factory.mktemp("sk")
-    summary = generate_dataset(out, videos=1, seed=3, fps=2.0, duration=2.0, width=160, height=120,
-                               progress=False, workers=1)
-    return out / summary["names"][0]
 
 
 @pytest.mark.parametrize("suffix", [".csv", ".parquet"])
