@@ -69,18 +69,15 @@ def _concrete(x) -> bool:
 def check_inputs(engine: Engine, metrics, lengths=None, labels=None):
     """Validate shapes always and values when concrete; return (metrics [B, T, M] float32, lengths [B] int32,
     labels [B, T, V] int32 or None). Steps at or after a sequence's length are ignored by every function."""
-    if isinstance(metrics, jax.Array):
-        m = metrics
-    else:
-        try:  # a complex array would cast with a warning, dropping its imaginary part
-            m = np.asarray(metrics)
-            if not (np.issubdtype(m.dtype, np.floating) or np.issubdtype(m.dtype, np.integer) or m.dtype == object):
-                raise TypeError(m.dtype)
-            m = m.astype(np.float32)
-        except (TypeError, ValueError) as e:
-            raise QSRKError(f"metrics: expected real numbers [batch, time, {len(engine.metric_columns)}] (NaN = "
-                            f"missing), got {type(metrics).__name__} ({e})") from None
-    if jnp.issubdtype(m.dtype, jnp.complexfloating):
+    try:  # ragged lists raise here; numbers held as objects cast, text does not
+        m = metrics if isinstance(metrics, jax.Array) else np.asarray(metrics)
+        m = m.astype(np.float32) if m.dtype == object else m
+    except (TypeError, ValueError) as e:
+        raise QSRKError(f"metrics: expected real numbers [batch, time, {len(engine.metric_columns)}] (NaN = "
+                        f"missing), got {type(metrics).__name__} ({e})") from None
+    # one dtype test for numpy and JAX arrays: a complex array would cast with a warning, dropping its
+    # imaginary part
+    if not (jnp.issubdtype(m.dtype, jnp.floating) or jnp.issubdtype(m.dtype, jnp.integer)):
         raise QSRKError(f"metrics: expected real numbers, got {m.dtype}")
     if m.ndim == 2:
         m = m[None]
