@@ -133,50 +133,27 @@ def _labels(spec: ModelSpec, names, index) -> str:
     return ", ".join(f"{n}={spec.variable(n).labels[int(i)]}" for n, i in zip(names, index, strict=True))
 
 
-def validate_params(spec: ModelSpec, params: Params, source: str = "params") -> None:
-    """Check parameters against the spec; QSRKError names the array, the expected and the actual value.
+def check_param_shapes(spec: ModelSpec, params: Params, source: str = "params") -> None:
+    """Check the structure and shapes of params against the spec (the first part of validate_params): the
+    number of tables and groups, each group's kind, each array's shape. Shapes are static, so this runs under
+    jit / vmap / grad too (the public inference functions call it); QSRKError names the array, the expected
+    and the actual value."""
+    def shape_of(arr, shape, where):
+        actual = tuple(jnp.shape(arr))
+        if actual != tuple(shape):
+            raise QSRKError(f"{source}.{where}: expected shape {list(shape)}, got {list(actual)}")
 
-    Checks: shapes, finiteness, probability tables (rows summing to 1 within 1e-3), exactly 0 on every declared
-    transition zero and on the initial states the state zeros forbid, positive definite covariances.
-
-    Declared zeros must be exactly 0 (not renormalised away): the engine uses the tables as given, so any mass
-    there makes a declared-impossible transition or start possible. Every table this package writes
-    (random_params, counting, EM, gradient, NUTS) has exact zeros there.
-    """
-    def check(arr, shape, where):
-        a = np.asarray(arr)
-        if a.shape != tuple(shape):
-            raise QSRKError(f"{source}.{where}: expected shape {list(shape)}, got {list(a.shape)}")
-        if not np.all(np.isfinite(a)):
-            raise QSRKError(f"{source}.{where}: contains NaN or inf")
-        return a
-
+    if not isinstance(params, Params):
+        raise QSRKError(f"{source}: expected Params(initial, transitions, observations), got {type(params).__name__}")
     shapes = initial_shapes(spec)
     if len(params.initial) != len(shapes):
         raise QSRKError(f"{source}.initial: expected {len(shapes)} arrays, got {len(params.initial)}")
-    for i, (a, shape, mask) in enumerate(zip(params.initial, shapes, initial_zero_masks(spec), strict=True)):
-        a = check(a, shape, f"initial[{i}]")
-        if np.any(a < 0) or abs(a.sum() - 1) > 1e-3:
-            raise QSRKError(f"{source}.initial[{i}]: expected a probability table summing to 1, got sum {a.sum()}")
-        bad = np.argwhere((a != 0) & (mask == 0))
-        if len(bad):
-            names = spec.variable_names if spec.initial == "joint" else (spec.variable_names[i],)
-            raise QSRKError(f"{source}.initial[{i}]: p({_labels(spec, names, bad[0])}) = {a[tuple(bad[0])]:.6g} at "
-                            "a state the spec's state_zeros forbid; expected exactly 0")
+    for i, (a, shape) in enumerate(zip(params.initial, shapes, strict=True)):
+        shape_of(a, shape, f"initial[{i}]")
     if len(params.transitions) != len(spec.variables):
         raise QSRKError(f"{source}.transitions: expected {len(spec.variables)} arrays, got {len(params.transitions)}")
-    for v, (a, mask) in enumerate(zip(params.transitions, transition_zero_masks(spec), strict=True)):
-        var = spec.variables[v]
-        a = check(a, transition_shape(spec, v), f"transitions[{var.name}]")
-        if np.any(a < 0) or np.max(np.abs(a.sum(-1) - 1)) > 1e-3:
-            raise QSRKError(f"{source}.transitions[{var.name}]: expected rows summing to 1 over the last axis, got "
-                            f"row sums in [{a.sum(-1).min():.6g}, {a.sum(-1).max():.6g}]")
-        bad = np.argwhere((a != 0) & (mask == 0))
-        if len(bad):
-            *row, value = (int(i) for i in bad[0])
-            given = f" | {_labels(spec, var.parents, row)}" if var.parents else ""
-            raise QSRKError(f"{source}.transitions[{var.name}]: P({var.name}' = {var.labels[value]}{given}) = "
-                            f"{a[tuple(bad[0])]:.6g} on a declared transition zero; expected exactly 0")
+    for v, a in enumerate(params.transitions):
+        shape_of(a, transition_shape(spec, v), f"transitions[{spec.variables[v].name}]")
     if len(params.observations) != len(spec.observations):
         raise QSRKError(f"{source}.observations: expected {len(spec.observations)} groups, "
                         f"got {len(params.observations)}")
@@ -187,8 +164,54 @@ def validate_params(spec: ModelSpec, params: Params, source: str = "params") -> 
         if not isinstance(gp, tuple) or len(gp) != len(kind_type._fields):
             raise QSRKError(f"{source}.{where}: expected {kind_type.__name__}({', '.join(kind_type._fields)}) for a "
                             f"{group.kind} group, got {type(gp).__name__}")
-        arrays = {name: check(a, shape, f"{where}.{name}")
-                  for (name, shape), a in zip(group_shapes(spec, g).items(), gp, strict=True)}
+        for (name, shape), a in zip(group_shapes(spec, g).items(), gp, strict=True):
+            shape_of(a, shape, f"{where}.{name}")
+
+
+def validate_params(spec: ModelSpec, params: Params, source: str = "params") -> None:
+    """Check parameters against the spec; QSRKError names the array, the expected and the actual value.
+
+    Checks: structure and shapes (check_param_shapes), finiteness, probability tables (rows summing to 1
+    within 1e-3), exactly 0 on every declared transition zero and on the initial states the state zeros
+    forbid, positive definite covariances.
+
+    Declared zeros must be exactly 0 (not renormalised away): the engine uses the tables as given, so any mass
+    there makes a declared-impossible transition or start possible. Every table this package writes
+    (random_params, counting, EM, gradient, NUTS) has exact zeros there.
+    """
+    check_param_shapes(spec, params, source)
+
+    def check(arr, where):
+        a = np.asarray(arr)
+        if not np.all(np.isfinite(a)):
+            raise QSRKError(f"{source}.{where}: contains NaN or inf")
+        return a
+
+    for i, (a, mask) in enumerate(zip(params.initial, initial_zero_masks(spec), strict=True)):
+        a = check(a, f"initial[{i}]")
+        if np.any(a < 0) or abs(a.sum() - 1) > 1e-3:
+            raise QSRKError(f"{source}.initial[{i}]: expected a probability table summing to 1, got sum {a.sum()}")
+        bad = np.argwhere((a != 0) & (mask == 0))
+        if len(bad):
+            names = spec.variable_names if spec.initial == "joint" else (spec.variable_names[i],)
+            raise QSRKError(f"{source}.initial[{i}]: p({_labels(spec, names, bad[0])}) = {a[tuple(bad[0])]:.6g} at "
+                            "a state the spec's state_zeros forbid; expected exactly 0")
+    for v, (a, mask) in enumerate(zip(params.transitions, transition_zero_masks(spec), strict=True)):
+        var = spec.variables[v]
+        a = check(a, f"transitions[{var.name}]")
+        if np.any(a < 0) or np.max(np.abs(a.sum(-1) - 1)) > 1e-3:
+            raise QSRKError(f"{source}.transitions[{var.name}]: expected rows summing to 1 over the last axis, got "
+                            f"row sums in [{a.sum(-1).min():.6g}, {a.sum(-1).max():.6g}]")
+        bad = np.argwhere((a != 0) & (mask == 0))
+        if len(bad):
+            *row, value = (int(i) for i in bad[0])
+            given = f" | {_labels(spec, var.parents, row)}" if var.parents else ""
+            raise QSRKError(f"{source}.transitions[{var.name}]: P({var.name}' = {var.labels[value]}{given}) = "
+                            f"{a[tuple(bad[0])]:.6g} on a declared transition zero; expected exactly 0")
+    for g, gp in enumerate(params.observations):
+        group = spec.observations[g]
+        where = f"observations[{group.name}]"
+        arrays = {name: check(a, f"{where}.{name}") for name, a in zip(group_shapes(spec, g), gp, strict=True)}
         if "cov" in arrays:
             full = np.asarray(full_covariance(group.covariance, jnp.asarray(arrays["cov"]), component_shape(spec, g),
                                               len(group.metrics)))

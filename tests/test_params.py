@@ -78,3 +78,49 @@ def test_every_fit_writes_exact_zeros_where_the_spec_declares_them():
         validate_params(spec, params, name)
         assert np.all(np.asarray(params.transitions[0])[tmask == 0] == 0), name
         assert np.all(np.asarray(params.initial[0])[imask == 0] == 0), name
+
+
+def test_every_inference_call_refuses_params_of_another_shape_naming_the_array():
+    """A Params whose arrays do not fit the spec fails in every inference path (the public functions, the
+    engine's methods, the online filter, under jit too) with the array's name and both shapes, where it gave
+    reshape / einsum errors."""
+    import jax
+
+    from qsr_kinematics.inference import engine_for, online_init, online_step
+    from qsr_kinematics.params import check_param_shapes
+
+    spec = small_dbn()
+    good = random_params(spec, 0)
+    _, x, _ = sample(spec, good, 2, 6, seed=0)
+    engine = engine_for(spec)
+    group = good.observations[0]
+    wrong = {
+        "transitions": (good._replace(transitions=(good.transitions[0][:-1],) + good.transitions[1:]),
+                        f"params.transitions[{spec.variables[0].name}]: expected shape"),
+        "mean": (good._replace(observations=(group._replace(mean=group.mean[..., :-1]),) + good.observations[1:]),
+                 f"params.observations[{spec.observations[0].name}].mean: expected shape"),
+        "groups": (good._replace(observations=good.observations + good.observations[:1]),
+                   "params.observations: expected"),
+    }
+    calls = {
+        "log_likelihood": lambda p: engine.log_likelihood(p, x),
+        "filter": lambda p: engine.filter(p, x),
+        "filter_joint": lambda p: engine.filter_joint(p, x),
+        "smooth": lambda p: engine.smooth(p, x),
+        "viterbi": lambda p: engine.viterbi(p, x),
+        "jit": jax.jit(lambda p: engine.log_likelihood(p, x)),
+        "online": lambda p: online_step(engine, p, online_init(engine, good, 2), x[:, 0]),
+    }
+    for label, (params, message) in wrong.items():
+        for name, call in calls.items():
+            try:
+                call(params)
+            except QSRKError as e:
+                assert message in str(e), (label, name, str(e))
+            else:
+                pytest.fail(f"{name} with a wrong {label}: no QSRKError")
+        with pytest.raises(QSRKError, match="expected shape|expected"):
+            validate_params(spec, params)
+    check_param_shapes(spec, good)  # the right shapes pass, as every call above does with them
+    for call in calls.values():
+        jax.block_until_ready(call(good))

@@ -22,7 +22,7 @@ from typing import NamedTuple
 import jax.numpy as jnp
 import numpy as np
 
-from ..params import Params, state_zero_mask
+from ..params import Params, check_param_shapes, state_zero_mask
 from ..spec import ModelSpec
 from . import kinds
 from .factored import best_carry, make_plan, make_schedule, safe_log, stage_factors, sum_product
@@ -171,6 +171,9 @@ class Engine:
         """The per-call tables of `params` (differentiable). pattern_tables: also the coefficients of every
         missingness pattern (for many small calls, e.g. an online filter, that gather them per row)."""
         spec = self.spec
+        # every inference call builds its tables here: a Params of another spec fails naming the array
+        # (shapes are static, so this costs nothing under jit and runs once per trace)
+        check_param_shapes(spec, params)
         trans = tuple(jnp.asarray(t) for t in params.transitions)
         factors = stage_factors(self.forward_plan, spec, trans, schedule=self.forward_schedule)
         back = stage_factors(self.backward_plan, spec, trans, schedule=self.backward_schedule)
