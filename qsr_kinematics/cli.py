@@ -164,27 +164,29 @@ def _cmd_baseline(args) -> int:
     check_outputs([Output("--out", args.out, "table")], {"--tracks": args.tracks, "--spec": args.spec})
     from .pipeline import baseline_predict
     from .spec import load_spec
-    from .tracks import read_tracks_loose, write_tracks
+    from .tracks import ROW_COLUMNS, read_tracks_loose, write_tracks
 
     spec = load_spec(args.spec)
     tracks = read_tracks_loose(args.tracks)
     out = _keep_frame(baseline_predict(spec, tracks, skip_undeclared=args.skip_undeclared, source=args.tracks),
                       tracks)
     write_tracks(out, args.out)  # atomic; the table needs only the key columns and those the rules read
-    columns = [c for c in out.columns if c not in ("sequence", "t", "subject", "object", "frame")]
+    columns = [c for c in out.columns if c not in (*ROW_COLUMNS, "frame")]
     print(f"baseline {spec.name}: {len(out)} rows, columns {', '.join(columns)} -> {args.out}")
     return 0
 
 
 def _label_columns(text: str) -> list[str]:
     """The label columns of `evaluate --columns` (comma-separated); QSRKError for none, a repeated one or a row key."""
+    from .tracks import ROW_COLUMNS
+
     columns = [c.strip() for c in text.split(",") if c.strip()]
     if not columns:
         raise QSRKError(f"evaluate: --columns: expected label column names separated by commas, got {text!r}")
     repeated = sorted({c for c in columns if columns.count(c) > 1})
     if repeated:
         raise QSRKError(f"evaluate: --columns: expected each label column once, got {repeated} more than once")
-    keys = [c for c in columns if c in ("sequence", "t", "subject", "object")]
+    keys = [c for c in columns if c in ROW_COLUMNS]
     if keys:
         raise QSRKError(f"evaluate: --columns: expected label columns, got the row key column(s) {keys} (rows are "
                         "matched on sequence, t, subject, object)")

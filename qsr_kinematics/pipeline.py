@@ -17,7 +17,7 @@ from .baseline import baseline_labels, thresholds_spec
 from .calculi import QDC_LABELS, QTC27, RCC5, Thresholds
 from .errors import QSRKError
 from .spec import ModelSpec
-from .tracks import KEY_COLUMNS, TrackBatch, tracks_to_batch, validate_tracks
+from .tracks import KEY_COLUMNS, ROW_COLUMNS, TrackBatch, tracks_to_batch, validate_tracks
 
 if TYPE_CHECKING:
     from .model_io import Model
@@ -59,7 +59,7 @@ def predict(model: Model | ModelSet, tracks: pd.DataFrame, mode: str = "filter",
     engine = engine_for(spec)
     valid = batch.rows >= 0
     rows = batch.rows[valid]
-    out = tracks.loc[:, ["sequence", "t", "subject", "object"]].copy()
+    out = tracks.loc[:, ROW_KEY].copy()
     cols = label_columns(spec)
     # several devices: each takes a share of the sequences (inference/devices.py); outputs are cut back to [:b]
     metrics, lengths, labels, b = on_devices(batch.metrics, batch.lengths, clamp)
@@ -101,7 +101,7 @@ def baseline_predict(spec: ModelSpec, tracks: pd.DataFrame, skip_undeclared: boo
     if len(undeclared) == len(spec.variables):
         raise QSRKError(f"spec {spec.name!r}: expected at least one variable with a baseline, got none")
     labels = baseline_labels(spec, tracks, source=source)
-    out = tracks.loc[:, ["sequence", "t", "subject", "object"]].copy()
+    out = tracks.loc[:, ROW_KEY].copy()
     for var, col in zip(spec.variables, label_columns(spec), strict=True):
         if var.name in labels:
             out[col] = labels[var.name]
@@ -141,7 +141,7 @@ def thresholds_predict(tracks: pd.DataFrame, thresholds: Thresholds | None = Non
     return baseline_predict(thresholds_spec(thresholds), tracks)
 
 
-ROW_KEY = ["sequence", "t", "subject", "object"]
+ROW_KEY = list(ROW_COLUMNS)
 # --per: the groups whose accuracies are averaged. "pair" is the paper's (a subject-object pair pooled over all
 # sequences); "sequence-pair" for data sets that reuse object names for different objects across recordings.
 GROUPINGS = {"pair": ["subject", "object"], "sequence-pair": ["sequence", "subject", "object"]}

@@ -22,6 +22,7 @@ from .baseline import Baseline, baseline_from_dict, preset_baselines, validate_b
 from .calculi import METRICS, QDC_BOUNDARIES, QDC_LABELS, QTC27, QTC_SYMBOLS, RCC5, Thresholds
 from .errors import QSRKError
 from .rules import ThresholdRule
+from .tracks import ROW_COLUMNS
 
 COVARIANCE_KINDS = ("full", "diag", "tied", "spherical")
 OBSERVATION_KINDS = ("gaussian", "student_t", "mixture", "threshold")
@@ -376,7 +377,7 @@ def validate_spec(spec: ModelSpec) -> None:
             if g.metrics.count(m) > 1:
                 raise QSRKError(f"{where}.metrics: metric {m!r} named {g.metrics.count(m)} times")
         for m in g.metrics:
-            if m in ("sequence", "t", "subject", "object") or m in columns:
+            if m in ROW_COLUMNS or m in columns:
                 raise QSRKError(f"{where}.metrics: {m!r} is a key or label column, not a metric")
         for x in g.given:
             if x not in names:

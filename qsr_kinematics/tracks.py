@@ -25,7 +25,8 @@ from .calculi import METRICS
 from .errors import QSRKError
 from .outputs import TABLE_SUFFIXES, atomic_output
 
-KEY_COLUMNS = ("sequence", "subject", "object")
+KEY_COLUMNS = ("sequence", "subject", "object")  # one track: a pair in a recording
+ROW_COLUMNS = ("sequence", "t", "subject", "object")  # one row: a track's step
 METRIC_NAME = re.compile(r"m[0-9]+")  # columns named so are metrics by convention: checked numeric on reading
 MAX_MAGNITUDE = 1e15  # largest |metric| or |t| accepted: float32 squares of it stay finite (see _check_magnitudes)
 
@@ -109,7 +110,7 @@ def read_tracks_loose(path: str | os.PathLike) -> pd.DataFrame:
             pd.read_csv(path, dtype={c: str for c in KEY_COLUMNS}, keep_default_na=True)
     except Exception as exc:  # the reader's own message is the useful part
         raise QSRKError(f"{path}: cannot read table: {_one_line(exc)}") from exc
-    missing = [c for c in ("sequence", "t", "subject", "object") if c not in df.columns]
+    missing = [c for c in ROW_COLUMNS if c not in df.columns]
     if missing:
         raise QSRKError(f"{path}: missing column(s) {missing} (have {list(df.columns)})")
     _check_key_cells(df, str(path))  # an empty key matches nothing, or every other empty key
@@ -164,7 +165,7 @@ def validate_tracks(
     duplicate rows, and (when label_sets is given) that every non-empty label is one of its column's labels.
     """
     metric_columns = list(metric_columns)
-    for col in ["sequence", "t", "subject", "object"]:
+    for col in ROW_COLUMNS:
         if col not in df.columns:
             raise QSRKError(f"{source}: missing column {col!r} (have {list(df.columns)})")
     for col in metric_columns:

@@ -16,7 +16,7 @@ import pandas as pd
 
 from ..errors import QSRKError
 from ..spec import ModelSpec
-from ..tracks import KEY_COLUMNS, tracks_to_batch
+from ..tracks import KEY_COLUMNS, ROW_COLUMNS, tracks_to_batch
 from .em import Chunk
 
 TIME_MULTIPLE = 16  # chunks are padded in time to a multiple of this, to bound recompilation
@@ -49,7 +49,7 @@ def iter_track_frames(path: str | os.PathLike, columns: list[str], tracks_per_ch
     except Exception as exc:
         raise QSRKError(f"{path}: not a Parquet file ({exc})") from exc
     have = set(pf.schema_arrow.names)
-    missing = [c for c in columns if c not in have and c in ("sequence", "t", "subject", "object")]
+    missing = [c for c in columns if c not in have and c in ROW_COLUMNS]
     if missing:
         raise QSRKError(f"{path}: missing column(s) {missing}")
     if pf.metadata.num_rows == 0:
@@ -104,7 +104,7 @@ def parquet_source(spec: ModelSpec, path: str | os.PathLike, tracks_per_chunk: i
         raise QSRKError(f"{path}: not a Parquet file ({exc})") from exc
     label_sets = spec.label_sets if use_labels else {}
     present = {c: labels for c, labels in label_sets.items() if c in names}
-    columns = ["sequence", "t", "subject", "object", *spec.metric_columns, *present]
+    columns = [*ROW_COLUMNS, *spec.metric_columns, *present]
     nvar = len(spec.variables)
     var_of_column = [v.label_column for v in spec.variables]
 
