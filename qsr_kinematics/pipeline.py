@@ -24,6 +24,7 @@ if TYPE_CHECKING:
     from .model_set import ModelSet
 
 MODES = ("filter", "smooth", "viterbi")
+ROW_KEY = list(ROW_COLUMNS)  # the columns a prediction's row is matched on (pandas wants a list)
 
 
 def label_columns(spec: ModelSpec) -> list[str]:
@@ -141,7 +142,6 @@ def thresholds_predict(tracks: pd.DataFrame, thresholds: Thresholds | None = Non
     return baseline_predict(thresholds_spec(thresholds), tracks)
 
 
-ROW_KEY = list(ROW_COLUMNS)
 # --per: the groups whose accuracies are averaged. "pair" is the paper's (a subject-object pair pooled over all
 # sequences); "sequence-pair" for data sets that reuse object names for different objects across recordings.
 GROUPINGS = {"pair": ["subject", "object"], "sequence-pair": ["sequence", "subject", "object"]}
