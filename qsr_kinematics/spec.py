@@ -542,7 +542,7 @@ VISIBILITY_LABELS = ("seen", "unseen", "never_seen")  # perception.visibility: t
 def qsrnet(metrics: Sequence[str] = METRICS, rcc_labels: Sequence[str] = RCC5, qtc_labels: Sequence[str] = QTC27,
            qdc_labels: Sequence[str] = QDC_LABELS, covariance: str = "full", observations: str = "gaussian",
            contact_kind: str = "student_t", contact_metrics: Sequence[str] = ("m2",),
-           visibility: bool = False, outliers: bool = False) -> ModelSpec:
+           contact_dof: float | None = 5.0, visibility: bool = False, outliers: bool = False) -> ModelSpec:
     """The paper's kinematic DBN: R' | R, Q;  Q' | Q;  D' | D, Q.
 
     observations "gaussian" (the paper's): m | R, Q, D, one Gaussian over m1..m5 per joint state.
@@ -552,7 +552,9 @@ def qsrnet(metrics: Sequence[str] = METRICS, rcc_labels: Sequence[str] = RCC5, q
     relation below) and a `contact_kind` (Student-t or Gaussian) density of `contact_metrics` given (R, D):
     by default m2, how deep one centre lies in the other (EQ, PP, PPi against PO), its spread depending on D.
     With perceived metrics, contact_metrics=("m1", ..., "m5") (who moves, and m1's outliers in a Student-t)
-    is the better choice (docs/spec.md: measured). The contact group rescores metrics the thresholds score,
+    is the better choice (docs/spec.md: measured). contact_dof: the Student-t's degrees of freedom, fixed (5)
+    or None (fitted per configuration; on perceived metrics the fitted ones fall to about 0.5 and held-out
+    accuracy with them, docs/learning.md). The contact group rescores metrics the thresholds score,
     so the groups are a product of experts over those, not a generative model of them (filtering, smoothing
     and fitting are unaffected; `sample` refuses such a spec). outliers: the threshold groups' noise a
     two-scale mixture (perceived metrics: most steps are precise, a few are segmentation glitches).
@@ -586,7 +588,8 @@ def qsrnet(metrics: Sequence[str] = METRICS, rcc_labels: Sequence[str] = RCC5, q
     # with V, carried metrics (perception's carry: V = unseen with metrics) get their own contact density: on
     # the perceived protocol carried both ways RCC rose from 88.25 to 89.66 % (docs/spec.md)
     contact_given = ("R", "D", "V") if visibility else ("R", "D")
-    groups.append(ObservationGroup("contact", tuple(contact_metrics), contact_given, covariance, contact_kind))
+    groups.append(ObservationGroup("contact", tuple(contact_metrics), contact_given, covariance, contact_kind,
+                                   dof=contact_dof if contact_kind == "student_t" else None))
     groups += [threshold_group(variables[1], rate, component=c, outliers=outliers)
                for c, rate in enumerate(("m5", "m4", "m3"))]
     groups.append(threshold_group(variables[2], "m2", QDC_BOUNDARIES[: len(qdc_labels) - 1]

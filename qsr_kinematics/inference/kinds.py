@@ -39,16 +39,18 @@ def _flatten_configs(a, order, n_cfg: int):
     return a.reshape((-1,) + a.shape[n_cfg:])
 
 
-def group_table(spec, g: int, gp, order, pattern_tables: bool = False) -> tuple:
+def group_table(spec, g: int, gp, order, pattern_tables: bool = False, config_shape=None) -> tuple:
     """The per-call table of group g (a tuple of arrays, by kind), configurations in carry order `order`.
 
     gaussian: (centre [d], mean [S, d], cov [S, d, d], all patterns' W [2^d, F, S] or None)
     student_t: (centre, mean [S, d], cov [S, d, d], dof [S]);  mixture: (centre, log weights [S, K],
     mean [S K, d], cov [S K, d, d]);  threshold: (boundaries [n_b], sigma [], tails [2], outlier_weight [],
     outlier_scale []).
+    config_shape: the configuration axes gp has (the spec's by default; () for one configuration's
+    parameters, which gives S = 1).
     """
     group = spec.observations[g]
-    cfg = group_config_shape(spec, g)
+    cfg = group_config_shape(spec, g) if config_shape is None else tuple(config_shape)
     d, n = len(group.metrics), len(cfg)
     if group.kind == "threshold":
         return tuple(jnp.asarray(a) for a in gp)

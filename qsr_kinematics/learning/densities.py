@@ -2,13 +2,16 @@
 
 One estimator serves supervised fitting and EM's generalised M-step: given rows x [N, d] (NaN = missing) and
 per-row configuration weights w [N, S] (one-hot labels, or EM's posterior marginals), maximise
-    L(theta) = sum_n sum_s w_ns log p(x_n,observed | s; theta) / sum w
-with optax's L-BFGS (at most 100 steps, fewer once the gradient's norm is below GRADIENT_TOL) over unconstrained
-parameters (`to_unconstrained` / `to_group`, shared with gradient fitting), starting from the current parameters;
-the result is kept only if it does not lower L (so EM stays monotone). Floors keep the fit away from degenerate
-optima: variances >= floor x the metric's variance, sigma >= 1e-5 x its standard deviation (noise-free metrics
-drive sigma to that floor: the thresholds' limit, which a larger floor would blur at every crossing of a
-boundary), tails >= the same, dof in [0.5, 1000], mixture weights >= 1e-6; there is no further prior on these kinds.
+    L(theta) = (sum_n sum_s w_ns log p(x_n,observed | s; theta) + log p(nu)) / max(sum w, 1)
+(log p(nu): fitted Student-t dof's Gamma prior, priors.py) with optax's L-BFGS (at most 100 steps, fewer once
+the gradient's norm is below GRADIENT_TOL) over unconstrained parameters (`to_unconstrained` / `to_group`,
+shared with gradient fitting), starting from the current parameters; the result is kept only if it does not
+lower L (so EM stays monotone). Where the configurations share no parameter (Student-t, mixtures unless tied)
+each one is solved on its own, in its start's frame (`separable`, `_from_whitened`): one run over all of them
+stalled short of the optimum. Floors keep the fit away from degenerate optima: variances >= floor x the
+metric's variance, sigma >= 1e-5 x its standard deviation (noise-free metrics drive sigma to that floor: the
+thresholds' limit, which a larger floor would blur at every crossing of a boundary), tails >= the same, dof in
+[0.5, 1000], mixture weights >= 1e-6; there is no further prior on these kinds.
 """
 
 from __future__ import annotations
@@ -25,6 +28,7 @@ import optax.tree_utils as otu
 from ..inference import kinds
 from ..inference.precision import precise_jit
 from ..params import Gaussian, Mixture, StudentT, Threshold, component_shape, group_config_shape
+from .priors import DOF_PRIOR, log_dof_prior
 
 RELATIVE_FLOOR = 1e-4   # variance floor, relative to the metric's variance
 THRESHOLD_FLOOR = 1e-5  # sigma and tails floor, relative to the metric's standard deviation
@@ -125,64 +129,174 @@ def _spec_fixed(group):
     return StudentT(None, None, None if group.dof is None else jnp.float32(group.dof))
 
 
-def group_log_density(spec, g: int, gp, x):
-    """log p(x_n,observed | s) [N, S] for rows x [N, d], configurations in the spec's order."""
-    table = kinds.group_table(spec, g, gp, list(range(len(spec.observations[g].given))))
+def group_log_density(spec, g: int, gp, x, config_shape=None):
+    """log p(x_n,observed | s) [N, S] for rows x [N, d], configurations in the spec's order (config_shape: the
+    configuration axes gp has, the spec's by default; () for one configuration's parameters: S = 1)."""
+    cfg = group_config_shape(spec, g) if config_shape is None else tuple(config_shape)
+    table = kinds.group_table(spec, g, gp, list(range(len(cfg))), config_shape=cfg)
     return kinds.group_loglik(spec, g, table, x[:, None, :], kinds.label_intervals(spec, g))[:, 0, :]
+
+
+def separable(group) -> bool:
+    """Whether the group's objective is one term per configuration over parameters of its own (Student-t, and
+    mixtures unless their covariance is tied): `fit_group` then solves each configuration on its own."""
+    return group.kind in ("student_t", "mixture") and group.covariance != "tied"
+
+
+def _start_scale(group, cov0):
+    """The start's spread per configuration: the Cholesky factor of each covariance (full) or the standard
+    deviations (diag; spherical with a trailing axis of 1), for the means' whitening in _from_whitened."""
+    if group.covariance == "full":
+        return jnp.linalg.cholesky(cov0)
+    return jnp.sqrt(cov0) if group.covariance == "diag" else jnp.sqrt(cov0)[..., None]
+
+
+def _whitened_start(group, u0):
+    """The solver's variable at the start (see _from_whitened): 0 for the means' offsets and, for full
+    covariances, the identity for the factor relative to the start's."""
+    v = dict(u0, mean=jnp.zeros_like(u0["mean"]))
+    if group.covariance == "full":
+        v["cov"] = jax.tree.map(jnp.zeros_like, u0["cov"])
+    return v
+
+
+def _from_whitened(group, v, u0, scale0):
+    """The unconstrained parameters (to_group's) of the solver's variable v, in the start u0's frame:
+    mean = mean0 + A0 v_mean with A0 = scale0 (_start_scale), and for full covariances L = L0 L' where
+    Sigma - floor = L L^T, L0 the start's factor and L' = tril(v_off, -1) + diag(exp(v_log_diag)). The same
+    model, parametrised so that each configuration's directions have curvatures of one order: in the metrics'
+    frame a tight configuration's mean has a curvature of 1 / variance beside its dof's, which is flat, and
+    L-BFGS's line search stalled there short of the optimum (dof 5.1 against 7.7 at its optimum, and rounding
+    deciding where it stalled)."""
+    u = dict(v)
+    if group.covariance == "full":
+        u["mean"] = u0["mean"] + jnp.einsum("...ij,...j->...i", scale0, v["mean"])
+        d = v["mean"].shape[-1]
+        eye = jnp.eye(d, dtype=v["mean"].dtype)
+        l0 = jnp.tril(u0["cov"]["off"], -1) + jnp.exp(u0["cov"]["log_diag"])[..., None] * eye
+        rel = jnp.tril(v["cov"]["off"], -1) + jnp.exp(v["cov"]["log_diag"])[..., None] * eye
+        # the diagonal of a product of lower-triangular factors is the product of their diagonals
+        u["cov"] = {"off": jnp.tril(l0 @ rel, -1), "log_diag": u0["cov"]["log_diag"] + v["cov"]["log_diag"]}
+    else:  # log-variances are scale-free already
+        u["mean"] = u0["mean"] + scale0 * v["mean"]
+    return u
 
 
 _SOLVERS: dict = {}  # by objective: its jitted L-BFGS run and the row shapes compiled for it (see fit_group)
 SOLVER_SHAPES = 4   # row buckets (_pad_rows) compiled per run at a time (the 3 QTC symbols share one run)
 
 
-def _solver(key, group, log_density, steps: int):
-    """The jitted L-BFGS run for the objective that `key` names: log_density(params, x) [N, S'] of group's
-    parameters (to_group) at rows x [N, d]."""
-    if (key, steps) in _SOLVERS:
-        return _SOLVERS[key, steps][0]
+def _lbfgs(fun, u0, steps: int):
+    """At most `steps` L-BFGS steps minimising fun from u0, fewer once the gradient of the (per-row mean)
+    objective is at float32's noise level: EM's later M-steps start near the optimum and stop after a few."""
     opt = optax.lbfgs()
+    value_and_grad = optax.value_and_grad_from_state(fun)
 
-    def objective(u, fixed, floors, x, w):
-        ll = log_density(to_group(group, u, floors, fixed), x)
-        return -jnp.sum(w * jnp.where(w > 0, ll, 0.0)) / jnp.maximum(jnp.sum(w), 1e-30)
+    def step(carry):
+        u, state = carry
+        value, grad = value_and_grad(u, state=state)
+        updates, state = opt.update(grad, state, u, value=value, grad=grad, value_fn=fun)
+        return optax.apply_updates(u, updates), state
+
+    def going(carry):
+        _, state = carry
+        count = otu.tree_get(state, "count")
+        return (count == 0) | ((count < steps) & (otu.tree_norm(otu.tree_get(state, "grad")) >= GRADIENT_TOL))
+
+    return jax.lax.while_loop(going, step, (u0, opt.init(u0)))[0]
+
+
+def _map_objective(group, log_density, gp, x, w, dof_prior):
+    """-(sum_n sum_s w_ns log p(x_n | s) + log p(nu)) / max(sum w, 1e-6) for log_density(gp, x) [N, S] and weights
+    w [N, S]; log p(nu) the Gamma prior (shape, rate) = dof_prior of fitted Student-t dof (priors.py), else 0.
+    Per row, so that GRADIENT_TOL means the same for any N."""
+    ll = log_density(gp, x)
+    value = -jnp.sum(w * jnp.where(w > 0, ll, 0.0))
+    if group.kind == "student_t" and group.dof is None:
+        value = value - log_dof_prior(gp.dof, *dof_prior)
+    return value / jnp.maximum(jnp.sum(w), 1e-6)
+
+
+def _solver(key, group, log_density):
+    """The jitted L-BFGS run for key = (the objective's name, steps, dof_prior): log_density(params, x) [N, S']
+    of group's parameters (to_group) at rows x [N, d]; for separable groups, of one configuration's parameters
+    (S' = 1), and the run takes u0 and fixed with the configurations flattened to a leading axis [S, ...]."""
+    if key in _SOLVERS:
+        return _SOLVERS[key][0]
+    _, steps, dof_prior = key
 
     @precise_jit
     def run(u0, fixed, floors, x, w):
-        fun = functools.partial(objective, fixed=fixed, floors=floors, x=x, w=w)
-        value_and_grad = optax.value_and_grad_from_state(fun)
+        def fun(u):
+            return _map_objective(group, log_density, to_group(group, u, floors, fixed), x, w, dof_prior)
 
-        def step(carry):
-            u, state = carry
-            value, grad = value_and_grad(u, state=state)
-            updates, state = opt.update(grad, state, u, value=value, grad=grad, value_fn=fun)
-            return optax.apply_updates(u, updates), state
-
-        def going(carry):
-            # at most `steps` L-BFGS steps, fewer once the gradient of the (per-row mean) objective is at
-            # float32's noise level: EM's later M-steps start near the optimum and stop after a few
-            _, state = carry
-            count = otu.tree_get(state, "count")
-            return (count == 0) | ((count < steps) & (otu.tree_norm(otu.tree_get(state, "grad")) >= GRADIENT_TOL))
-
-        u, _ = jax.lax.while_loop(going, step, (u0, opt.init(u0)))
+        u = _lbfgs(fun, u0, steps)
         return u, fun(u0), fun(u)
+
+    @precise_jit
+    def run_separable(u0, fixed, floors, x, w):  # x [S, N', d], w [S, N']: each configuration's own rows
+        # each configuration s minimises its own term, -(sum_n w_ns log p(x_n | s) + log p(nu_s)) / W_s (the
+        # same optimum as the sum's: the terms share no parameter), with its own L-BFGS state and line search, in
+        # the start's frame (_from_whitened); a configuration keeps its start unless its term improved, so
+        # the sum cannot fall. One joint L-BFGS run stalled: a configuration of one row, whose likelihood
+        # grows without bound as its covariance shrinks to the floor, took every step's line search.
+        def one(u0_s, fixed_s, x_s, w_s):  # x_s [N', d], w_s [N']
+            scale0 = _start_scale(group, to_group(group, u0_s, floors, fixed_s).cov)
+
+            def fun(v):
+                u = _from_whitened(group, v, u0_s, scale0)
+                return _map_objective(group, log_density, to_group(group, u, floors, fixed_s), x_s, w_s[:, None],
+                                      dof_prior)
+
+            v0 = _whitened_start(group, u0_s)
+            v = _lbfgs(fun, v0, steps)
+            u = _from_whitened(group, v, u0_s, scale0)
+            before, after = fun(v0), fun(v)
+            finite = functools.reduce(jnp.logical_and, [jnp.all(jnp.isfinite(a)) for a in jax.tree.leaves(u)])
+            better = finite & (after <= before)
+            u = jax.tree.map(lambda a, b: jnp.where(better, a, b), u, u0_s)
+            scale = jnp.maximum(jnp.sum(w_s), 1e-6)  # back to the term's sum (_map_objective divides by it)
+            return u, scale * before, scale * jnp.where(better, after, before)
+
+        # one configuration after the other (lax.map), not vmapped: under vmap every lax.cond of L-BFGS and
+        # its line search runs both branches, and each configuration runs as many steps as the slowest
+        u, before, after = jax.lax.map(lambda args: one(*args), (u0, fixed, x, w))
+        total = jnp.maximum(jnp.sum(w), 1e-6)
+        return u, jnp.sum(before) / total, jnp.sum(after) / total
 
     if len(_SOLVERS) >= 16:
         _SOLVERS.clear()
-    _SOLVERS[key, steps] = (run, [])
-    return run
+    solver = run_separable if separable(group) else run
+    _SOLVERS[key] = (solver, [])
+    return solver
 
 
-def _compiled_for(key, steps: int, shape: tuple) -> None:
-    """Before the run of (key, steps) meets rows of `shape`: a new shape beyond SOLVER_SHAPES drops the ones
+def _compiled_for(key, shape: tuple) -> None:
+    """Before the run of `key` (_solver's) meets rows of `shape`: a new shape beyond SOLVER_SHAPES drops the ones
     compiled so far (clear_cache frees their executables and memory maps); a shape compiled already is kept."""
-    run, shapes = _SOLVERS[key, steps]
+    run, shapes = _SOLVERS[key]
     if shape in shapes:
         return
     if len(shapes) >= SOLVER_SHAPES:
         run.clear_cache()
         shapes.clear()
     shapes.append(shape)
+
+
+def _rows_per_config(x: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Each configuration's rows with weight > 0: x [S, N', d] and w [S, N'] from x [N, d] and weights [N, S],
+    N' the largest such count (padded with weight-0 rows, which add nothing to a term). A separable solve
+    then reads N' rows per configuration instead of N: with one-hot labels N' is the largest configuration's
+    count (the perceived contact group: 75 configurations, N = 8,808)."""
+    has = weights.T > 0
+    n = max(int(has.sum(1).max()), 1)
+    idx = np.zeros((len(has), n), np.int64)
+    w = np.zeros((len(has), n), weights.dtype)
+    for s, rows in enumerate(has):
+        sel = np.flatnonzero(rows)
+        idx[s, : len(sel)] = sel
+        w[s, : len(sel)] = weights[sel, s]
+    return np.where(w[..., None] > 0, x[idx], 0.0).astype(x.dtype), w
 
 
 def _pad_rows(x: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -200,9 +314,11 @@ def _pad_rows(x: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray, np.ndarra
             np.concatenate([weights, np.zeros((padded - n,) + weights.shape[1:], weights.dtype)]))
 
 
-def fit_group(spec, g: int, current, x: np.ndarray, weights: np.ndarray, floors: Floors, steps: int = 100):
+def fit_group(spec, g: int, current, x: np.ndarray, weights: np.ndarray, floors: Floors, steps: int = 100,
+              dof_prior: tuple[float, float] = DOF_PRIOR):
     """The maximiser of the weighted log-likelihood (module docstring) for group g from `current`:
-    x [N, d], weights [N, S] (configurations in the spec's order). Returns (params, gained: bool)."""
+    x [N, d], weights [N, S] (configurations in the spec's order); dof_prior: (shape, rate) of fitted Student-t
+    dof's Gamma prior (priors.py). Returns (params, gained: bool)."""
     group = spec.observations[g]
     keep = (weights.sum(-1) > 0) & ~np.all(np.isnan(x), axis=-1)
     x, weights = np.asarray(x[keep], np.float32), np.asarray(weights[keep], np.float32)
@@ -220,16 +336,27 @@ def fit_group(spec, g: int, current, x: np.ndarray, weights: np.ndarray, floors:
             return kinds.interval_loglik(rows[:, 0], *gp, outliers=group.outliers)
     else:
         key = (spec.to_json(indent=None), g)
+        one = () if separable(group) else None  # separable: the solver scores one configuration at a time
 
         def log_density(gp, rows):
-            return group_log_density(spec, g, gp, rows)
+            return group_log_density(spec, g, gp, rows, config_shape=one)
     floors = Floors(*(jnp.asarray(a, jnp.float32) for a in floors))
     current = type(current)(*(jnp.asarray(a, jnp.float32) for a in current))
     u0 = to_unconstrained(group, current, floors)
-    run = _solver(key, group, log_density, steps)
-    x, weights = _pad_rows(x, weights)
-    _compiled_for(key, steps, (x.shape, weights.shape))  # executables hold memory maps: a few buckets
-    u, before, after = run(u0, current, floors, jnp.asarray(x), jnp.asarray(weights))
+    key = (key, steps, tuple(float(a) for a in dof_prior))
+    run = _solver(key, group, log_density)
+    if separable(group):  # the solver takes the configurations flattened to one leading axis [S, ...]
+        x, weights = _rows_per_config(x, weights)
+        x, weights = (np.moveaxis(a, 1, 0) for a in _pad_rows(*(np.moveaxis(a, 0, 1) for a in (x, weights))))
+        _compiled_for(key, (x.shape, weights.shape))  # executables hold memory maps: a few buckets
+        cfg = group_config_shape(spec, g)
+        flat = functools.partial(jax.tree.map, lambda a: a.reshape((-1,) + a.shape[len(cfg):]))
+        u, before, after = run(flat(u0), flat(current), floors, jnp.asarray(x), jnp.asarray(weights))
+        u = jax.tree.map(lambda a: a.reshape(cfg + a.shape[1:]), u)
+    else:
+        x, weights = _pad_rows(x, weights)
+        _compiled_for(key, (x.shape, weights.shape))
+        u, before, after = run(u0, current, floors, jnp.asarray(x), jnp.asarray(weights))
     fitted = to_group(group, u, floors, current)
     finite = all(bool(jnp.all(jnp.isfinite(a))) for a in fitted)
     if not finite or not float(after) <= float(before):

@@ -10,6 +10,10 @@ Gaussians (per group, hyperparameters mu0 [d], var0 [d] from the data, fixed dur
 with nu = d + 1 + cov_strength, Psi = (nu + d + 1) cov_scale diag(var0) (prior mode cov_scale diag(var0)),
 alpha = 1 + cov_strength / 2, beta = (alpha + 1) cov_scale var0. The MAP estimate is finite and positive
 definite whatever the data (an empty state gets the prior mode).
+Student-t degrees of freedom, where the spec fits them:  nu_s ~ Gamma(dof_shape, dof_rate), by default
+Gamma(2, 0.1) (mode 10, mean 20; Juarez & Steel 2010's prior for a t's dof): without it the maximum can sit at
+nu -> 0.5 (a configuration whose weighted rows include another configuration's, as in EM's first steps from
+few labels), and the fit then explains every row by its heavy tail. Its M-step is learning/densities.py's.
 """
 
 from __future__ import annotations
@@ -33,21 +37,31 @@ from ..params import (
 )
 from ..spec import ModelSpec
 
+DOF_PRIOR = (2.0, 0.1)  # (shape, rate) of the Gamma prior on fitted Student-t dof (module docstring)
+
+
+def log_dof_prior(dof, shape: float, rate: float):
+    """sum_s log Gamma(nu_s; shape, rate) of the degrees of freedom nu [...] (a JAX scalar)."""
+    return jnp.sum(dist.Gamma(shape, rate).log_prob(jnp.asarray(dof)))
+
 
 @dataclass(frozen=True)
 class PriorOptions:
     """Strengths of the priors. pseudo_count a > 0 per CPT entry; mean_strength kappa > 0 (pseudo-samples of
     the prior mean); cov_strength > 0 (extra degrees of freedom); cov_scale: prior mode covariance as a
-    fraction of the data's per-metric variance."""
+    fraction of the data's per-metric variance; dof_shape, dof_rate > 0: the Gamma prior of fitted Student-t
+    degrees of freedom."""
 
     pseudo_count: float = 1.0
     mean_strength: float = 0.01
     cov_strength: float = 1.0
     cov_scale: float = 1e-3
     backoff_strength: float = 0.0  # b >= 0: pseudo-counts of a CPT row's back-off row (map_transitions)
+    dof_shape: float = DOF_PRIOR[0]  # fitted Student-t dof ~ Gamma(dof_shape, dof_rate)
+    dof_rate: float = DOF_PRIOR[1]
 
     def __post_init__(self):
-        for name in ("pseudo_count", "mean_strength", "cov_strength", "cov_scale"):
+        for name in ("pseudo_count", "mean_strength", "cov_strength", "cov_scale", "dof_shape", "dof_rate"):
             value = getattr(self, name)
             if not np.isfinite(value) or value <= 0:
                 raise QSRKError(f"prior.{name}: expected a finite number > 0, got {value!r}")
@@ -232,7 +246,9 @@ def log_prior(spec: ModelSpec, params: Params, hyper: tuple[GroupHyper, ...], pr
         total = total + _log_dirichlet_rows(jnp.asarray(t), m, a)
     kappa = prior.mean_strength
     for g, (group, gp) in enumerate(zip(spec.observations, params.observations, strict=True)):
-        if group.kind != "gaussian":  # no prior beyond the floors of learning/densities.py
+        if group.kind == "student_t" and group.dof is None:
+            total = total + log_dof_prior(gp.dof, prior.dof_shape, prior.dof_rate)
+        if group.kind != "gaussian":  # otherwise no prior beyond the floors of learning/densities.py
             continue
         h = hyper[g]
         d = len(group.metrics)
