@@ -2,7 +2,7 @@
 
 One estimator serves supervised fitting and EM's generalised M-step: given rows x [N, d] (NaN = missing) and
 per-row configuration weights w [N, S] (one-hot labels, or EM's posterior marginals), maximise
-    L(theta) = (sum_n sum_s w_ns log p(x_n,observed | s; theta) + log p(nu)) / max(sum w, 1)
+    L(theta) = (sum_n sum_s w_ns log p(x_n,observed | s; theta) + log p(nu)) / sum w
 (log p(nu): fitted Student-t dof's Gamma prior, priors.py) with optax's L-BFGS (at most 100 steps, fewer once
 the gradient's norm is below GRADIENT_TOL) over unconstrained parameters (`to_unconstrained` / `to_group`,
 shared with gradient fitting), starting from the current parameters; the result is kept only if it does not
@@ -219,8 +219,9 @@ def _map_objective(group, log_density, gp, x, w, dof_prior):
 
 def _solver(key, group, log_density):
     """The jitted L-BFGS run for key = (the objective's name, steps, dof_prior): log_density(params, x) [N, S']
-    of group's parameters (to_group) at rows x [N, d]; for separable groups, of one configuration's parameters
-    (S' = 1), and the run takes u0 and fixed with the configurations flattened to a leading axis [S, ...]."""
+    of group's parameters (to_group) at rows x [N, d], weights w [N, S]; for separable groups, of one
+    configuration's parameters (S' = 1), and the run takes u0, fixed, x [S, N', d] and w [S, N'] with the
+    configurations flattened to a leading axis (_rows_per_config)."""
     if key in _SOLVERS:
         return _SOLVERS[key][0]
     _, steps, dof_prior = key
