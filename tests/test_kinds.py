@@ -347,13 +347,19 @@ def test_student_t_fit_reaches_a_stationary_point_in_any_units():
             data = jnp.sum(weights * jnp.where(weights > 0, ll, 0.0))
             return -(data + densities.log_dof_prior(gp.dof, *densities.DOF_PRIOR)) / weights.sum()
 
-        grad = jax.grad(objective)(densities.to_unconstrained(group, current, fl))
-        # the configurations with rows to fit: the one-row one sits at the covariance floor (its unconstrained
-        # log-diagonal is -inf there) and the empty one at its start
+        u = densities.to_unconstrained(group, current, fl)
+        # the one-row configuration sits at the covariance floor, where float32 leaves the excess over the floor
+        # slightly indefinite: its unconstrained form stays finite, so a fit from this one can move on
+        assert all(np.isfinite(np.asarray(a)).all() for a in jax.tree.leaves(u))
+        grad = jax.grad(objective)(u)
+        # the configurations with rows to fit (the one-row one's gradient points further into the floor, the
+        # empty one's is the prior's)
         fitted_rows = weights.sum(0).reshape(3, 2) >= 10
         assert fitted_rows.sum() == 4
         norm = float(np.sqrt(sum(np.sum(np.asarray(a)[fitted_rows] ** 2) for a in jax.tree.leaves(grad))))
         assert norm < 1e-3, (scale, norm)
+        again, gained = densities.fit_group(spec, 0, fitted, rows, weights, floors)  # EM's next M-step, in effect
+        assert gained and all(np.isfinite(np.asarray(a)).all() for a in again)
     for scale in (1.0001, 100.0):
         np.testing.assert_allclose(fits[scale].dof, fits[1.0].dof, rtol=1e-3)
         np.testing.assert_allclose(fits[scale].mean / scale, fits[1.0].mean, rtol=1e-3, atol=1e-5)

@@ -57,7 +57,16 @@ def _inv_softplus(y):
 
 def _cov_to_u(kind: str, cov, floor):
     if kind in ("full", "tied"):
-        chol = jnp.linalg.cholesky(cov - jnp.diag(floor))
+        excess = cov - jnp.diag(floor)
+        # the excess is L L^T (_u_to_cov), but float32 can leave it slightly indefinite where a configuration
+        # sits at the floor (a configuration of one row: eigenvalue -1.6e-12), and its Cholesky factor is then
+        # NaN: every later fit from these parameters (EM's next M-step) kept them. Such an excess gets its
+        # eigenvalues clipped to 1e-6 x the smallest floor; any other passes unchanged.
+        eigval, eigvec = jnp.linalg.eigh(excess)
+        least = 1e-6 * jnp.min(floor)
+        clipped = (eigvec * jnp.maximum(eigval, least)[..., None, :]) @ jnp.swapaxes(eigvec, -1, -2)
+        excess = jnp.where((eigval.min(-1) < least)[..., None, None], clipped, excess)
+        chol = jnp.linalg.cholesky(excess)
         return {"off": jnp.tril(chol, -1), "log_diag": jnp.log(jnp.diagonal(chol, axis1=-2, axis2=-1))}
     f = floor if kind == "diag" else jnp.mean(floor)
     return jnp.log(jnp.maximum(cov - f, 1e-30))
