@@ -553,8 +553,8 @@ def qsrnet(metrics: Sequence[str] = METRICS, rcc_labels: Sequence[str] = RCC5, q
     by default m2, how deep one centre lies in the other (EQ, PP, PPi against PO), its spread depending on D.
     With perceived metrics, contact_metrics=("m1", ..., "m5") (who moves, and m1's outliers in a Student-t)
     is the better choice (docs/spec.md: measured). contact_dof: the Student-t's degrees of freedom, fixed (5)
-    or None (fitted per configuration; on perceived metrics the fitted ones fall to about 0.5 and held-out
-    accuracy with them, docs/learning.md). The contact group rescores metrics the thresholds score,
+    or None (fitted per configuration under a Gamma(2, 0.1) prior: on the perceived protocol about the same
+    accuracy at 3.5 x the fit's time, docs/learning.md). The contact group rescores metrics the thresholds score,
     so the groups are a product of experts over those, not a generative model of them (filtering, smoothing
     and fitting are unaffected; `sample` refuses such a spec). outliers: the threshold groups' noise a
     two-scale mixture (perceived metrics: most steps are precise, a few are segmentation glitches).

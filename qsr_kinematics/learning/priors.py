@@ -11,9 +11,9 @@ with nu = d + 1 + cov_strength, Psi = (nu + d + 1) cov_scale diag(var0) (prior m
 alpha = 1 + cov_strength / 2, beta = (alpha + 1) cov_scale var0. The MAP estimate is finite and positive
 definite whatever the data (an empty state gets the prior mode).
 Student-t degrees of freedom, where the spec fits them:  nu_s ~ Gamma(dof_shape, dof_rate), by default
-Gamma(2, 0.1) (mode 10, mean 20; Juarez & Steel 2010's prior for a t's dof): without it the maximum can sit at
-nu -> 0.5 (a configuration whose weighted rows include another configuration's, as in EM's first steps from
-few labels), and the fit then explains every row by its heavy tail. Its M-step is learning/densities.py's.
+Gamma(2, 0.1) (mode 10, mean 20; Juarez & Steel 2010's prior for a t's dof): weak, it decides nu only where a
+configuration has few rows (none: its mode), where the likelihood alone is flat or runs to the bounds [0.5,
+1000]. Its M-step is learning/densities.py's.
 """
 
 from __future__ import annotations
