@@ -297,9 +297,10 @@ def _rows_per_config(x: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray, np
     """Each configuration's rows with weight > 0: x [S, N', d] and w [S, N'] from x [N, d] and weights [N, S],
     N' the largest such count (padded with weight-0 rows, which add nothing to a term). A separable solve
     then reads N' rows per configuration instead of N: with one-hot labels N' is the largest configuration's
-    count (the perceived contact group: 75 configurations, N = 8,808)."""
+    count (the perceived contact group: 75 configurations, N = 8,808); N' is padded to _row_bucket's size, as
+    _pad_rows pads N."""
     has = weights.T > 0
-    n = max(int(has.sum(1).max()), 1)
+    n = _row_bucket(max(int(has.sum(1).max()), 1))
     idx = np.zeros((len(has), n), np.int64)
     w = np.zeros((len(has), n), weights.dtype)
     for s, rows in enumerate(has):
@@ -309,6 +310,12 @@ def _rows_per_config(x: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray, np
     return np.where(w[..., None] > 0, x[idx], 0.0).astype(x.dtype), w
 
 
+def _row_bucket(n: int) -> int:
+    """The row count n rounded up to the next multiple of 2^(floor(log2 n) - 3) (at most 12.5 % more)."""
+    step = 1 << max(0, n.bit_length() - 4)
+    return -(-n // step) * step
+
+
 def _pad_rows(x: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Rows x [N, d] and weights [N, S] padded with zero rows of weight 0 to a bucket of N (the next multiple
     of 2^(floor(log2 N) - 3): at most 12.5 % more rows). The objective is unchanged (weight-0 rows add 0),
@@ -316,8 +323,7 @@ def _pad_rows(x: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray, np.ndarra
     process fitting a new N every time (cross-validation folds) ran out of them after about 18 fits of
     qsrnet-calculi-visibility (vm.max_map_count 65,530: LLVM "Cannot allocate memory")."""
     n = len(x)
-    step = 1 << max(0, n.bit_length() - 4)
-    padded = -(-n // step) * step
+    padded = _row_bucket(n)
     if padded == n:
         return x, weights
     return (np.concatenate([x, np.zeros((padded - n,) + x.shape[1:], x.dtype)]),
@@ -357,7 +363,6 @@ def fit_group(spec, g: int, current, x: np.ndarray, weights: np.ndarray, floors:
     run = _solver(key, group, log_density)
     if separable(group):  # the solver takes the configurations flattened to one leading axis [S, ...]
         x, weights = _rows_per_config(x, weights)
-        x, weights = (np.moveaxis(a, 1, 0) for a in _pad_rows(*(np.moveaxis(a, 0, 1) for a in (x, weights))))
         _compiled_for(key, (x.shape, weights.shape))  # executables hold memory maps: a few buckets
         cfg = group_config_shape(spec, g)
         flat = functools.partial(jax.tree.map, lambda a: a.reshape((-1,) + a.shape[len(cfg):]))
