@@ -12,6 +12,7 @@ from specs import KIND_SPECS
 
 from qsr_kinematics.inference import engine_for
 from qsr_kinematics.inference.kinds import threshold_loglik
+from qsr_kinematics.learning.priors import PriorOptions, group_log_prior
 from qsr_kinematics.sampling import random_params, sample
 from qsr_kinematics.spec import ModelSpec
 
@@ -283,11 +284,12 @@ def test_m_step_rows_are_padded_to_buckets_without_changing_the_fit():
     start = densities.initial_group(spec, g, None, rows, weights, floors)
     _, gained = densities.fit_group(spec, g, start, rows, weights, floors)
     assert gained
-    run, shapes = densities._SOLVERS[("threshold", 4, False, False), 100, densities.DOF_PRIOR]
+    run, shapes = densities._SOLVERS[("threshold", 4, False, False), 100, PriorOptions()]
     fl = densities.Floors(*(jnp.asarray(a, jnp.float32) for a in floors))
     cur = type(start)(*(jnp.asarray(a, jnp.float32) for a in start))
     u0 = densities.to_unconstrained(spec.observations[g], cur, fl)
-    objective = [float(run(u0, cur, fl, jnp.asarray(a), jnp.asarray(b))[1])
+    hyper = densities.rows_hyper(rows)
+    objective = [float(run(u0, cur, fl, jnp.asarray(a), jnp.asarray(b), hyper)[1])
                  for a, b in ((rows, weights), densities._pad_rows(rows, weights))]
     np.testing.assert_allclose(objective[1], objective[0], rtol=1e-6)  # weight-0 rows add nothing
     run.clear_cache()  # the two direct calls above are not fit_group's: start its bookkeeping afresh
@@ -345,7 +347,8 @@ def test_student_t_fit_reaches_a_stationary_point_in_any_units():
             gp = densities.to_group(group, u, fl, current)
             ll = densities.group_log_density(KIND_SPECS[0], 0, gp, jnp.asarray(rows))
             data = jnp.sum(weights * jnp.where(weights > 0, ll, 0.0))
-            return -(data + densities.log_dof_prior(gp.dof, *densities.DOF_PRIOR)) / weights.sum()
+            prior = group_log_prior(group, gp, densities.rows_hyper(rows), PriorOptions())
+            return -(data + prior) / weights.sum()
 
         u = densities.to_unconstrained(group, current, fl)
         # the one-row configuration sits at the covariance floor, where float32 leaves the excess over the floor
@@ -363,3 +366,81 @@ def test_student_t_fit_reaches_a_stationary_point_in_any_units():
     for scale in (1.0001, 100.0):
         np.testing.assert_allclose(fits[scale].dof, fits[1.0].dof, rtol=1e-3)
         np.testing.assert_allclose(fits[scale].mean / scale, fits[1.0].mean, rtol=1e-3, atol=1e-5)
+
+
+@pytest.mark.parametrize("covariance", ["full", "diag", "spherical", "tied"])
+def test_log_prior_of_every_kind_matches_scipy(covariance):
+    """priors.log_prior, group by group, against scipy's densities written out per configuration and component:
+    Dirichlet(1 + a) rows (an initial table is one distribution over its joint entries), the Gaussian's (inverse-Wishart or inverse-gamma) x normal prior for a Gaussian
+    group and for each mixture component (with Dirichlet(1 + a) weights), Gamma on fitted Student-t dof."""
+    import dataclasses
+
+    from scipy import stats
+
+    from qsr_kinematics.learning.priors import GroupHyper, log_prior
+    from qsr_kinematics.params import full_covariance
+    from qsr_kinematics.spec import ObservationGroup
+
+    base = KIND_SPECS[0]
+    groups = (ObservationGroup("gauss", ("m1", "m2"), ("R", "D"), covariance),
+              ObservationGroup("mix", ("m4", "m3"), ("Q",), covariance, "mixture", components=3),
+              base.observations[0])  # Student-t, dof fitted
+    spec = dataclasses.replace(base, observations=groups)
+    params = random_params(spec, 3)
+    prior = PriorOptions(pseudo_count=0.7, mean_strength=0.3, cov_strength=2.0, cov_scale=0.05, dof_shape=2.5,
+                         dof_rate=0.2)
+    rng = np.random.default_rng(0)
+    hyper = tuple(GroupHyper(rng.normal(size=2), rng.uniform(0.5, 2.0, size=2)) for _ in groups)
+    d = 2
+    nu, alpha = d + 1 + prior.cov_strength, 1 + prior.cov_strength / 2
+
+    def gaussian_part(mean, cov, shape, h):
+        mean = np.asarray(mean, np.float64).reshape(-1, d)
+        covs = np.asarray(full_covariance(covariance, jnp.asarray(cov), shape, d), np.float64).reshape(-1, d, d)
+        total = sum(stats.multivariate_normal(h.mu0, c / prior.mean_strength).logpdf(m)
+                    for m, c in zip(mean, covs, strict=True))
+        if covariance in ("full", "tied"):
+            psi = (nu + d + 1) * prior.cov_scale * np.diag(h.var0)
+            return total + sum(stats.invwishart(df=nu, scale=psi).logpdf(c)
+                               for c in (covs if covariance == "full" else covs[:1]))
+        beta = (alpha + 1) * prior.cov_scale * h.var0
+        var = np.asarray(cov, np.float64).reshape(-1, d if covariance == "diag" else 1)
+        b = beta if covariance == "diag" else np.full(1, beta.mean())
+        return total + stats.invgamma(alpha, scale=b).logpdf(var).sum()
+
+    def dirichlet_rows(table):
+        rows = np.asarray(table, np.float64).reshape(-1, np.shape(table)[-1])
+        return sum(stats.dirichlet(np.full(rows.shape[1], 1 + prior.pseudo_count)).logpdf(r / r.sum()) for r in rows)
+
+    gauss, mix, t = params.observations
+    expect = (sum(dirichlet_rows(np.reshape(p, (1, -1))) for p in params.initial) + sum(dirichlet_rows(p) for p in params.transitions)
+              + gaussian_part(gauss.mean, gauss.cov, np.shape(gauss.mean)[:-1], hyper[0])
+              + dirichlet_rows(mix.weights) + gaussian_part(mix.mean, mix.cov, np.shape(mix.weights), hyper[1])
+              + stats.gamma(prior.dof_shape, scale=1 / prior.dof_rate).logpdf(np.asarray(t.dof, np.float64)).sum())
+    got = float(jax.jit(lambda p: log_prior(spec, p, hyper, prior))(params))
+    np.testing.assert_allclose(got, expect, rtol=2e-5)
+
+
+def test_supervised_mixture_keeps_an_empty_component_near_the_data():
+    """Data sampled from random_params seed 8 of KIND_SPECS[0]: one mixture configuration has 85 unimodal rows,
+    and without a prior its second component lost its weight (1e-6) and drifted, flat in its mean, to 3.7e6
+    standard deviations out, where float32 densities are noise; that component then won every row (Viterbi
+    QTC 13 % against the truth's 99.98 %). With the Dirichlet weights and Gaussian components' prior every
+    mean stays among the data and the fit to every label decodes as well as the truth."""
+    from qsr_kinematics.learning import fit
+
+    spec = KIND_SPECS[0]
+    truth = random_params(spec, 8)
+    labels, x, _ = sample(spec, truth, 40, 100, seed=1)
+    model = fit(spec, (x, np.full(40, 100), labels))
+    mix = model.params.observations[1]
+    m4 = x[..., spec.metric_columns.index("m4")]
+    assert np.all(np.abs(np.asarray(mix.mean)) <= np.nanmax(np.abs(m4)))
+    assert np.all(np.asarray(mix.weights) > 0.01)
+    test_labels, test_x, _ = sample(spec, truth, 40, 100, seed=7)
+    engine = engine_for(spec)
+
+    def accuracy(params):
+        return (np.asarray(engine.unravel(engine.viterbi(params, test_x).states)) == test_labels).mean()
+
+    assert accuracy(model.params) >= accuracy(truth) - 0.01

@@ -2,8 +2,9 @@
 
 One estimator serves supervised fitting and EM's generalised M-step: given rows x [N, d] (NaN = missing) and
 per-row configuration weights w [N, S] (one-hot labels, or EM's posterior marginals), maximise
-    L(theta) = (sum_n sum_s w_ns log p(x_n,observed | s; theta) + log p(nu)) / sum w
-(log p(nu): fitted Student-t dof's Gamma prior, priors.py) with optax's L-BFGS (at most 100 steps, fewer once
+    L(theta) = (sum_n sum_s w_ns log p(x_n,observed | s; theta) + log p(theta)) / sum w
+(log p(theta): priors.group_log_prior, the Gamma prior of fitted Student-t dof and a mixture's Dirichlet
+weights and Gaussian components; none for thresholds) with optax's L-BFGS (at most 100 steps, fewer once
 the gradient's norm is below GRADIENT_TOL) over unconstrained parameters (`to_unconstrained` / `to_group`,
 shared with gradient fitting), starting from the current parameters; the result is kept only if it does not
 lower L (so EM stays monotone). Where the configurations share no parameter (Student-t, mixtures unless tied)
@@ -11,7 +12,7 @@ each one is solved on its own, in its start's frame (`separable`, `_from_whitene
 stalled short of the optimum. Floors keep the fit away from degenerate optima: variances >= floor x the
 metric's variance, sigma >= 1e-5 x its standard deviation (noise-free metrics drive sigma to that floor: the
 thresholds' limit, which a larger floor would blur at every crossing of a boundary), tails >= the same, dof in
-[0.5, 1000], mixture weights >= 1e-6; there is no further prior on these kinds.
+[0.5, 1000], mixture weights >= 1e-6; thresholds have no prior beyond these floors.
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ import optax.tree_utils as otu
 from ..inference import kinds
 from ..inference.precision import precise_jit
 from ..params import Gaussian, Mixture, StudentT, Threshold, component_shape, group_config_shape
-from .priors import DOF_PRIOR, log_dof_prior
+from .priors import GroupHyper, PriorOptions, group_hyper_from_moments, group_log_prior
 
 RELATIVE_FLOOR = 1e-4   # variance floor, relative to the metric's variance
 THRESHOLD_FLOOR = 1e-5  # sigma and tails floor, relative to the metric's standard deviation
@@ -215,37 +216,35 @@ def _lbfgs(fun, u0, steps: int):
     return jax.lax.while_loop(going, step, (u0, opt.init(u0)))[0]
 
 
-def _map_objective(group, log_density, gp, x, w, dof_prior):
-    """-(sum_n sum_s w_ns log p(x_n | s) + log p(nu)) / max(sum w, 1e-6) for log_density(gp, x) [N, S] and weights
-    w [N, S]; log p(nu) the Gamma prior (shape, rate) = dof_prior of fitted Student-t dof (priors.py), else 0.
-    Per row, so that GRADIENT_TOL means the same for any N."""
+def _map_objective(group, log_density, gp, x, w, prior: PriorOptions, hyper: GroupHyper):
+    """-(sum_n sum_s w_ns log p(x_n | s) + log p(theta)) / max(sum w, 1e-6) for log_density(gp, x) [N, S] and
+    weights w [N, S]; log p(theta) the group's prior (priors.group_log_prior: fitted Student-t dof, mixtures;
+    0 for thresholds). Per row, so that GRADIENT_TOL means the same for any N."""
     ll = log_density(gp, x)
-    value = -jnp.sum(w * jnp.where(w > 0, ll, 0.0))
-    if group.kind == "student_t" and group.dof is None:
-        value = value - log_dof_prior(gp.dof, *dof_prior)
+    value = -jnp.sum(w * jnp.where(w > 0, ll, 0.0)) - group_log_prior(group, gp, hyper, prior)
     return value / jnp.maximum(jnp.sum(w), 1e-6)
 
 
 def _solver(key, group, log_density):
-    """The jitted L-BFGS run for key = (the objective's name, steps, dof_prior): log_density(params, x) [N, S']
+    """The jitted L-BFGS run for key = (the objective's name, steps, prior): log_density(params, x) [N, S']
     of group's parameters (to_group) at rows x [N, d], weights w [N, S]; for separable groups, of one
     configuration's parameters (S' = 1), and the run takes u0, fixed, x [S, N', d] and w [S, N'] with the
-    configurations flattened to a leading axis (_rows_per_config)."""
+    configurations flattened to a leading axis (_rows_per_config). Both take the prior's hyper (GroupHyper)."""
     if key in _SOLVERS:
         return _SOLVERS[key][0]
-    _, steps, dof_prior = key
+    _, steps, prior = key
 
     @precise_jit
-    def run(u0, fixed, floors, x, w):
+    def run(u0, fixed, floors, x, w, hyper):
         def fun(u):
-            return _map_objective(group, log_density, to_group(group, u, floors, fixed), x, w, dof_prior)
+            return _map_objective(group, log_density, to_group(group, u, floors, fixed), x, w, prior, hyper)
 
         u = _lbfgs(fun, u0, steps)
         return u, fun(u0), fun(u)
 
     @precise_jit
-    def run_separable(u0, fixed, floors, x, w):  # x [S, N', d], w [S, N']: each configuration's own rows
-        # each configuration s minimises its own term, -(sum_n w_ns log p(x_n | s) + log p(nu_s)) / W_s (the
+    def run_separable(u0, fixed, floors, x, w, hyper):  # x [S, N', d], w [S, N']: each configuration's rows
+        # each configuration s minimises its own term, -(sum_n w_ns log p(x_n | s) + log p(theta_s)) / W_s (the
         # same optimum as the sum's: the terms share no parameter), with its own L-BFGS state and line search, in
         # the start's frame (_from_whitened); a configuration keeps its start unless its term improved, so
         # the sum cannot fall. One joint L-BFGS run stalled: a configuration of one row, whose likelihood
@@ -256,7 +255,7 @@ def _solver(key, group, log_density):
             def fun(v):
                 u = _from_whitened(group, v, u0_s, scale0)
                 return _map_objective(group, log_density, to_group(group, u, floors, fixed_s), x_s, w_s[:, None],
-                                      dof_prior)
+                                      prior, hyper)
 
             v0 = _whitened_start(group, u0_s)
             v = _lbfgs(fun, v0, steps)
@@ -310,6 +309,14 @@ def _rows_per_config(x: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray, np
     return np.where(w[..., None] > 0, x[idx], 0.0).astype(x.dtype), w
 
 
+def rows_hyper(x: np.ndarray) -> GroupHyper:
+    """The priors' mu0 and var0 (priors.GroupHyper) from the observed values of rows x [N, d]."""
+    x = np.asarray(x, np.float64)
+    ok = ~np.isnan(x)
+    x0 = np.where(ok, x, 0.0)
+    return group_hyper_from_moments(ok.sum(0), x0.sum(0), (x0 ** 2).sum(0))
+
+
 def _row_bucket(n: int) -> int:
     """The row count n rounded up to the next multiple of 2^(floor(log2 n) - 3) (at most 12.5 % more)."""
     step = 1 << max(0, n.bit_length() - 4)
@@ -331,11 +338,15 @@ def _pad_rows(x: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray, np.ndarra
 
 
 def fit_group(spec, g: int, current, x: np.ndarray, weights: np.ndarray, floors: Floors, steps: int = 100,
-              dof_prior: tuple[float, float] = DOF_PRIOR):
-    """The maximiser of the weighted log-likelihood (module docstring) for group g from `current`:
-    x [N, d], weights [N, S] (configurations in the spec's order); dof_prior: (shape, rate) of fitted Student-t
-    dof's Gamma prior (priors.py). Returns (params, gained: bool)."""
+              prior: PriorOptions | None = None, hyper: GroupHyper | None = None):
+    """The maximiser of the weighted log-posterior (module docstring) for group g from `current`:
+    x [N, d], weights [N, S] (configurations in the spec's order); prior: the priors' strengths (defaults:
+    PriorOptions()); hyper: their mu0 and var0 (EM's, from all the data; by default from the rows x).
+    Returns (params, gained: bool)."""
     group = spec.observations[g]
+    prior = PriorOptions() if prior is None else prior
+    hyper = rows_hyper(x) if hyper is None else hyper
+    hyper = GroupHyper(*(jnp.asarray(a, jnp.float32) for a in hyper))
     keep = (weights.sum(-1) > 0) & ~np.all(np.isnan(x), axis=-1)
     x, weights = np.asarray(x[keep], np.float32), np.asarray(weights[keep], np.float32)
     if len(x) == 0:
@@ -359,19 +370,19 @@ def fit_group(spec, g: int, current, x: np.ndarray, weights: np.ndarray, floors:
     floors = Floors(*(jnp.asarray(a, jnp.float32) for a in floors))
     current = type(current)(*(jnp.asarray(a, jnp.float32) for a in current))
     u0 = to_unconstrained(group, current, floors)
-    key = (key, steps, tuple(float(a) for a in dof_prior))
+    key = (key, steps, prior)
     run = _solver(key, group, log_density)
     if separable(group):  # the solver takes the configurations flattened to one leading axis [S, ...]
         x, weights = _rows_per_config(x, weights)
         _compiled_for(key, (x.shape, weights.shape))  # executables hold memory maps: a few buckets
         cfg = group_config_shape(spec, g)
         flat = functools.partial(jax.tree.map, lambda a: a.reshape((-1,) + a.shape[len(cfg):]))
-        u, before, after = run(flat(u0), flat(current), floors, jnp.asarray(x), jnp.asarray(weights))
+        u, before, after = run(flat(u0), flat(current), floors, jnp.asarray(x), jnp.asarray(weights), hyper)
         u = jax.tree.map(lambda a: a.reshape(cfg + a.shape[1:]), u)
     else:
         x, weights = _pad_rows(x, weights)
         _compiled_for(key, (x.shape, weights.shape))
-        u, before, after = run(u0, current, floors, jnp.asarray(x), jnp.asarray(weights))
+        u, before, after = run(u0, current, floors, jnp.asarray(x), jnp.asarray(weights), hyper)
     fitted = to_group(group, u, floors, current)
     finite = all(bool(jnp.all(jnp.isfinite(a))) for a in fitted)
     if not finite or not float(after) <= float(before):

@@ -241,8 +241,7 @@ def mstep(spec: ModelSpec, params: Params, stats: Stats, hyper: tuple[GroupHyper
         gp = params.observations[g]
         if group.kind != "gaussian":  # the generalised M-step: weighted MAP from the current parameters
             x, w = stats.rows[g]
-            observations.append(fit_group(spec, g, gp, x, w, floors_for(x),
-                                          dof_prior=(prior.dof_shape, prior.dof_rate))[0])
+            observations.append(fit_group(spec, g, gp, x, w, floors_for(x), prior=prior, hyper=hyper[g])[0])
             continue
         mean_c = np.asarray(gp.mean, np.float64).reshape(-1, d) - centres[g]
         cov_full = np.asarray(full_covariance(group.covariance, jnp.asarray(gp.cov), cfg, d),

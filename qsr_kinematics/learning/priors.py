@@ -14,6 +14,8 @@ Student-t degrees of freedom, where the spec fits them:  nu_s ~ Gamma(dof_shape,
 Gamma(2, 0.1) (mode 10, mean 20; Juarez & Steel 2010's prior for a t's dof): weak, it decides nu only where a
 configuration has few rows (none: its mode), where the likelihood alone is flat or runs to the bounds [0.5,
 1000]. Its M-step is learning/densities.py's.
+Mixtures (per configuration): weights ~ Dirichlet(1 + a) (a = pseudo_count), and each component's mean and
+  covariance the Gaussian prior above, with the group's mu0 and var0; their M-step is learning/densities.py's.
 """
 
 from __future__ import annotations
@@ -236,6 +238,46 @@ def _log_inverse_wishart(cov, psi, nu):
         return dist.Wishart(nu, rate_matrix=jnp.asarray(psi)).log_prob(prec) - (d + 1) * logdet
 
 
+def log_gaussian_prior(covariance: str, mean, cov, component_shape: tuple, hyper: GroupHyper, prior: PriorOptions):
+    """sum over components (a Gaussian group's configurations, or a mixture's configurations x components,
+    `component_shape`) of the Gaussian prior above: mean [*component_shape, d], cov of the `covariance` kind
+    (tied: one [d, d] for all). A JAX scalar, differentiable in mean and cov, traceable in hyper."""
+    d = jnp.shape(mean)[-1]
+    nu, alpha = _dims(prior, d)
+    kappa = prior.mean_strength
+    mean = jnp.reshape(jnp.asarray(mean), (-1, d))
+    mu0 = jnp.asarray(hyper.mu0)
+    cov = jnp.asarray(cov)
+    if covariance in ("full", "tied"):
+        covs = jnp.reshape(full_covariance(covariance, cov, tuple(component_shape), d), (-1, d, d))
+        psi = psi_matrix(prior, hyper)
+        total = jnp.sum(_log_inverse_wishart(cov.reshape(-1, d, d) if covariance == "full" else cov, psi, nu))
+        return total + jnp.sum(dist.MultivariateNormal(mu0, covs / kappa).log_prob(mean))
+    var = jnp.reshape(cov, (-1, d) if covariance == "diag" else (-1, 1))
+    beta = ig_beta(prior, hyper)
+    beta = beta if covariance == "diag" else beta.mean()[None]
+    total = jnp.sum(dist.InverseGamma(alpha, jnp.asarray(beta)).log_prob(var))
+    return total + jnp.sum(dist.Normal(mu0, jnp.sqrt(jnp.broadcast_to(var, mean.shape) / kappa)).log_prob(mean))
+
+
+def group_log_prior(group, gp, hyper: GroupHyper, prior: PriorOptions):
+    """log p(theta_g) of one observation group's parameters gp (any configuration shape: the spec's, or one
+    configuration's, as the separable M-step scores them): Gaussian: the conjugate prior above; Student-t:
+    the Gamma prior of fitted dof; mixture: Dirichlet(1 + a) on each configuration's weights and the Gaussian
+    prior on each component (it keeps a component the data leave empty at the data's centre and spread,
+    instead of flat in its mean: such a component drifted to 3.7e6 standard deviations out, where float32
+    densities are noise, and won every row); threshold: none (its floors only)."""
+    if group.kind == "student_t":
+        return log_dof_prior(gp.dof, prior.dof_shape, prior.dof_rate) if group.dof is None else 0.0
+    if group.kind == "mixture":
+        weights = jnp.asarray(gp.weights)
+        return (_log_dirichlet_rows(weights, None, prior.pseudo_count)
+                + log_gaussian_prior(group.covariance, gp.mean, gp.cov, weights.shape, hyper, prior))
+    if group.kind == "gaussian":
+        return log_gaussian_prior(group.covariance, gp.mean, gp.cov, jnp.shape(gp.mean)[:-1], hyper, prior)
+    return 0.0
+
+
 def log_prior(spec: ModelSpec, params: Params, hyper: tuple[GroupHyper, ...], prior: PriorOptions):
     """log p(theta) under the priors above (a JAX scalar; differentiable in params, traceable in hyper)."""
     a = prior.pseudo_count
@@ -244,32 +286,8 @@ def log_prior(spec: ModelSpec, params: Params, hyper: tuple[GroupHyper, ...], pr
         total = total + _log_dirichlet_rows(jnp.reshape(jnp.asarray(p), (1, -1)), m.reshape(1, -1), a)
     for t, m in zip(params.transitions, transition_zero_masks(spec), strict=True):
         total = total + _log_dirichlet_rows(jnp.asarray(t), m, a)
-    kappa = prior.mean_strength
     for g, (group, gp) in enumerate(zip(spec.observations, params.observations, strict=True)):
-        if group.kind == "student_t" and group.dof is None:
-            total = total + log_dof_prior(gp.dof, prior.dof_shape, prior.dof_rate)
-        if group.kind != "gaussian":  # otherwise no prior beyond the floors of learning/densities.py
-            continue
-        h = hyper[g]
-        d = len(group.metrics)
-        cfg = group_config_shape(spec, g)
-        nu, alpha = _dims(prior, d)
-        mean = jnp.reshape(jnp.asarray(gp.mean), (-1, d))
-        mu0 = jnp.asarray(h.mu0)
-        kind = group.covariance
-        if kind in ("full", "tied"):
-            cov = jnp.asarray(gp.cov)
-            covs = jnp.reshape(full_covariance(kind, cov, cfg, d), (-1, d, d))
-            psi = psi_matrix(prior, h)
-            total = total + jnp.sum(_log_inverse_wishart(cov.reshape(-1, d, d) if kind == "full" else cov, psi, nu))
-            total = total + jnp.sum(dist.MultivariateNormal(mu0, covs / kappa).log_prob(mean))
-        else:
-            var = jnp.reshape(jnp.asarray(gp.cov), (-1, d) if kind == "diag" else (-1, 1))
-            beta = ig_beta(prior, h)
-            beta = beta if kind == "diag" else beta.mean()[None]
-            total = total + jnp.sum(dist.InverseGamma(alpha, jnp.asarray(beta)).log_prob(var))
-            total = total + jnp.sum(dist.Normal(mu0, jnp.sqrt(jnp.broadcast_to(var, mean.shape) / kappa))
-                                    .log_prob(mean))
+        total = total + group_log_prior(group, gp, hyper[g], prior)
     return total
 
 
