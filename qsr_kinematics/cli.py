@@ -22,12 +22,22 @@ COMMAND_GROUP = "qsr_kinematics.commands"
 
 BAYES_ONLY = ("samples", "warmup")
 ITERATIVE_ONLY = ("init", "restarts", "max_iters", "tol")
+INITS = ("thresholds", "kmeans", "labels", "random")  # learning.fit.INITS, spelt out: the CLI starts without jax
 # The estimator's settings (docs/learning.md, "Estimator settings"): flag -> (SupervisedOptions field,
 # PriorOptions field or None where em/gradient/bayes have no such quantity, the smallest value allowed).
 ESTIMATOR_SETTINGS = {"pseudo_count": ("pseudo_count", "pseudo_count", "> 0"),
                       "mean_shrinkage": ("mean_strength", "mean_strength", "> 0"),
                       "cov_shrinkage": ("cov_strength", "cov_strength", "> 0"),
                       "cov_floor": ("covariance_floor", None, ">= 0")}
+
+
+def _init_list(text: str):
+    """--init's value: one init name, or several comma-separated (a list)."""
+    names = [t.strip() for t in text.split(",")]
+    bad = [n for n in names if n not in INITS]
+    if bad:
+        raise argparse.ArgumentTypeError(f"expected each of {list(INITS)}, got {bad} in {text!r}")
+    return names[0] if len(names) == 1 else names
 
 
 def _flag(name: str) -> str:
@@ -299,9 +309,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--method", choices=["supervised", "em", "gradient", "bayes"], default="supervised",
                    help="supervised: counting (needs every label column); em: MAP-EM, semi-supervised where "
                    "label columns are present; gradient: optax; bayes: NUTS over the CPTs (small data)")
-    p.add_argument("--init", choices=["thresholds", "kmeans", "labels", "random"],
-                   help="starting point (default thresholds: the spec's baseline rules, k-means for variables "
-                   "without one; kmeans: k-means on the metrics of each variable's observation groups)")
+    p.add_argument("--init", type=_init_list, metavar="INIT[,INIT...]",
+                   help="starting point(s), each of thresholds, kmeans, labels, random (default thresholds: the "
+                   "spec's baseline rules, k-means for variables without one; kmeans: k-means on the metrics of "
+                   "each variable's observation groups; labels: the labelled steps alone). Several, comma-"
+                   "separated, run one fit each and keep the best (with partial labels: thresholds,labels)")
     p.add_argument("--restarts", type=int, help="fits from different starts; the best is kept (default 1)")
     p.add_argument("--max-iters", type=int, help="iterations at most (default 100)")
     p.add_argument("--tol", type=float, help="stop when the objective gains less than this per step (1e-5)")

@@ -125,18 +125,19 @@ def test_gradients_of_every_kind_are_finite_under_jit_and_vmap():
 def test_em_from_ten_percent_labels_recovers_threshold_noise_and_accuracy():
     """Data sampled from a model with threshold emissions: EM from 10 % labelled steps recovers sigma within
     10 % (and within 2 % of the fit to every label) and the Viterbi accuracy within 1 point of the true model
-    (the issue's learning target). Not on every sampled truth (measured over random_params seeds 3-8,
-    2026-12-25): on 6 and 4 even the fit to every label has sigma 10-12 % off (what 4,000 steps tell), and on
-    7 and 8 (and 3 since Student-t fits reach their optimum) EM ends in a local optimum where one
-    configuration's density takes another's rows (Viterbi 81-93 % against 99.9 %; with the Student-t's dof
-    fixed, KIND_SPECS[1], on 3, 6, 7, 8). Seed 5 is a truth where neither happens."""
+    (the issue's learning target), from the two informed starts, init=("thresholds", "labels"). Measured over
+    random_params seeds 3-8 (2026-12-25, docs/learning.md "Starts"): from "thresholds" alone EM ends in a local
+    optimum on 7 and 8 (Viterbi 91 % and 82 % against 99.98 %), from "labels" alone on 4 (97.4 %); the better
+    log-posterior of the two is within 1 point on all six. Seed 8 is one where "thresholds" alone fails. On 4
+    and 6 sigma is data-limited at this size (the fit to every label is 8-12 % off the truth)."""
     from qsr_kinematics.learning import fit
 
     spec = KIND_SPECS[0]
-    truth = random_params(spec, 5)
+    truth = random_params(spec, 8)
     labels, x, _ = sample(spec, truth, 40, 100, seed=1)
     partial = np.where(np.random.default_rng(0).random(labels.shape) < 0.1, labels, -1)
-    model = fit(spec, (x, np.full(40, 100), partial), method="em", max_iters=15, progress=False)
+    model = fit(spec, (x, np.full(40, 100), partial), method="em", init=("thresholds", "labels"), max_iters=15,
+                progress=False)
     every_label = fit(spec, (x, np.full(40, 100), labels))
     for g in (2, 3):  # the two threshold groups
         sigma = float(model.params.observations[g].sigma)

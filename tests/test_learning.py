@@ -142,6 +142,49 @@ def test_fit_methods_and_restarts():
         fit(spec, df.drop(columns=["rcc"]))
 
 
+def test_a_list_of_inits_runs_one_start_each_then_random_ones(capsys, tmp_path):
+    """init=[...]: one EM run per init in order, then random starts up to `restarts`; the best log-posterior is
+    kept; the first run's start is the named init's (the same history as a fit from it alone). The CLI reads
+    --init a,b as that list."""
+    from qsr_kinematics import cli
+    from qsr_kinematics.learning.fit import INITS, start_list
+
+    assert cli.INITS == INITS  # spelt out in the CLI, which starts without jax
+    assert start_list("labels", 1) == ["labels"]
+    assert start_list(("thresholds", "labels"), 3) == ["thresholds", "labels", "random"]
+    assert start_list(["kmeans", "labels"], 1) == ["kmeans", "labels"]
+    with pytest.raises(QSRKError, match="non-empty"):
+        start_list([], 1)
+    with pytest.raises(QSRKError, match="'nope'"):
+        start_list(["labels", "nope"], 1)
+    spec = small_dbn("diag")
+    df = _tracks(spec, n=6, t=10)
+    partial = df.copy()
+    hidden = np.random.default_rng(0).random(len(df)) < 0.7
+    for v in spec.variables:
+        partial[v.label_column] = partial[v.label_column].where(~hidden)
+    opts = dict(method="em", max_iters=3, progress=False, history=True)
+    _, hist = fit(spec, partial, init=["thresholds", "labels"], restarts=3, **opts)
+    assert len(hist["restarts"]) == 3
+    scores = [h["log_posterior"][-1] for h in hist["restarts"]]
+    assert hist["best_restart"] == int(np.argmax(scores)) and hist["log_posterior"][-1] == max(scores)
+    for r, init in enumerate(["thresholds", "labels"]):
+        _, alone = fit(spec, partial, init=init, **opts)
+        np.testing.assert_allclose(hist["restarts"][r]["log_posterior"], alone["log_posterior"], rtol=1e-6)
+    tracks = tmp_path / "partial.csv"
+    write_tracks(partial, tracks)
+    spec_file = tmp_path / "spec.json"
+    spec_file.write_text(spec.to_json())
+    out = tmp_path / "m.npz"
+    assert cli.main(["fit", "--spec", str(spec_file), "--tracks", str(tracks), "--out", str(out),
+                     "--method", "em", "--init", "thresholds,labels", "--max-iters", "3", "--no-progress"]) == 0
+    assert out.exists()
+    with pytest.raises(SystemExit):
+        cli.main(["fit", "--spec", "qsrnet", "--tracks", str(tracks), "--out", str(tmp_path / "n.npz"),
+                  "--method", "em", "--init", "thresholds,nope"])
+    assert "'nope'" in capsys.readouterr().err
+
+
 def test_semi_supervised_labels_clamp_in_em():
     """Labels present on some rows clamp their variables: under the EM fit the smoothed marginal of a clamped
     variable is one-hot on its label, and clamping every variable at every step scores log p(m, z), equal to the

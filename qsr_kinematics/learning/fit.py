@@ -8,9 +8,12 @@ the presets QDC from m2, QTC from the rates with a dead zone fitted to them, RCC
 with PP or PPi decided once per containment episode; a variable without a rule, or whose rule reads a column
 the spec does not observe, starts from k-means as below), "kmeans" (fit_supervised on per-variable k-means
 clusters of the metrics its observation groups depend on, learning.kmeans; no rules needed), "labels"
-(fit_supervised on the data's own labels), "random" (random_params), or a Params. With "thresholds" and
-"kmeans", true labels override the pseudo-labels where present. Restart r > 0 starts from
-random_params(seed + r); the fit with the best log-posterior (objective) is kept.
+(fit_supervised on the data's own labels; with partial labels, on the labelled steps alone), "random"
+(random_params), or a Params; or a sequence of these, one start each. With "thresholds" and "kmeans", true
+labels override the pseudo-labels where present. A fit runs max(restarts, number of inits) starts: the inits
+given, then random_params(seed + r) for each further restart r; the fit with the best log-posterior
+(objective) is kept. With partly labelled data init=("thresholds", "labels") runs both informed starts:
+either alone ended in a local optimum on some sampled truths (docs/learning.md, "Starts").
 
 Units: every method fits standardised metrics, z = (x - loc) / scale per column (learning.standardise: median
 and robust scale of the observed values), and the fitted params are moved back, so the Model, its means and
@@ -155,6 +158,18 @@ def initial_params(spec: ModelSpec, chunk: Chunk, init, seed: int = 0, scaling: 
     return params
 
 
+def start_list(init, restarts: int) -> list:
+    """The start of each run of a fit: init (one of INITS or a Params, or a non-empty sequence of them), then
+    "random" up to `restarts` runs in all."""
+    inits = list(init) if isinstance(init, list | tuple) else [init]
+    if not inits:
+        raise QSRKError(f"init: expected one of {list(INITS)}, a Params, or a non-empty list of them, got []")
+    for i in inits:
+        if not isinstance(i, Params) and i not in INITS:
+            raise QSRKError(f"init: expected one of {list(INITS)} or Params (or a list of them), got {i!r}")
+    return inits + ["random"] * max(0, restarts - len(inits))
+
+
 def _fit(spec: ModelSpec, data, method: str = "supervised", init="thresholds", restarts: int = 1,
               max_iters: int = 100, tol: float = 1e-5, seed: int = 0, progress: bool = True,
               prior: PriorOptions | None = None, batch_size: int = 256, shard: bool = True,
@@ -168,6 +183,7 @@ def _fit(spec: ModelSpec, data, method: str = "supervised", init="thresholds", r
         raise QSRKError(f"method: expected one of {list(METHODS)}, got {method!r}")
     if restarts < 1:
         raise QSRKError(f"restarts: expected >= 1, got {restarts}")
+    inits = start_list(init, restarts)
     if isinstance(batch_size, bool) or not isinstance(batch_size, int | np.integer) or batch_size < 1:
         raise QSRKError(f"batch_size: expected an integer >= 1, got {batch_size!r}")  # before any chunk is cut
     prior = prior or PriorOptions()
@@ -192,9 +208,9 @@ def _fit(spec: ModelSpec, data, method: str = "supervised", init="thresholds", r
     prepared = prepare_source(spec, source, source_name)
     first = _first_chunk(raw_source)
     runs = []
-    for r in range(restarts):
-        start = initial_params(user_spec, first, init if r == 0 else "random", seed + r, scaling)
-        desc = f"{method} {r + 1}/{restarts}" if restarts > 1 else method
+    for r, start_init in enumerate(inits):
+        start = initial_params(user_spec, first, start_init, seed + r, scaling)
+        desc = f"{method} {r + 1}/{len(inits)}" if len(inits) > 1 else method
         if method == "em":
             params, hist = fit_em(spec, source, start, EMOptions(max_iters, tol, batch_size, prior, shard,
                                                                   progress), prepared, desc)
