@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import reference as ref
-from specs import ALL_SMALL, small_dbn, three_parents
+from specs import ALL_SMALL, KIND_SPECS, small_dbn, three_parents
 
 from qsr_kinematics.errors import QSRKError
 from qsr_kinematics.inference import check_inputs, emissions, engine_for, log_likelihood
@@ -326,6 +326,20 @@ def test_em_log_posterior_never_decreases(seed):
     # tol = 0 stops at the first step that gains nothing: near the optimum a float32 dip of the log-likelihood
     # (within the bound asserted below) can do that before iteration 12; that is convergence, not a decrease.
     assert len(lp) == 13 or hist["converged"]
+    assert lp[-1] > lp[0] + 1.0
+    assert np.all(np.diff(lp) >= -1e-5 * np.abs(lp[:-1]) - 1e-3), np.diff(lp)
+
+
+@pytest.mark.parametrize("index", range(len(KIND_SPECS)))
+def test_em_log_posterior_never_decreases_with_every_kind(index):
+    """Student-t (dof fitted or fixed), mixtures and thresholds: the generalised M-step climbs the log-posterior
+    EM reports (the same priors in both: priors.group_log_prior), from a random start."""
+    spec = KIND_SPECS[index]
+    _, _, m = _data(spec, 40 + index, b=8, t=20)
+    src = array_source(m, np.full(8, 20, np.int32), batch_size=8)
+    _, hist = fit_em(spec, src, random_params(spec, 60 + index), EMOptions(max_iters=8, tol=0.0, progress=False))
+    lp = np.array(hist["log_posterior"])
+    assert len(lp) == 9 or hist["converged"]
     assert lp[-1] > lp[0] + 1.0
     assert np.all(np.diff(lp) >= -1e-5 * np.abs(lp[:-1]) - 1e-3), np.diff(lp)
 
