@@ -28,7 +28,9 @@ INITS = ("thresholds", "kmeans", "labels", "random")  # learning.fit.INITS, spel
 ESTIMATOR_SETTINGS = {"pseudo_count": ("pseudo_count", "pseudo_count", "> 0"),
                       "mean_shrinkage": ("mean_strength", "mean_strength", "> 0"),
                       "cov_shrinkage": ("cov_strength", "cov_strength", "> 0"),
-                      "cov_floor": ("covariance_floor", None, ">= 0")}
+                      "cov_floor": ("covariance_floor", None, ">= 0"),
+                      "dof_shape": ("dof_shape", "dof_shape", "> 0"),
+                      "dof_rate": ("dof_rate", "dof_rate", "> 0")}
 
 
 def _init_list(text: str):
@@ -333,6 +335,10 @@ def build_parser() -> argparse.ArgumentParser:
                    "inverse-gamma prior's extra degrees of freedom (em/gradient/bayes, default 1)")
     p.add_argument("--cov-floor", type=float, help="supervised: added to every variance, as a fraction of the "
                    "metric's squared robust scale (default 1e-4, i.e. 1 %% of its scale as a standard deviation)")
+    p.add_argument("--dof-shape", type=float, help="shape of the Gamma prior on Student-t degrees of freedom "
+                   "that the spec fits (all methods; default 2)")
+    p.add_argument("--dof-rate", type=float, help="rate of that Gamma prior (all methods; default 0.1: mode 10, "
+                   "mean 20)")
     p.add_argument("--coordinator", help="HOST:PORT of process 0: join a multi-process JAX run (with "
                    "--num-processes, --process-id; --method em); docs/distributed.md")
     p.add_argument("--num-processes", type=int, help="processes of the multi-process run")

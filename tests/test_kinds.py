@@ -445,3 +445,27 @@ def test_supervised_mixture_keeps_an_empty_component_near_the_data():
         return (np.asarray(engine.unravel(engine.viterbi(params, test_x).states)) == test_labels).mean()
 
     assert accuracy(model.params) >= accuracy(truth) - 0.01
+
+
+def test_dof_prior_flags_reach_the_supervised_fit(tmp_path, capsys):
+    """qsrk fit --dof-shape / --dof-rate: a tight Gamma prior (mean 100, sd 2.2) holds every fitted Student-t
+    dof near 100, where the default prior leaves the data's; a bad value is refused by name."""
+    from qsr_kinematics.cli import main
+    from qsr_kinematics.model_io import Model, load_model
+    from qsr_kinematics.pipeline import sample_tracks
+    from qsr_kinematics.tracks import write_tracks
+
+    spec = KIND_SPECS[0]  # the contact group is a Student-t with dof fitted
+    tracks, spec_path = tmp_path / "t.csv", tmp_path / "spec.json"
+    write_tracks(sample_tracks(Model(spec, random_params(spec, 5)), 10, 40, seed=2), tracks)
+    spec_path.write_text(spec.to_json())
+    dofs = {}
+    for name, extra in (("default", []), ("tight", ["--dof-shape", "2000", "--dof-rate", "20"])):
+        out = tmp_path / f"{name}.npz"
+        assert main(["fit", "--spec", str(spec_path), "--tracks", str(tracks), "--out", str(out), *extra]) == 0
+        dofs[name] = np.asarray(load_model(out).params.observations[0].dof, np.float64)
+    assert np.all(np.abs(dofs["tight"] - 100) < 5), dofs["tight"]
+    assert np.max(np.abs(dofs["default"] - 100)) > 20, dofs["default"]
+    assert main(["fit", "--spec", str(spec_path), "--tracks", str(tracks), "--out", str(tmp_path / "x.npz"),
+                 "--dof-rate", "0"]) == 2
+    assert "--dof-rate: expected a finite number > 0, got 0.0" in capsys.readouterr().err

@@ -25,7 +25,7 @@ from ..params import (
 )
 from ..spec import ModelSpec
 from .densities import fit_group, floors_for, initial_group, non_conjugate
-from .priors import PriorOptions, map_initial, map_transitions
+from .priors import DOF_PRIOR, PriorOptions, map_initial, map_transitions
 
 
 @dataclass(frozen=True)
@@ -36,10 +36,12 @@ class SupervisedOptions:
     cov_strength: float | None = None  # k_c, default d + 2 pseudo-samples of the pooled covariance
     covariance_floor: float = 1e-4  # added to every variance, in the metrics' units squared (fit passes
     #                                 standardised metrics: a fraction of each column's squared robust scale)
+    dof_shape: float = DOF_PRIOR[0]  # fitted Student-t dof ~ Gamma(dof_shape, dof_rate), as PriorOptions'
+    dof_rate: float = DOF_PRIOR[1]
 
     def __post_init__(self):
         # 0 is allowed (the plain maximum-likelihood moments); a configuration it leaves undefined is refused by
-        # name in fit_supervised. pseudo_count and backoff_strength are checked by PriorOptions.
+        # name in fit_supervised. pseudo_count, backoff_strength and the dof prior are checked by PriorOptions.
         for name in ("mean_strength", "cov_strength", "covariance_floor"):
             value = getattr(self, name)
             if value is None and name == "cov_strength":
@@ -117,7 +119,8 @@ def fit_supervised(spec: ModelSpec, labels: np.ndarray, metrics: np.ndarray, len
     if sum(c.sum() for c in trans_counts) == 0:
         raise QSRKError("fit: no labelled transitions (need sequences of at least 2 labelled steps)")
     # the CPT estimator EM's M-step uses too, so fully labelled EM is exactly this counting
-    cpt_prior = PriorOptions(pseudo_count=opt.pseudo_count, backoff_strength=opt.backoff_strength)
+    cpt_prior = PriorOptions(pseudo_count=opt.pseudo_count, backoff_strength=opt.backoff_strength,
+                             dof_shape=opt.dof_shape, dof_rate=opt.dof_rate)
     initial = tuple(t.astype(np.float32) for t in map_initial(spec, init_counts, cpt_prior))
     transitions = [t.astype(np.float32) for t in map_transitions(spec, trans_counts, cpt_prior)]
     t_len = labels.shape[1]
@@ -140,7 +143,7 @@ def fit_supervised(spec: ModelSpec, labels: np.ndarray, metrics: np.ndarray, len
                             f"those labels: {with_labels})")
         gp, n = _gaussian_moments(spec, g, xs, ls, opt)
         if non_conjugate(group):  # Student-t, mixture, threshold: weighted ML from the moments' Gaussian
-            gp = _fit_non_conjugate(spec, g, gp, x, lab, valid & (lab >= 0).all(-1))
+            gp = _fit_non_conjugate(spec, g, gp, x, lab, valid & (lab >= 0).all(-1), cpt_prior)
         observations.append(gp)
         group_counts.append(n)
     info = {"initial_counts": init_counts, "transition_counts": trans_counts, "group_counts": group_counts}
@@ -148,9 +151,11 @@ def fit_supervised(spec: ModelSpec, labels: np.ndarray, metrics: np.ndarray, len
 
 
 def _fit_non_conjugate(spec: ModelSpec, g: int, gaussian: Gaussian, x: np.ndarray, lab: np.ndarray,
-                       labelled: np.ndarray):
+                       labelled: np.ndarray, prior: PriorOptions):
     """Group g of a non-Gaussian kind fitted to its labelled rows (any missingness): one-hot weights over the
-    configurations, densities.initial_group then densities.fit_group."""
+    configurations, densities.initial_group then densities.fit_group under `prior` (the options' pseudo-count
+    and dof prior; the mixture components' Gaussian prior at PriorOptions' defaults, with mu0 and var0 of
+    these rows)."""
     cfg_shape = group_config_shape(spec, g)
     rows = labelled & ~np.isnan(x).all(-1)
     xs, ls = x[rows], lab[rows]
@@ -159,7 +164,7 @@ def _fit_non_conjugate(spec: ModelSpec, g: int, gaussian: Gaussian, x: np.ndarra
     weights[np.arange(len(xs)), flat] = 1.0
     floors = floors_for(xs)
     start = initial_group(spec, g, gaussian, xs, weights, floors)
-    fitted, _ = fit_group(spec, g, start, xs, weights, floors)
+    fitted, _ = fit_group(spec, g, start, xs, weights, floors, prior=prior)
     return fitted
 
 
