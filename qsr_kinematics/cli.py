@@ -99,7 +99,7 @@ def _cmd_fit(args) -> int:
             if value is not None and value < (1 if name == "restarts" else 0):
                 raise QSRKError(f"fit: {_flag(name)}: expected an integer >= {1 if name == 'restarts' else 0}, "
                                 f"got {value}")
-        kwargs = {"init": args.init or "thresholds", "restarts": args.restarts or 1,
+        kwargs = {"init": args.init, "restarts": args.restarts or 1,
                   "max_iters": 100 if args.max_iters is None else args.max_iters,
                   "tol": 1e-5 if args.tol is None else args.tol, "seed": args.seed,
                   "progress": not args.no_progress, "batch_size": args.batch_size,
@@ -312,10 +312,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="supervised: counting (needs every label column); em: MAP-EM, semi-supervised where "
                    "label columns are present; gradient: optax; bayes: NUTS over the CPTs (small data)")
     p.add_argument("--init", type=_init_list, metavar="INIT[,INIT...]",
-                   help="starting point(s), each of thresholds, kmeans, labels, random (default thresholds: the "
-                   "spec's baseline rules, k-means for variables without one; kmeans: k-means on the metrics of "
-                   "each variable's observation groups; labels: the labelled steps alone). Several, comma-"
-                   "separated, run one fit each and keep the best (with partial labels: thresholds,labels)")
+                   help="starting point(s), each of thresholds, kmeans, labels, random (thresholds: the spec's "
+                   "baseline rules, k-means for variables without one; kmeans: k-means on the metrics of each "
+                   "variable's observation groups; labels: the labelled steps alone). Several, comma-separated, "
+                   "run one fit each and keep the best. Default: thresholds, and thresholds,labels where the "
+                   "table is semi-supervised (every variable labelled somewhere, some step labelled in none)")
     p.add_argument("--restarts", type=int, help="fits from different starts; the best is kept (default 1)")
     p.add_argument("--max-iters", type=int, help="iterations at most (default 100)")
     p.add_argument("--tol", type=float, help="stop when the objective gains less than this per step (1e-5)")

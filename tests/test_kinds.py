@@ -125,7 +125,8 @@ def test_gradients_of_every_kind_are_finite_under_jit_and_vmap():
 def test_em_from_ten_percent_labels_recovers_threshold_noise_and_accuracy():
     """Data sampled from a model with threshold emissions: EM from 10 % labelled steps recovers sigma within
     10 % (and within 2 % of the fit to every label) and the Viterbi accuracy within 1 point of the true model
-    (the issue's learning target), from the two informed starts, init=("thresholds", "labels"). Measured over
+    (the issue's learning target), from the default starts: on semi-supervised data the two informed ones,
+    ("thresholds", "labels"). Measured over
     random_params seeds 3-8 (2026-12-25, docs/learning.md "Starts"): from "thresholds" alone EM ends in a local
     optimum on 7 and 8 (Viterbi 91 % and 82 % against 99.98 %), from "labels" alone on 4 (97.4 %); the better
     log-posterior of the two is within 1 point on all six. Seed 8 is one where "thresholds" alone fails. On 4
@@ -136,8 +137,9 @@ def test_em_from_ten_percent_labels_recovers_threshold_noise_and_accuracy():
     truth = random_params(spec, 8)
     labels, x, _ = sample(spec, truth, 40, 100, seed=1)
     partial = np.where(np.random.default_rng(0).random(labels.shape) < 0.1, labels, -1)
-    model = fit(spec, (x, np.full(40, 100), partial), method="em", init=("thresholds", "labels"), max_iters=15,
-                progress=False)
+    model, hist = fit(spec, (x, np.full(40, 100), partial), method="em", max_iters=15, progress=False,
+                      history=True)
+    assert len(hist["restarts"]) == 2  # the default's two informed starts on semi-supervised data
     every_label = fit(spec, (x, np.full(40, 100), labels))
     for g in (2, 3):  # the two threshold groups
         sigma = float(model.params.observations[g].sigma)

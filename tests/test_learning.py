@@ -144,19 +144,36 @@ def test_fit_methods_and_restarts():
 
 def test_a_list_of_inits_runs_one_start_each_then_random_ones(capsys, tmp_path):
     """init=[...]: one EM run per init in order, then random starts up to `restarts`; the best log-posterior is
-    kept; the first run's start is the named init's (the same history as a fit from it alone). The CLI reads
-    --init a,b as that list."""
+    kept; each run's start is the named init's (the same history as a fit from it alone). The default runs
+    ["thresholds", "labels"] on semi-supervised data only (default_init). The CLI reads --init a,b as a list."""
     from qsr_kinematics import cli
-    from qsr_kinematics.learning.fit import INITS, start_list
+    from qsr_kinematics.learning.em import Chunk
+    from qsr_kinematics.learning.fit import INITS, default_init, start_list
 
     assert cli.INITS == INITS  # spelt out in the CLI, which starts without jax
     assert start_list("labels", 1) == ["labels"]
     assert start_list(("thresholds", "labels"), 3) == ["thresholds", "labels", "random"]
     assert start_list(["kmeans", "labels"], 1) == ["kmeans", "labels"]
+    params = random_params(small_dbn("diag"), 0)
+    assert start_list(params, 2) == [params, "random"]  # a Params (a NamedTuple) is one start
     with pytest.raises(QSRKError, match="non-empty"):
         start_list([], 1)
     with pytest.raises(QSRKError, match="'nope'"):
         start_list(["labels", "nope"], 1)
+    lab = np.zeros((2, 4, 3), np.int32)
+    lab[1, 3] = -1  # padding beyond length 3: not a step
+    assert default_init(Chunk(None, np.array([4, 3]), None)) == "thresholds"
+    assert default_init(Chunk(None, np.array([4, 3]), lab)) == "thresholds"  # every step labelled
+    first_frame = lab.copy()
+    first_frame[:, 0, 1] = -1  # one variable unlabelled on the first frames only: still labelled everywhere
+    assert default_init(Chunk(None, np.array([4, 3]), first_frame)) == "thresholds"
+    never = lab.copy()
+    never[..., 0] = -1  # a variable never labelled: no labels start
+    never[0, 1] = -1
+    assert default_init(Chunk(None, np.array([4, 3]), never)) == "thresholds"
+    semi = lab.copy()
+    semi[0, 1] = -1  # one step labelled in no variable
+    assert default_init(Chunk(None, np.array([4, 3]), semi)) == ["thresholds", "labels"]
     spec = small_dbn("diag")
     df = _tracks(spec, n=6, t=10)
     partial = df.copy()
@@ -171,6 +188,12 @@ def test_a_list_of_inits_runs_one_start_each_then_random_ones(capsys, tmp_path):
     for r, init in enumerate(["thresholds", "labels"]):
         _, alone = fit(spec, partial, init=init, **opts)
         np.testing.assert_allclose(hist["restarts"][r]["log_posterior"], alone["log_posterior"], rtol=1e-6)
+    _, default = fit(spec, partial, **opts)  # semi-supervised: the default runs both informed starts
+    assert len(default["restarts"]) == 2
+    informed = hist["restarts"][int(np.argmax(scores[:2]))]  # the better of the list's two informed starts
+    np.testing.assert_allclose(default["log_posterior"], informed["log_posterior"], rtol=1e-6)
+    _, unlabelled = fit(spec, df.drop(columns=[v.label_column for v in spec.variables]), **opts)
+    assert len(unlabelled["restarts"]) == 1
     tracks = tmp_path / "partial.csv"
     write_tracks(partial, tracks)
     spec_file = tmp_path / "spec.json"

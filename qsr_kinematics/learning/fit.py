@@ -12,8 +12,10 @@ clusters of the metrics its observation groups depend on, learning.kmeans; no ru
 (random_params), or a Params; or a sequence of these, one start each. With "thresholds" and "kmeans", true
 labels override the pseudo-labels where present. A fit runs max(restarts, number of inits) starts: the inits
 given, then random_params(seed + r) for each further restart r; the fit with the best log-posterior
-(objective) is kept. With partly labelled data init=("thresholds", "labels") runs both informed starts:
-either alone ended in a local optimum on some sampled truths (docs/learning.md, "Starts").
+(objective) is kept. The default (init=None): "thresholds", and with semi-supervised data (in the first
+chunk every variable labelled on some step, some step labelled in none: `default_init`) ["thresholds",
+"labels"], both informed starts: either alone ended in a local optimum on some sampled truths
+(docs/learning.md, "Starts").
 
 Units: every method fits standardised metrics, z = (x - loc) / scale per column (learning.standardise: median
 and robust scale of the observed values), and the fitted params are moved back, so the Model, its means and
@@ -158,10 +160,25 @@ def initial_params(spec: ModelSpec, chunk: Chunk, init, seed: int = 0, scaling: 
     return params
 
 
+def default_init(chunk: Chunk):
+    """init=None's starts for data whose first chunk is `chunk`: ["thresholds", "labels"] where the data are
+    semi-supervised (every variable labelled on some step, and some step with no label at all: the labelled
+    steps alone are the second start), else "thresholds" (no labels, a variable never labelled, or every
+    step labelled in some variable, such as QTC unlabelled on a recording's first frame only)."""
+    if chunk.labels is None or np.size(chunk.labels) == 0:
+        return "thresholds"
+    labels = np.asarray(chunk.labels)
+    valid = np.arange(labels.shape[1])[None, :] < np.asarray(chunk.lengths)[:, None]
+    steps = labels[valid] >= 0  # [steps, V]
+    semi = steps.any(0).all() and not steps.any(-1).all()
+    return ["thresholds", "labels"] if semi else "thresholds"
+
+
 def start_list(init, restarts: int) -> list:
     """The start of each run of a fit: init (one of INITS or a Params, or a non-empty sequence of them), then
     "random" up to `restarts` runs in all."""
-    inits = list(init) if isinstance(init, list | tuple) else [init]
+    # Params is a NamedTuple: one start, not a sequence of them
+    inits = list(init) if isinstance(init, list | tuple) and not isinstance(init, Params) else [init]
     if not inits:
         raise QSRKError(f"init: expected one of {list(INITS)}, a Params, or a non-empty list of them, got []")
     for i in inits:
@@ -170,7 +187,7 @@ def start_list(init, restarts: int) -> list:
     return inits + ["random"] * max(0, restarts - len(inits))
 
 
-def _fit(spec: ModelSpec, data, method: str = "supervised", init="thresholds", restarts: int = 1,
+def _fit(spec: ModelSpec, data, method: str = "supervised", init=None, restarts: int = 1,
               max_iters: int = 100, tol: float = 1e-5, seed: int = 0, progress: bool = True,
               prior: PriorOptions | None = None, batch_size: int = 256, shard: bool = True,
               objective: str = "generative", learning_rate: float = 0.05, supervised: SupervisedOptions | None = None,
@@ -183,7 +200,8 @@ def _fit(spec: ModelSpec, data, method: str = "supervised", init="thresholds", r
         raise QSRKError(f"method: expected one of {list(METHODS)}, got {method!r}")
     if restarts < 1:
         raise QSRKError(f"restarts: expected >= 1, got {restarts}")
-    inits = start_list(init, restarts)
+    if init is not None:
+        start_list(init, restarts)  # a bad init is refused before any data are read
     if isinstance(batch_size, bool) or not isinstance(batch_size, int | np.integer) or batch_size < 1:
         raise QSRKError(f"batch_size: expected an integer >= 1, got {batch_size!r}")  # before any chunk is cut
     prior = prior or PriorOptions()
@@ -207,6 +225,7 @@ def _fit(spec: ModelSpec, data, method: str = "supervised", init="thresholds", r
         return check_fitted(user_spec, params_to_user(spec, params, scaling), info, source_name), hist
     prepared = prepare_source(spec, source, source_name)
     first = _first_chunk(raw_source)
+    inits = start_list(default_init(first) if init is None else init, restarts)
     runs = []
     for r, start_init in enumerate(inits):
         start = initial_params(user_spec, first, start_init, seed + r, scaling)
