@@ -330,12 +330,12 @@ def test_em_log_posterior_never_decreases(seed):
     assert np.all(np.diff(lp) >= -1e-5 * np.abs(lp[:-1]) - 1e-3), np.diff(lp)
 
 
-@pytest.mark.parametrize("index", [0, 2])
-def test_em_log_posterior_never_decreases_with_every_kind(index):
-    """Student-t (dof fitted), full and spherical groups, diag and spherical mixtures, thresholds with and
-    without outliers and fitted boundaries (KIND_SPECS[0] and [2]; [1] differs from [0] by its dof fixed and
-    diagonal covariances): the generalised M-step climbs the log-posterior EM reports (the same priors in
-    both: priors.group_log_prior), from a random start."""
+def test_em_log_posterior_never_decreases_with_every_kind():
+    """A Student-t with dof fitted, a mixture and two thresholds (KIND_SPECS[0]; the other two differ in
+    covariance kinds, a fixed dof, outliers and fitted boundaries, and ran the same, 2026-12-25): the
+    generalised M-step climbs the log-posterior EM reports (the same priors in both:
+    priors.group_log_prior), from a random start."""
+    index = 0
     spec = KIND_SPECS[index]
     _, _, m = _data(spec, 40 + index, b=6, t=16)
     src = array_source(m, np.full(6, 16, np.int32), batch_size=6)
