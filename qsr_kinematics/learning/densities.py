@@ -29,7 +29,7 @@ import optax.tree_utils as otu
 from ..inference import kinds
 from ..inference.precision import precise_jit
 from ..params import Gaussian, Mixture, StudentT, Threshold, component_shape, group_config_shape
-from .priors import GroupHyper, PriorOptions, group_hyper_from_moments, group_log_prior
+from .priors import GroupHyper, PriorOptions, group_hyper_from_moments, group_log_prior, row_moments
 
 RELATIVE_FLOOR = 1e-4   # variance floor, relative to the metric's variance
 THRESHOLD_FLOOR = 1e-5  # sigma and tails floor, relative to the metric's standard deviation
@@ -310,11 +310,9 @@ def _rows_per_config(x: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray, np
 
 
 def rows_hyper(x: np.ndarray) -> GroupHyper:
-    """The priors' mu0 and var0 (priors.GroupHyper) from the observed values of rows x [N, d]."""
-    x = np.asarray(x, np.float64)
-    ok = ~np.isnan(x)
-    x0 = np.where(ok, x, 0.0)
-    return group_hyper_from_moments(ok.sum(0), x0.sum(0), (x0 ** 2).sum(0))
+    """The priors' mu0 and var0 (priors.GroupHyper) from the observed values of rows x [N, d], as EM's from
+    the whole data (priors.metric_moments)."""
+    return group_hyper_from_moments(*row_moments(x))
 
 
 def _row_bucket(n: int) -> int:

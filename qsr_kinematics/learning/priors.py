@@ -88,17 +88,20 @@ def group_hyper_from_moments(count: np.ndarray, total: np.ndarray, total_sq: np.
     return GroupHyper(np.where(count > 0, mu0, 0.0), var0)
 
 
+def row_moments(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(count, sum, sum of squares) per column [d] over the observed values of rows x [N, d] (NaN = missing)."""
+    x = np.asarray(x, dtype=np.float64)
+    ok = ~np.isnan(x)
+    x0 = np.where(ok, x, 0.0)
+    return ok.sum(0).astype(np.float64), x0.sum(0), (x0**2).sum(0)
+
+
 def metric_moments(spec: ModelSpec, metrics: np.ndarray) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
     """Per group, (count, sum, sum of squares) per metric over observed values of metrics [B, T, M]."""
     cols = spec.metric_columns
-    out = []
-    for group in spec.observations:
-        x = np.asarray(metrics, dtype=np.float64)[..., [cols.index(m) for m in group.metrics]].reshape(
-            -1, len(group.metrics))
-        ok = ~np.isnan(x)
-        x0 = np.where(ok, x, 0.0)
-        out.append((ok.sum(0).astype(np.float64), x0.sum(0), (x0**2).sum(0)))
-    return out
+    metrics = np.asarray(metrics, dtype=np.float64)
+    return [row_moments(metrics[..., [cols.index(m) for m in group.metrics]].reshape(-1, len(group.metrics)))
+            for group in spec.observations]
 
 
 def check_moments(spec: ModelSpec, moments, source: str = "metrics") -> None:

@@ -118,11 +118,12 @@ def fit_supervised(spec: ModelSpec, labels: np.ndarray, metrics: np.ndarray, len
     init_counts, trans_counts = count_statistics(spec, labels, lengths)
     if sum(c.sum() for c in trans_counts) == 0:
         raise QSRKError("fit: no labelled transitions (need sequences of at least 2 labelled steps)")
-    # the CPT estimator EM's M-step uses too, so fully labelled EM is exactly this counting
-    cpt_prior = PriorOptions(pseudo_count=opt.pseudo_count, backoff_strength=opt.backoff_strength,
-                             dof_shape=opt.dof_shape, dof_rate=opt.dof_rate)
-    initial = tuple(t.astype(np.float32) for t in map_initial(spec, init_counts, cpt_prior))
-    transitions = [t.astype(np.float32) for t in map_transitions(spec, trans_counts, cpt_prior)]
+    # the CPT estimator EM's M-step uses too, so fully labelled EM is exactly this counting; the dof prior is
+    # for the non-conjugate groups below
+    prior = PriorOptions(pseudo_count=opt.pseudo_count, backoff_strength=opt.backoff_strength,
+                         dof_shape=opt.dof_shape, dof_rate=opt.dof_rate)
+    initial = tuple(t.astype(np.float32) for t in map_initial(spec, init_counts, prior))
+    transitions = [t.astype(np.float32) for t in map_transitions(spec, trans_counts, prior)]
     t_len = labels.shape[1]
     valid = np.arange(t_len)[None, :] < lengths[:, None]
     cols = spec.metric_columns
@@ -143,7 +144,7 @@ def fit_supervised(spec: ModelSpec, labels: np.ndarray, metrics: np.ndarray, len
                             f"those labels: {with_labels})")
         gp, n = _gaussian_moments(spec, g, xs, ls, opt)
         if non_conjugate(group):  # Student-t, mixture, threshold: weighted ML from the moments' Gaussian
-            gp = _fit_non_conjugate(spec, g, gp, x, lab, valid & (lab >= 0).all(-1), cpt_prior)
+            gp = _fit_non_conjugate(spec, g, gp, x, lab, valid & (lab >= 0).all(-1), prior)
         observations.append(gp)
         group_counts.append(n)
     info = {"initial_counts": init_counts, "transition_counts": trans_counts, "group_counts": group_counts}
