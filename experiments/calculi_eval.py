@@ -98,7 +98,8 @@ def _perceived(args) -> int:
         if cached.exists():
             tables[part] = pd.read_parquet(cached)
             continue
-        folders = ensure_videos(Path(args.out) / f"perceived_{part}", seed, args.perceived_videos)
+        folders = ensure_videos(Path(args.out) / f"perceived_{part}", seed, args.perceived_videos,
+                                progress=not args.no_progress)
         tables[part] = perceive(folders, pair_set(), segmenter, PerceptionOptions(carry=carry),
                                 progress=not args.no_progress)
         tables[part].to_parquet(cached, index=False)

@@ -41,13 +41,16 @@ KEY = ["sequence", "frame", "subject", "object"]
 VARIANTS = (("today", None), ("carry", CarryOptions()), ("carry_both", CarryOptions(backward=True)))
 
 
-def ensure_videos(folder: Path, seed: int, videos: int, width: int = 640, height: int = 480) -> list[Path]:
-    """The first `videos` set-A videos of `seed` under folder, generated when missing."""
+def ensure_videos(folder: Path, seed: int, videos: int, width: int = 640, height: int = 480,
+                  progress: bool = True) -> list[Path]:
+    """The first `videos` set-A videos of `seed` under folder, generated when missing (progress: the
+    generator's progress bar)."""
     names = [folder / f"simkitchen_A_s{seed}_{i:03d}" for i in range(videos)]
     if not all((n / "tracks.parquet").is_file() for n in names):
         from experiments.simkitchen.dataset import generate_dataset
 
-        generate_dataset(folder, videos=videos, seed=seed, object_set="A", width=width, height=height, workers=1)
+        generate_dataset(folder, videos=videos, seed=seed, object_set="A", width=width, height=height, workers=1,
+                         progress=progress)
     return names
 
 
