@@ -297,12 +297,41 @@ def test_m_step_rows_are_padded_to_buckets_without_changing_the_fit():
     np.testing.assert_allclose(objective[1], objective[0], rtol=1e-6)  # weight-0 rows add nothing
     run.clear_cache()  # the two direct calls above are not fit_group's: start its bookkeeping afresh
     shapes.clear()
-    for n in (200, 300, 400, 500, 600, 700, 800):  # many row counts: at most SOLVER_SHAPES compiled
+    assert densities.SOLVER_SHAPES == 4  # the row counts below: one bucket more than it keeps
+    for n in (200, 300, 400, 500, 600):  # many row counts: at most SOLVER_SHAPES compiled
         densities.fit_group(spec, g, start, rows[:n], weights[:n], densities.floors_for(rows[:n]))
         assert run._cache_size() <= densities.SOLVER_SHAPES
     before = run._cache_size()
-    densities.fit_group(spec, g, start, rows[:800], weights[:800], densities.floors_for(rows[:800]))
+    densities.fit_group(spec, g, start, rows[:600], weights[:600], densities.floors_for(rows[:600]))
     assert run._cache_size() == before  # a shape compiled already is reused, not dropped
+
+
+def test_separable_rows_keep_one_shape_while_em_weights_shift():
+    """A separable solve reads each configuration's rows with weight > 0 (densities._rows_per_config). Under
+    EM's soft weights responsibilities underflow to 0 at different rows from one iteration to the next; the
+    padded row count must not follow them from bucket to bucket (each new shape compiled the solver again:
+    9 compilations in a 10-iteration EM fit of KIND_SPECS[0], 5 with this, 89 -> 64 s), while one-hot
+    weights keep the short per-configuration rows of the largest configuration."""
+    from qsr_kinematics.learning import densities
+
+    rng = np.random.default_rng(0)
+    n, s = 4000, 3
+    x = rng.normal(size=(n, 2)).astype(np.float32)
+    shapes = set()
+    for alive in (0.55, 0.7, 0.9, 1.0):  # the share of rows whose weight has not underflowed to 0
+        w = rng.random((n, s)).astype(np.float32) * (rng.random((n, s)) < alive)
+        xs, ws = densities._rows_per_config(x, w)
+        shapes.add(xs.shape)
+        for c in range(s):  # each configuration's rows, in order, then weight-0 padding
+            sel = np.flatnonzero(w[:, c] > 0)
+            np.testing.assert_array_equal(ws[c, : len(sel)], w[sel, c])
+            np.testing.assert_array_equal(xs[c, : len(sel)], x[sel])
+            assert not ws[c, len(sel):].any()
+    assert shapes == {(s, densities._row_bucket(n), 2)}
+    one_hot = np.eye(s, dtype=np.float32)[rng.choice(s, size=n, p=[0.3, 0.3, 0.4])]
+    xs, _ = densities._rows_per_config(x, one_hot)
+    largest = int(one_hot.sum(0).max())
+    assert xs.shape == (s, densities._row_bucket(largest), 2) and largest < n / 2
 
 
 def _student_t_rows(scale=1.0):

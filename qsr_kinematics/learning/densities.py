@@ -297,9 +297,13 @@ def _rows_per_config(x: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray, np
     N' the largest such count (padded with weight-0 rows, which add nothing to a term). A separable solve
     then reads N' rows per configuration instead of N: with one-hot labels N' is the largest configuration's
     count (the perceived contact group: 75 configurations, N = 8,808); N' is padded to _row_bucket's size, as
-    _pad_rows pads N."""
+    _pad_rows pads N, and to N's own bucket once it is over half of N: EM's soft weights put most rows in
+    some configuration, and there N' moved from bucket to bucket as responsibilities underflowed to 0, each
+    new shape a new compilation of the solver (2.4-7.3 s each, most of a 10-iteration EM fit of 4,000 rows);
+    N's bucket stays the same all fit long, for at most twice the rows."""
     has = weights.T > 0
-    n = _row_bucket(max(int(has.sum(1).max()), 1))
+    most = max(int(has.sum(1).max()), 1)
+    n = _row_bucket(len(x) if 2 * most > len(x) else most)
     idx = np.zeros((len(has), n), np.int64)
     w = np.zeros((len(has), n), weights.dtype)
     for s, rows in enumerate(has):
