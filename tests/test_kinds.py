@@ -332,6 +332,11 @@ def test_separable_rows_keep_one_shape_while_em_weights_shift():
     xs, _ = densities._rows_per_config(x, one_hot)
     largest = int(one_hot.sum(0).max())
     assert xs.shape == (s, densities._row_bucket(largest), 2) and largest < n / 2
+    # an EM start fitted to the labelled subset pads as the M-steps pad all rows (fit_supervised as_start)
+    xs, ws = densities._rows_per_config(x[:300], one_hot[:300], min_rows=n)
+    assert xs.shape == (s, densities._row_bucket(n), 2) and not ws[:, 300:].any()
+    px, pw = densities._pad_rows(x[:300], one_hot[:300], min_rows=n)
+    assert px.shape == (densities._row_bucket(n), 2) and not pw[300:].any()
 
 
 def _student_t_rows(scale=1.0):

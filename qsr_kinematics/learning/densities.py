@@ -292,7 +292,7 @@ def _compiled_for(key, shape: tuple) -> None:
     shapes.append(shape)
 
 
-def _rows_per_config(x: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _rows_per_config(x: np.ndarray, weights: np.ndarray, min_rows: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """Each configuration's rows with weight > 0: x [S, N', d] and w [S, N'] from x [N, d] and weights [N, S],
     N' the largest such count (padded with weight-0 rows, which add nothing to a term). A separable solve
     then reads N' rows per configuration instead of N: with one-hot labels N' is the largest configuration's
@@ -300,10 +300,11 @@ def _rows_per_config(x: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray, np
     _pad_rows pads N, and to N's own bucket once it is over half of N: EM's soft weights put most rows in
     some configuration, and there N' moved from bucket to bucket as responsibilities underflowed to 0, each
     new shape a new compilation of the solver (2.4-7.3 s each, most of a 10-iteration EM fit of 4,000 rows);
-    N's bucket stays the same all fit long, for at most twice the rows."""
+    N's bucket stays the same all fit long, for at most twice the rows. min_rows > 0: padded to the bucket of
+    max(N, min_rows) whatever the weights (fit_group)."""
     has = weights.T > 0
     most = max(int(has.sum(1).max()), 1)
-    n = _row_bucket(len(x) if 2 * most > len(x) else most)
+    n = _row_bucket(max(len(x), min_rows) if min_rows or 2 * most > len(x) else most)
     idx = np.zeros((len(has), n), np.int64)
     w = np.zeros((len(has), n), weights.dtype)
     for s, rows in enumerate(has):
@@ -325,14 +326,15 @@ def _row_bucket(n: int) -> int:
     return -(-n // step) * step
 
 
-def _pad_rows(x: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _pad_rows(x: np.ndarray, weights: np.ndarray, min_rows: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """Rows x [N, d] and weights [N, S] padded with zero rows of weight 0 to a bucket of N (the next multiple
     of 2^(floor(log2 N) - 3): at most 12.5 % more rows). The objective is unchanged (weight-0 rows add 0),
     and the solver compiles once per bucket, not once per N: each compiled run holds memory maps, and a
     process fitting a new N every time (cross-validation folds) ran out of them after about 18 fits of
-    qsrnet-calculi-visibility (vm.max_map_count 65,530: LLVM "Cannot allocate memory")."""
+    qsrnet-calculi-visibility (vm.max_map_count 65,530: LLVM "Cannot allocate memory"). min_rows: padded to
+    the bucket of max(N, min_rows) (fit_group)."""
     n = len(x)
-    padded = _row_bucket(n)
+    padded = _row_bucket(max(n, min_rows))
     if padded == n:
         return x, weights
     return (np.concatenate([x, np.zeros((padded - n,) + x.shape[1:], x.dtype)]),
@@ -340,11 +342,13 @@ def _pad_rows(x: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray, np.ndarra
 
 
 def fit_group(spec, g: int, current, x: np.ndarray, weights: np.ndarray, floors: Floors, steps: int = 100,
-              prior: PriorOptions | None = None, hyper: GroupHyper | None = None):
+              prior: PriorOptions | None = None, hyper: GroupHyper | None = None, min_rows: int = 0):
     """The maximiser of the weighted log-posterior (module docstring) for group g from `current`:
     x [N, d], weights [N, S] (configurations in the spec's order); prior: the priors' strengths (defaults:
     PriorOptions()); hyper: their mu0 and var0 (EM's, from all the data; by default from the rows x).
-    Returns (params, gained: bool)."""
+    min_rows: the solver's rows padded as for at least this many (an EM start on a subset of the rows EM's
+    M-steps will see, so that both use one compiled solver; the objective is the same). Returns (params,
+    gained: bool)."""
     group = spec.observations[g]
     prior = PriorOptions() if prior is None else prior
     hyper = rows_hyper(x) if hyper is None else hyper
@@ -375,14 +379,14 @@ def fit_group(spec, g: int, current, x: np.ndarray, weights: np.ndarray, floors:
     key = (key, steps, prior)
     run = _solver(key, group, log_density)
     if separable(group):  # the solver takes the configurations flattened to one leading axis [S, ...]
-        x, weights = _rows_per_config(x, weights)
+        x, weights = _rows_per_config(x, weights, min_rows)
         _compiled_for(key, (x.shape, weights.shape))  # executables hold memory maps: a few buckets
         cfg = group_config_shape(spec, g)
         flat = functools.partial(jax.tree.map, lambda a: a.reshape((-1,) + a.shape[len(cfg):]))
         u, before, after = run(flat(u0), flat(current), floors, jnp.asarray(x), jnp.asarray(weights), hyper)
         u = jax.tree.map(lambda a: a.reshape(cfg + a.shape[1:]), u)
     else:
-        x, weights = _pad_rows(x, weights)
+        x, weights = _pad_rows(x, weights, min_rows)
         _compiled_for(key, (x.shape, weights.shape))
         u, before, after = run(u0, current, floors, jnp.asarray(x), jnp.asarray(weights), hyper)
     fitted = to_group(group, u, floors, current)

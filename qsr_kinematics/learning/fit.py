@@ -154,7 +154,7 @@ def initial_params(spec: ModelSpec, chunk: Chunk, init, seed: int = 0, scaling: 
         if _labels_present(chunk.labels):  # true labels, where present, override the pseudo-labels
             labels = np.where(chunk.labels >= 0, chunk.labels, labels)
     try:
-        params, _ = fit_supervised(fit_spec, labels, metrics, chunk.lengths)
+        params, _ = fit_supervised(fit_spec, labels, metrics, chunk.lengths, as_start=True)
     except QSRKError as exc:
         raise QSRKError(f"init {init!r}: {exc}") from exc
     return params

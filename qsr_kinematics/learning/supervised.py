@@ -103,8 +103,12 @@ def count_statistics(spec: ModelSpec, labels: np.ndarray, lengths: np.ndarray):
 
 
 def fit_supervised(spec: ModelSpec, labels: np.ndarray, metrics: np.ndarray, lengths: np.ndarray,
-                   options: SupervisedOptions | None = None):
+                   options: SupervisedOptions | None = None, as_start: bool = False):
     """Fit a spec to labelled data. labels [B, T, V] int (-1 unlabelled), metrics [B, T, M] (spec columns).
+    as_start: the start of a fit (EM, gradient, Bayes) on these data: the non-conjugate groups' solvers pad
+    their rows as EM's M-steps pad all of a group's observed rows, so that the start and the M-steps share
+    one compilation (a 10-iteration EM fit of tests/specs.KIND_SPECS[0] from its two starts, 10 % labels:
+    9 solver compilations, 76.9 s; 4 with it, 55.3 s).
 
     Returns (Params, info) where info holds the sample counts per CPT and group.
     """
@@ -144,7 +148,8 @@ def fit_supervised(spec: ModelSpec, labels: np.ndarray, metrics: np.ndarray, len
                             f"those labels: {with_labels})")
         gp, n = _gaussian_moments(spec, g, xs, ls, opt)
         if non_conjugate(group):  # Student-t, mixture, threshold: weighted ML from the moments' Gaussian
-            gp = _fit_non_conjugate(spec, g, gp, x, lab, valid & (lab >= 0).all(-1), prior)
+            observed = int((valid & ~np.isnan(x).all(-1)).sum()) if as_start else 0  # EM's rows of the group
+            gp = _fit_non_conjugate(spec, g, gp, x, lab, valid & (lab >= 0).all(-1), prior, observed)
         observations.append(gp)
         group_counts.append(n)
     info = {"initial_counts": init_counts, "transition_counts": trans_counts, "group_counts": group_counts}
@@ -152,7 +157,7 @@ def fit_supervised(spec: ModelSpec, labels: np.ndarray, metrics: np.ndarray, len
 
 
 def _fit_non_conjugate(spec: ModelSpec, g: int, gaussian: Gaussian, x: np.ndarray, lab: np.ndarray,
-                       labelled: np.ndarray, prior: PriorOptions):
+                       labelled: np.ndarray, prior: PriorOptions, min_rows: int = 0):
     """Group g of a non-Gaussian kind fitted to its labelled rows (any missingness): one-hot weights over the
     configurations, densities.initial_group then densities.fit_group under `prior` (the options' pseudo-count
     and dof prior; the mixture components' Gaussian prior at PriorOptions' defaults, with mu0 and var0 of
@@ -165,7 +170,7 @@ def _fit_non_conjugate(spec: ModelSpec, g: int, gaussian: Gaussian, x: np.ndarra
     weights[np.arange(len(xs)), flat] = 1.0
     floors = floors_for(xs)
     start = initial_group(spec, g, gaussian, xs, weights, floors)
-    fitted, _ = fit_group(spec, g, start, xs, weights, floors, prior=prior)
+    fitted, _ = fit_group(spec, g, start, xs, weights, floors, prior=prior, min_rows=min_rows)
     return fitted
 
 
