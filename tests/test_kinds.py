@@ -33,9 +33,13 @@ def test_every_inference_call_matches_the_dense_reference(index):
     rng = np.random.default_rng(index)
     labels = np.where(rng.random(x.shape[:2] + (3,)) < 0.3, rng.integers(0, 2, size=x.shape[:2] + (3,)),
                       -1).astype(np.int32)
+    labels[1] = -1  # one sequence unlabelled within the clamped program
     engine = engine_for(spec)
     states, init, trans = ref.dense_model(spec, params)
-    for lab in (None, labels):
+    # labels=None compiles every call a second time (no clamping potentials, the same emissions for every
+    # kind, 20 s a spec on a slow host): run on the first spec only; tests/test_inference_reference.py runs it
+    # on the Gaussian specs
+    for lab in (None, labels) if index == 0 else (labels,):
         loglik = np.asarray(engine.log_likelihood(params, x, lengths, labels=lab))
         filt = np.asarray(engine.filter_joint(params, x, lengths, labels=lab).marginals)
         smooth = np.asarray(engine.smooth_joint(params, x, lengths, labels=lab).marginals)
@@ -264,9 +268,11 @@ def test_outlier_option_round_trips_and_older_model_files_load(tmp_path):
         assert float(loaded.params.observations[g].outlier_scale) == 1.0
 
 
-def test_m_step_rows_are_padded_to_buckets_without_changing_the_fit():
+def test_m_step_rows_are_padded_to_buckets_without_changing_the_fit(monkeypatch):
     """fit_group pads rows with weight-0 rows to a bucket of N (densities._pad_rows), so that fits on many
-    row counts compile a few solvers, not one per N; the objective, hence the fit, is the same as unpadded."""
+    row counts compile a few solvers, not one per N; the objective, hence the fit, is the same as unpadded.
+    The cap on compiled shapes is checked at 2 instead of SOLVER_SHAPES (4): each shape is a compilation of
+    the L-BFGS run, about 15 s on a slow CI host."""
     from qsr_kinematics.learning import densities
     from qsr_kinematics.spec import qsrnet
 
@@ -297,12 +303,12 @@ def test_m_step_rows_are_padded_to_buckets_without_changing_the_fit():
     np.testing.assert_allclose(objective[1], objective[0], rtol=1e-6)  # weight-0 rows add nothing
     run.clear_cache()  # the two direct calls above are not fit_group's: start its bookkeeping afresh
     shapes.clear()
-    assert densities.SOLVER_SHAPES == 4  # the row counts below: one bucket more than it keeps
-    for n in (200, 300, 400, 500, 600):  # many row counts: at most SOLVER_SHAPES compiled
+    monkeypatch.setattr(densities, "SOLVER_SHAPES", 2)
+    for n in (200, 300, 400):  # three buckets (208, 320, 416 rows), one more than it keeps: at most 2 compiled
         densities.fit_group(spec, g, start, rows[:n], weights[:n], densities.floors_for(rows[:n]))
-        assert run._cache_size() <= densities.SOLVER_SHAPES
+        assert 1 <= run._cache_size() <= 2 and len(shapes) == run._cache_size()
     before = run._cache_size()
-    densities.fit_group(spec, g, start, rows[:600], weights[:600], densities.floors_for(rows[:600]))
+    densities.fit_group(spec, g, start, rows[:400], weights[:400], densities.floors_for(rows[:400]))
     assert run._cache_size() == before  # a shape compiled already is reused, not dropped
 
 
