@@ -36,7 +36,7 @@ def test_marginals_are_distributions(seed):
 
 
 @SETTINGS
-@given(seed=st.integers(0, 10_000), pad=st.integers(1, 6))
+@given(seed=st.integers(0, 10_000), pad=st.sampled_from([1, 5]))  # each padded length compiles 3 programs
 def test_padded_steps_change_nothing(seed, pad):
     params, x = data(seed, b=2, t=6)
     engine = engine_for(SPEC)
