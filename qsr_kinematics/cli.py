@@ -117,7 +117,10 @@ def _cmd_fit(args) -> int:
         fitted = ", ".join(f"{value}: {m.info['sequences']} tracks, {m.info['steps']} steps"
                            for value, m in model_set.models.items())
         print(f"fitted {spec.name} ({spec.num_states} joint states, {args.method}) per {args.by}, "
-              f"{len(model_set.models)} models ({fitted}) -> {args.out}")
+              f"{model_set.count_text()} ({fitted}) -> {args.out}")
+        if len(model_set.models) == 1:
+            print(f"note: column {args.by!r} has one value in {args.tracks}: the set holds one model, the same "
+                  f"as a fit without --by", file=sys.stderr)
         return 0
     model = fit(spec, args.tracks, source=args.tracks, method=args.method, **kwargs)
     writer = not joined or args.process_id == 0  # every process holds the same parameters; process 0 writes
@@ -270,7 +273,7 @@ def _cmd_sample(args) -> int:
     write_tracks(df, args.out)
     from .model_set import ModelSet
 
-    per = f" from each of {len(model.models)} models ({model.by} {', '.join(model.models)})" \
+    per = f" from each of {model.count_text()} ({model.by} {', '.join(model.models)})" \
         if isinstance(model, ModelSet) else ""
     print(f"sampled {args.sequences} sequences x {args.steps} steps{per} -> {args.out}")
     return 0

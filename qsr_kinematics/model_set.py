@@ -59,6 +59,11 @@ class ModelSet:
         """The members' common spec."""
         return next(iter(self.models.values())).spec
 
+    def count_text(self) -> str:
+        """'1 model' or 'N models' (for messages)."""
+        n = len(self.models)
+        return f"{n} model" if n == 1 else f"{n} models"
+
 
 def split_by(tracks: pd.DataFrame, by: str, source: str = "tracks") -> dict:
     """{value (as text): rows of `tracks` with that value of column `by`}, in order of first appearance.
@@ -122,7 +127,7 @@ def apply_by(model_set: ModelSet, tracks: pd.DataFrame, run, source: str = "trac
 def describe_set(model_set: ModelSet, describe) -> str:
     """A set's summary: one line for the set, then for each value a "[column = value]" line and describe(member)."""
     lines = [f"model set: one {model_set.spec.name} model per value of column {model_set.by!r} "
-             f"({len(model_set.models)} models: {', '.join(model_set.models)})"]
+             f"({model_set.count_text()}: {', '.join(model_set.models)})"]
     for value, model in model_set.models.items():
         lines.append(f"\n[{model_set.by} = {value}]")
         lines.append(describe(model))

@@ -15,7 +15,7 @@ from qsr_kinematics.errors import QSRKError
 from qsr_kinematics.inference import OnlineFilter, OnlineFilterSet
 from qsr_kinematics.learning import fit
 from qsr_kinematics.model_io import Model, load_model, save_model
-from qsr_kinematics.model_set import ModelSet, fit_by, split_by
+from qsr_kinematics.model_set import ModelSet, describe_set, fit_by, split_by
 from qsr_kinematics.pipeline import predict, sample_tracks
 from qsr_kinematics.sampling import random_params
 from qsr_kinematics.spec import independent_hmms, qsrnet
@@ -206,6 +206,15 @@ def test_every_command_that_takes_a_model_takes_a_set(table, tmp_path, capsys):
     err = capsys.readouterr().err
     assert "no such column" in err and len(err.strip().splitlines()) == 1
     assert not (tmp_path / "none.npz").exists()
+    # a column with one value: a set of one model, said so (it is a plain fit under another name)
+    hands = tmp_path / "hands.csv"
+    table[table.subject == "hand"].to_csv(hands, index=False)
+    assert main(["fit", "--spec", "qsrnet", "--tracks", str(hands), "--by", "subject", "--out",
+                 str(tmp_path / "one.npz")]) == 0
+    out, err = capsys.readouterr()
+    assert "per subject, 1 model (hand: 8 tracks" in out
+    assert "column 'subject' has one value" in err
+    assert "(1 model: hand)" in describe_set(load_model(tmp_path / "one.npz"), lambda m: "")
 
 
 def test_em_per_value_from_the_cli_and_refusals(table, tmp_path, capsys):
