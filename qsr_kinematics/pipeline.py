@@ -17,7 +17,14 @@ from .baseline import baseline_labels, thresholds_spec
 from .calculi import QDC_LABELS, QTC27, RCC5, Thresholds
 from .errors import QSRKError
 from .spec import ModelSpec
-from .tracks import KEY_COLUMNS, ROW_COLUMNS, TrackBatch, tracks_to_batch, validate_tracks
+from .tracks import (
+    KEY_COLUMNS,
+    ROW_COLUMNS,
+    TrackBatch,
+    check_observed_columns,
+    tracks_to_batch,
+    validate_tracks,
+)
 
 if TYPE_CHECKING:
     from .model_io import Model
@@ -117,10 +124,7 @@ def observed_batch(spec: ModelSpec, tracks: pd.DataFrame, source: str = "tracks"
     observed = [(v, var) for v, var in enumerate(spec.variables) if var.observed]
     if not observed:
         return tracks_to_batch(tracks, spec.metric_columns, {}, source), None
-    for _, var in observed:
-        if var.label_column not in tracks.columns:
-            raise QSRKError(f"{source}: missing column {var.label_column!r} of the observed variable {var.name} "
-                            f"(values {list(var.labels)})")
+    check_observed_columns(spec, tracks.columns, source)
     batch = tracks_to_batch(tracks, spec.metric_columns, {var.label_column: var.labels for _, var in observed},
                             source)
     valid = batch.rows >= 0

@@ -250,6 +250,16 @@ def _label_strings(column: pd.Series) -> np.ndarray:
     return column.astype(object).where(column.notna(), "").astype(str).to_numpy(dtype=object)
 
 
+def check_observed_columns(spec, columns, source: str = "tracks") -> None:
+    """An observed variable (spec.Variable.observed) is data, read from its label column on every row: the
+    column must be in the table, for fitting as for inference (absent, a fit would see the variable as
+    never labelled and fail later on a group with no complete rows, or treat it as hidden)."""
+    for var in spec.variables:
+        if var.observed and var.label_column not in columns:
+            raise QSRKError(f"{source}: missing column {var.label_column!r} of the observed variable {var.name} "
+                            f"(values {list(var.labels)}; the spec reads it as data on every row)")
+
+
 def tracks_to_batch(
     df: pd.DataFrame,
     metric_columns: Sequence[str] = METRICS,

@@ -456,3 +456,12 @@ def test_a_visibility_preset_filters_the_perceived_table_as_written(handmade_vid
     assert len(out) == 16 and (out["rcc"].astype(str) != "").all()
     assert main(["filter", "--model", str(model), "--tracks", str(plain), "--out", str(tmp_path / "x.csv")]) == 2
     assert "visibility" in capsys.readouterr().err  # without the column the preset says what it misses
+    # so does a fit, CSV or streamed Parquet, before any work (it failed later, on the contact group's
+    # "0 complete labelled rows", and a parquet EM would have treated V as hidden)
+    pd.read_csv(plain).to_parquet(tmp_path / "plain.parquet", index=False)
+    for tracks, method in ((plain, "supervised"), (tmp_path / "plain.parquet", "em")):
+        out = tmp_path / f"refused_{method}.npz"
+        assert main(["fit", "--spec", "qsrnet-calculi-visibility", "--tracks", str(tracks), "--method", method,
+                     "--out", str(out)]) == 2
+        err = capsys.readouterr().err
+        assert f"{tracks}: missing column 'visibility' of the observed variable V" in err and not out.exists()

@@ -41,7 +41,7 @@ from ..model_io import Model, validate_model
 from ..params import Params, cov_shape, full_covariance, group_config_shape, validate_params
 from ..sampling import random_params
 from ..spec import ModelSpec
-from ..tracks import TrackBatch, tracks_to_batch
+from ..tracks import TrackBatch, check_observed_columns, tracks_to_batch
 from .em import RESCALE_ADVICE, Chunk, EMOptions, array_source, fit_em, prepare_source
 from .kmeans import kmeans_pseudo_labels
 from .priors import PriorOptions
@@ -78,6 +78,7 @@ def as_source(spec: ModelSpec, data, batch_size: int = 256, source_name: str = "
 
             return parquet_source(spec, p, batch_size), None
     if isinstance(data, pd.DataFrame):
+        check_observed_columns(spec, data.columns, source_name)
         data = tracks_to_batch(data, spec.metric_columns, spec.label_sets, source_name)
     if isinstance(data, TrackBatch):
         present = _labels_present(data.labels)

@@ -16,7 +16,7 @@ import pandas as pd
 
 from ..errors import QSRKError
 from ..spec import ModelSpec
-from ..tracks import KEY_COLUMNS, ROW_COLUMNS, tracks_to_batch
+from ..tracks import KEY_COLUMNS, ROW_COLUMNS, check_observed_columns, tracks_to_batch
 from .em import Chunk
 
 TIME_MULTIPLE = 16  # chunks are padded in time to a multiple of this, to bound recompilation
@@ -102,6 +102,8 @@ def parquet_source(spec: ModelSpec, path: str | os.PathLike, tracks_per_chunk: i
         names = set(pq.ParquetFile(path).schema_arrow.names) if path.exists() else set()
     except Exception as exc:
         raise QSRKError(f"{path}: not a Parquet file ({exc})") from exc
+    if path.exists():
+        check_observed_columns(spec, names, str(path))
     label_sets = spec.label_sets if use_labels else {}
     present = {c: labels for c, labels in label_sets.items() if c in names}
     columns = [*ROW_COLUMNS, *spec.metric_columns, *present]
