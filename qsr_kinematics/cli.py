@@ -231,7 +231,13 @@ def _cmd_evaluate(args) -> int:
 def _cmd_smooth_rates(args) -> int:
     from .outputs import Output, check_outputs
 
-    check_outputs([Output("--out", args.out, "table")], {"IN": args.tracks})
+    # IN, or --tracks as every other command that reads a track table names it
+    if (args.tracks is None) == (args.tracks_in is None):
+        raise QSRKError("smooth-rates: expected the input table once, as IN or as --tracks, got "
+                        + ("neither" if args.tracks is None else f"both ({args.tracks_in!r} and {args.tracks!r})"))
+    given = "--tracks" if args.tracks is not None else "IN"
+    args.tracks = args.tracks if args.tracks is not None else args.tracks_in
+    check_outputs([Output("--out", args.out, "table")], {given: args.tracks})
     from .tracks import read_tracks, write_tracks
     from .transforms import smooth_rates
 
@@ -402,7 +408,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = tsub.add_parser("smooth-rates", help="causally smooth rate columns per track (online-safe)",
                         description="Smooth rate columns along each (sequence, subject, object) track using only "
                                     "past and present steps (docs/tracks.md).")
-    p.add_argument("tracks", metavar="IN", help="track table (.csv or .parquet)")
+    p.add_argument("tracks_in", metavar="IN", nargs="?", help="track table (.csv or .parquet)")
+    p.add_argument("--tracks", help="the same as IN (the name the other commands give their track table)")
     p.add_argument("--out", required=True, help="output table (.csv or .parquet)")
     p.add_argument("--window", type=int, required=True, help="steps in the causal window (the current one included)")
     p.add_argument("--method", choices=["average", "savgol"], default="average",

@@ -95,6 +95,16 @@ def test_cli_smooth_rates(tmp_path, capsys):
                  "--window", "3"])
     err = capsys.readouterr().err
     assert code == 2 and "which is the input IN" in err and (tmp_path / "in.csv").read_bytes() == before
+    # --tracks, as the other commands name their table, is the same input; given twice or not at all, refused
+    code = main(["tracks", "smooth-rates", "--tracks", str(tmp_path / "in.csv"), "--out", str(tmp_path / "b.parquet"),
+                 "--window", "3", "--method", "savgol", "--order", "1"])
+    assert code == 0, capsys.readouterr().err
+    pd.testing.assert_frame_equal(pd.read_parquet(tmp_path / "b.parquet"), got)
+    for argv in (["--tracks", str(tmp_path / "in.csv"), str(tmp_path / "in.csv")], []):
+        capsys.readouterr()
+        assert main(["tracks", "smooth-rates", *argv, "--out", str(tmp_path / "c.csv"), "--window", "3"]) == 2
+        assert "expected the input table once, as IN or as --tracks" in capsys.readouterr().err
+        assert not (tmp_path / "c.csv").exists()
 
 
 def test_savgol_batches_give_the_same_answer(monkeypatch):
