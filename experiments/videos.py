@@ -10,14 +10,7 @@ durations sit side by side and are never mistaken for each other.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
-
-from qsr_kinematics.errors import QSRKError
-
-# The dataset.json fields that must agree with the request for a rendered set to be reused.
-RENDER_FIELDS = ("object_set", "seed", "fps", "width", "height", "duration", "cameras", "depth_noise")
-DEFAULTS = {"cameras": 1, "depth_noise": 1.0}  # of sets rendered before these fields existed
 
 
 def set_folder_name(object_set: str, seed: int, duration: float, fps: float, width: int, height: int,
@@ -32,21 +25,6 @@ def set_folder_name(object_set: str, seed: int, duration: float, fps: float, wid
     return name
 
 
-def _reusable(folder: Path, wanted: dict, videos: int) -> bool:
-    """Whether folder holds a finished rendering (dataset.json is written last) of at least `videos` videos with
-    these parameters; QSRKError when it holds a rendering with other parameters (never written over)."""
-    summary_path = folder / "dataset.json"
-    if not summary_path.is_file():
-        return False
-    summary = json.loads(summary_path.read_text())
-    for field in RENDER_FIELDS:
-        found = summary.get(field, DEFAULTS.get(field))
-        if found != wanted[field]:
-            raise QSRKError(f"{summary_path}: {field}: expected {wanted[field]!r} for this video set, got "
-                            f"{found!r}; remove the folder or choose another data folder")
-    return int(summary.get("videos", 0)) >= videos
-
-
 def ensure_videos(root, object_set: str, videos: int, seed: int = 0, duration: float = 30.0, fps: float = 4.0,
                   width: int = 640, height: int = 480, cameras: int = 1, depth_noise: float = 1.0,
                   progress: bool = True, workers: int | None = None) -> list[Path]:
@@ -54,13 +32,13 @@ def ensure_videos(root, object_set: str, videos: int, seed: int = 0, duration: f
     by `experiments.simkitchen.generate_dataset` unless a finished rendering of at least that many videos with
     these parameters is there. Video i does not depend on how many are rendered (its own seed sequence), so a
     larger set extends a smaller one. workers: rendering processes (None = all cores)."""
-    from experiments.simkitchen.dataset import check_params, generate_dataset, video_name
+    from experiments.simkitchen.dataset import check_params, generate_dataset, rendered_videos, video_name
 
     check_params(videos, seed, object_set, fps, width, height, duration, cameras, depth_noise)
     folder = Path(root) / set_folder_name(object_set, seed, duration, fps, width, height, cameras, depth_noise)
     wanted = {"object_set": object_set, "seed": seed, "fps": float(fps), "width": width, "height": height,
               "duration": float(duration), "cameras": cameras, "depth_noise": float(depth_noise)}
-    if not _reusable(folder, wanted, videos):
+    if rendered_videos(folder, wanted) < videos:  # QSRKError for a folder of other parameters
         generate_dataset(folder, videos=videos, seed=seed, object_set=object_set, fps=fps, width=width,
                          height=height, duration=duration, cameras=cameras, depth_noise=depth_noise,
                          progress=progress, workers=workers)

@@ -332,6 +332,42 @@ def test_cli_simulate(tmp_path, capsys):
     assert cli.main(["simulate", "--out", str(tmp_path / "q"), "--fps", "-1"]) == 2
 
 
+
+def test_simulate_never_writes_over_another_data_set_or_other_files(tmp_path, capsys):
+    """qsrk simulate into a folder that holds a data set of other parameters (it rewrote dataset.json and the
+    root tracks.parquet for its own videos and left the others stale: two data sets mixed) or other files is
+    refused before any work; a folder of the same parameters is regenerated (video i is the same whatever the
+    count), and so is an interrupted rendering (video folders, no dataset.json)."""
+    small = dict(videos=1, seed=2, object_set="A", fps=2.0, width=32, height=24, duration=2.0, progress=False,
+                 workers=1)
+    first = D.generate_dataset(tmp_path / "ds", **small)
+    truth = (tmp_path / "ds" / "tracks.parquet").read_bytes()
+    summary = (tmp_path / "ds" / "dataset.json").read_text()
+    argv = ["simulate", "--out", str(tmp_path / "ds"), "--videos", "1", "--seed", "2", "--fps", "2", "--width",
+            "48", "--height", "24", "--duration", "2", "--no-progress", "--workers", "1"]
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err
+    assert "dataset.json: width: expected 48 for this video set, got 32" in err
+    assert (tmp_path / "ds" / "tracks.parquet").read_bytes() == truth
+    assert (tmp_path / "ds" / "dataset.json").read_text() == summary
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "notes.txt").write_text("keep")
+    with pytest.raises(QSRKError, match="expected a new or empty folder .* which holds notes.txt"):
+        D.generate_dataset(tmp_path / "mine", **small)
+    assert sorted(p.name for p in (tmp_path / "mine").iterdir()) == ["notes.txt"]
+    with pytest.raises(QSRKError, match="expected a folder, got the file"):
+        D.generate_dataset(tmp_path / "mine" / "notes.txt", **small)
+    again = D.generate_dataset(tmp_path / "ds", **{**small, "videos": 2})  # the same rendering, extended
+    assert again["names"][0] == first["names"][0]
+    pd.testing.assert_frame_equal(read_tracks(tmp_path / "ds" / first["names"][0] / "tracks.parquet"),
+                                  read_tracks(tmp_path / "ds" / "tracks.parquet").query(
+                                      f"sequence == '{first['names'][0]}'").reset_index(drop=True))
+    (tmp_path / "ds" / "dataset.json").unlink()  # an interrupted rendering: dataset.json is written last
+    assert D.rendered_videos(tmp_path / "ds", {**{k: small[k] for k in ("object_set", "seed", "width", "height")},
+                                               "fps": 2.0, "duration": 2.0, "cameras": 1, "depth_noise": 1.0}) == 0
+    D.generate_dataset(tmp_path / "ds", **small)
+    assert json.loads((tmp_path / "ds" / "dataset.json").read_text())["videos"] == 1
+
 # --- a second camera and the depth-noise factor (issue #10's sweeps) -----------------------------------------
 def test_a_second_camera_leaves_the_first_as_it_was_and_perception_stitches_both(tmp_path):
     import json

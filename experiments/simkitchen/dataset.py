@@ -23,6 +23,7 @@ import json
 import math
 import multiprocessing as mp
 import os
+import re
 import time
 from pathlib import Path
 
@@ -72,6 +73,41 @@ def check_params(videos=20, seed=0, object_set="A", fps=4.0, width=640, height=4
 
 def video_name(object_set: str, seed: int, index: int) -> str:
     return f"simkitchen_{object_set}_s{seed}_{index:03d}"
+
+
+# The dataset.json fields that fix a rendering (the video count aside: video i does not depend on it), and the
+# values of those added later, for sets rendered before they existed.
+RENDER_FIELDS = ("object_set", "seed", "fps", "width", "height", "duration", "cameras", "depth_noise")
+RENDER_DEFAULTS = {"cameras": 1, "depth_noise": 1.0}
+
+
+def rendered_videos(out_dir, wanted: dict) -> int:
+    """How many videos a finished rendering with the parameters `wanted` (RENDER_FIELDS) holds in out_dir: 0 for
+    a missing or empty folder, or one holding only this set's video folders and tracks.parquet (an interrupted
+    rendering: dataset.json is written last). QSRKError for a folder that holds a rendering with other
+    parameters, or other files: generating there would mix two data sets or write over the user's files."""
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise QSRKError(f"out_dir: expected a folder, got the file {str(out)!r}")
+    summary_path = out / "dataset.json"
+    if summary_path.is_file():
+        summary = json.loads(summary_path.read_text())
+        for name in RENDER_FIELDS:
+            found = summary.get(name, RENDER_DEFAULTS.get(name))
+            if found != wanted[name]:
+                raise QSRKError(f"{summary_path}: {name}: expected {wanted[name]!r} for this video set, got "
+                                f"{found!r} (a SimKitchen data set of other parameters; writing it would mix two "
+                                "data sets); remove the folder or choose another one")
+        return int(summary.get("videos", 0))
+    if out.is_dir():
+        pattern = re.compile(rf"simkitchen_{re.escape(wanted['object_set'])}_s{wanted['seed']}_\d{{3}}")
+        foreign = sorted(p.name for p in out.iterdir() if p.name != "tracks.parquet"
+                         and not (p.is_dir() and pattern.fullmatch(p.name)))
+        if foreign:
+            shown = ", ".join(foreign[:3]) + (f" and {len(foreign) - 3} more" if len(foreign) > 3 else "")
+            raise QSRKError(f"out_dir: expected a new or empty folder (or one SimKitchen data set of these "
+                            f"parameters), got {str(out)!r}, which holds {shown}; choose another folder")
+    return 0
 
 
 def video_rngs(seed: int, index: int) -> tuple[np.random.Generator, np.random.Generator]:
@@ -228,11 +264,16 @@ def generate_dataset(out_dir, videos: int = 20, seed: int = 0, object_set: str =
                      width: int = 640, height: int = 480, duration: float = 30.0, cameras: int = 1,
                      depth_noise: float = 1.0, progress: bool = True, workers: int | None = None) -> dict:
     """Generate `videos` videos into out_dir (see the module docstring) and return a summary dict:
-    out_dir, names, frames, rows, seconds, tracks (path), and the parameters.
+    out_dir, names, frames, rows, seconds, tracks (path), and the parameters. out_dir: a new or empty folder,
+    or one holding a data set of the same rendering parameters (regenerated: video i is the same whatever the
+    count); anything else is refused (rendered_videos).
 
     workers: processes (None = min(cpu count, videos)); the output does not depend on it."""
     check_params(videos, seed, object_set, fps, width, height, duration, cameras, depth_noise)
     out = Path(out_dir)
+    wanted = {"object_set": object_set, "seed": seed, "fps": float(fps), "width": width, "height": height,
+              "duration": float(duration), "cameras": cameras, "depth_noise": float(depth_noise)}
+    rendered_videos(out, wanted)  # refuses a folder of other files or of another rendering, before any work
     out.mkdir(parents=True, exist_ok=True)
     n_frames = int(round(duration * fps))
     workers = min(os.cpu_count() or 1, videos) if workers is None else int(workers)
