@@ -219,3 +219,25 @@ def test_a_configuration_without_rows_or_back_off_is_named():
     none[..., 2] = -1
     with pytest.raises(QSRKError, match=r"labels \['rcc', 'qdc'\] of \['R', 'D'\].*with all those labels: 0"):
         fit(spec, (x, lengths, none))
+
+
+@pytest.mark.parametrize("method", ["supervised", "em"])
+def test_a_users_arrays_are_checked_before_any_fitting(method):
+    """fit(spec, (metrics, lengths, labels)) from a user's arrays: lengths past T, inf metrics and labels out of
+    range are refused by name, as the inference calls refuse them (the supervised counts used to raise an
+    IndexError for a label out of range, call a column of inf 'all NaN' and accept lengths past T)."""
+    spec = small_dbn("full")
+    params = random_params(spec, 0)
+    labels, x, _ = sample(spec, params, 3, 10, seed=1)
+    lengths = np.full(3, 10)
+    kw = {} if method == "supervised" else {"max_iters": 1, "progress": False}
+    inf = x.copy()
+    inf[..., 0] = np.inf
+    too_high = labels.copy()
+    too_high[0, 0, 0] = 7
+    for data, message in (((x, np.array([10, 11, 5]), labels), r"lengths: expected \[3\] integers in 1..10"),
+                          ((inf, lengths, labels), "metrics: contains inf"),
+                          ((x, lengths, too_high), "labels: variable R takes indices -1..2, got 7")):
+        with pytest.raises(QSRKError, match=message):
+            fit(spec, data, method=method, **kw)
+    assert fit(spec, (x, lengths, labels), method=method, **kw).spec == spec  # the same arrays, valid

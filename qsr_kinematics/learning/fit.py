@@ -37,6 +37,7 @@ import pandas as pd
 
 from ..baseline import baseline_labels
 from ..errors import QSRKError
+from ..inference import check_inputs, engine_for
 from ..model_io import Model, validate_model
 from ..params import Params, cov_shape, full_covariance, group_config_shape, validate_params
 from ..sampling import random_params
@@ -95,6 +96,10 @@ def as_source(spec: ModelSpec, data, batch_size: int = 256, source_name: str = "
     if chunk.labels is not None and np.asarray(chunk.labels).shape[-1] != len(spec.variables):
         raise QSRKError(f"labels: expected one column per variable ({len(spec.variables)}), got "
                         f"{np.asarray(chunk.labels).shape[-1]}")
+    if not isinstance(data, TrackBatch):  # a user's arrays: the inference calls' checks, before any fitting
+        # (lengths past T, inf metrics and labels out of range reached the supervised counts unchecked: an
+        # IndexError, or "column is all NaN" for a column of inf)
+        check_inputs(engine_for(spec), chunk.metrics, chunk.lengths, chunk.labels)
     return array_source(chunk.metrics, chunk.lengths, chunk.labels, batch_size), chunk
 
 
