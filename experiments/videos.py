@@ -32,12 +32,17 @@ def ensure_videos(root, object_set: str, videos: int, seed: int = 0, duration: f
     by `experiments.simkitchen.generate_dataset` unless a finished rendering of at least that many videos with
     these parameters is there. Video i does not depend on how many are rendered (its own seed sequence), so a
     larger set extends a smaller one. workers: rendering processes (None = all cores)."""
-    from experiments.simkitchen.dataset import check_params, generate_dataset, rendered_videos, video_name
+    from experiments.simkitchen.dataset import (
+        check_params,
+        generate_dataset,
+        render_params,
+        rendered_videos,
+        video_name,
+    )
 
     check_params(videos, seed, object_set, fps, width, height, duration, cameras, depth_noise)
     folder = Path(root) / set_folder_name(object_set, seed, duration, fps, width, height, cameras, depth_noise)
-    wanted = {"object_set": object_set, "seed": seed, "fps": float(fps), "width": width, "height": height,
-              "duration": float(duration), "cameras": cameras, "depth_noise": float(depth_noise)}
+    wanted = render_params(object_set, seed, fps, width, height, duration, cameras, depth_noise)
     if rendered_videos(folder, wanted) < videos:  # QSRKError for a folder of other parameters
         generate_dataset(folder, videos=videos, seed=seed, object_set=object_set, fps=fps, width=width,
                          height=height, duration=duration, cameras=cameras, depth_noise=depth_noise,

@@ -363,8 +363,7 @@ def test_simulate_never_writes_over_another_data_set_or_other_files(tmp_path, ca
                                   read_tracks(tmp_path / "ds" / "tracks.parquet").query(
                                       f"sequence == '{first['names'][0]}'").reset_index(drop=True))
     (tmp_path / "ds" / "dataset.json").unlink()  # an interrupted rendering: dataset.json is written last
-    assert D.rendered_videos(tmp_path / "ds", {**{k: small[k] for k in ("object_set", "seed", "width", "height")},
-                                               "fps": 2.0, "duration": 2.0, "cameras": 1, "depth_noise": 1.0}) == 0
+    assert D.rendered_videos(tmp_path / "ds", D.render_params("A", 2, 2.0, 32, 24, 2.0)) == 0
     D.generate_dataset(tmp_path / "ds", **small)
     assert json.loads((tmp_path / "ds" / "dataset.json").read_text())["videos"] == 1
 

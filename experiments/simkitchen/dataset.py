@@ -81,6 +81,13 @@ RENDER_FIELDS = ("object_set", "seed", "fps", "width", "height", "duration", "ca
 RENDER_DEFAULTS = {"cameras": 1, "depth_noise": 1.0}
 
 
+def render_params(object_set: str, seed: int, fps: float, width: int, height: int, duration: float,
+                  cameras: int = 1, depth_noise: float = 1.0) -> dict:
+    """The RENDER_FIELDS of a request, as dataset.json records them (rendered_videos compares the two)."""
+    return {"object_set": object_set, "seed": seed, "fps": float(fps), "width": width, "height": height,
+            "duration": float(duration), "cameras": cameras, "depth_noise": float(depth_noise)}
+
+
 def rendered_videos(out_dir, wanted: dict) -> int:
     """How many videos a finished rendering with the parameters `wanted` (RENDER_FIELDS) holds in out_dir: 0 for
     a missing or empty folder, or one holding only this set's video folders and tracks.parquet (an interrupted
@@ -271,8 +278,7 @@ def generate_dataset(out_dir, videos: int = 20, seed: int = 0, object_set: str =
     workers: processes (None = min(cpu count, videos)); the output does not depend on it."""
     check_params(videos, seed, object_set, fps, width, height, duration, cameras, depth_noise)
     out = Path(out_dir)
-    wanted = {"object_set": object_set, "seed": seed, "fps": float(fps), "width": width, "height": height,
-              "duration": float(duration), "cameras": cameras, "depth_noise": float(depth_noise)}
+    wanted = render_params(object_set, seed, fps, width, height, duration, cameras, depth_noise)
     rendered_videos(out, wanted)  # refuses a folder of other files or of another rendering, before any work
     out.mkdir(parents=True, exist_ok=True)
     n_frames = int(round(duration * fps))
