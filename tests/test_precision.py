@@ -48,6 +48,7 @@ def test_every_compiled_matrix_product_is_full_float32(tmp_path):
     env = dict(os.environ, JAX_DUMP_IR_TO=str(dump), JAX_DUMP_IR_MODES="stablehlo", JAX_PLATFORMS="cpu",
                PYTHONPATH=os.pathsep.join([str(Path(__file__).parent), os.environ.get("PYTHONPATH", "")]))
     env.pop("JAX_COMPILATION_CACHE_DIR", None)
+    env["JAX_DISABLE_MOST_OPTIMIZATIONS"] = "1"
     run = subprocess.run([sys.executable, "-c", SCRIPT], env=env, capture_output=True, text=True, timeout=600)
     assert run.returncode == 0 and "ran" in run.stdout, run.stderr[-3000:]
     modules = sorted(dump.glob("*.mlir"))
