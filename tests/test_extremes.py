@@ -8,7 +8,7 @@ zeros, clamps onto such a state, long recordings with missing metrics, and renor
 import numpy as np
 import pytest
 import reference as ref
-from specs import ALL_SMALL
+from specs import ALL_SMALL, small_dbn
 
 from qsr_kinematics.inference import OnlineFilter, engine_for, filter, log_likelihood, smooth, viterbi
 from qsr_kinematics.model_io import Model
@@ -130,6 +130,40 @@ def test_online_filter_takes_its_log_space_step_and_stays_exact():
         np.testing.assert_allclose(out.marginals["A"][0], alpha[t], atol=1e-5)
     np.testing.assert_allclose(total, lik, rtol=1e-5)
     assert any(used) and not all(used)  # log space only where the linear step could lose mass
+
+
+def test_an_outlier_metric_keeps_the_log_space_pass_exact():
+    """One glitch of 1e4 in a unit-scale metric (|log p(m | z)| ~ 1e9) sends the call to the log-space pass;
+    there the float32 sum log prior + e_t kept nothing of the prior's differences (ULP(1e9) = 64): filtered
+    marginals summed to 3, the smoother's backward messages and Viterbi's comparisons lost the same bits.
+    Every pass now takes e_t's maximum out first. Against a float64 recursion over the engine's own float32
+    emissions (what float32 can represent of a 1e9-nat step), the clean sequence beside it too."""
+    spec = small_dbn("full", zeros=True)
+    params = random_params(spec, 1)
+    engine = engine_for(spec)
+    _, x, _ = sample(spec, params, 2, 8, seed=2)
+    x[0, 4, 1] = 1e4
+    le = np.asarray(engine.emission_log_likelihoods(params, x), np.float64)
+    states, init, trans = ref.dense_model(spec, params)
+    filt = filter(engine, params, x, joint=True)
+    sm = smooth(engine, params, x, joint=True)
+    vit = viterbi(engine, params, x)
+    assert bool(filt.log_space) and bool(sm.log_space)
+    online = OnlineFilter(Model(spec, params), num_pairs=2)
+    steps = [online.step(x[:, t]) for t in range(x.shape[1])]
+    assert steps[4].log_space
+    r_of_state = np.array([z[0] for z in states])
+    for b in range(2):
+        lik, alpha, gamma = ref.log_forward_backward(init, trans, le[b])
+        path, best = ref.viterbi(init, trans, le[b])
+        np.testing.assert_allclose(float(filt.log_likelihood[b]), lik, rtol=1e-6)
+        np.testing.assert_allclose(np.asarray(filt.marginals[b]), alpha, atol=1e-5)
+        np.testing.assert_allclose(np.asarray(sm.marginals[b]), gamma, atol=1e-5)
+        np.testing.assert_array_equal(np.asarray(vit.states[b]), path)
+        np.testing.assert_allclose(float(vit.log_probability[b]), best, rtol=1e-6)
+        alpha_r = np.stack([np.bincount(r_of_state, weights=a, minlength=3) for a in alpha])
+        np.testing.assert_allclose(np.stack([s.marginals["R"][b] for s in steps]), alpha_r, atol=1e-5)
+        np.testing.assert_allclose(sum(float(s.log_likelihood[b]) for s in steps), lik, rtol=1e-6)
 
 
 @pytest.mark.parametrize("spec", [ALL_SMALL[5]], ids=["state-zeros"])

@@ -126,8 +126,13 @@ def variables_from_log(engine: Engine, la) -> tuple:
 
 
 def _shifts(engine: Engine, le, log_space: bool):
-    """Per step the linear pass's shift [T, B]; nothing to compute for the log-space pass (zeros)."""
-    return jnp.zeros(le.shape[:2], le.dtype) if log_space else _max_states(engine, le, lead=1)
+    """Per step the evidence's maximum over states [T, B] (0 where every state is -inf), taken out of e_t by
+    both passes: the linear one to exponentiate, the log one (canonical layout [T, B, *sizes]) because a
+    float32 sum log prior + e_t with |e_t| ~ 1e9 (an outlier metric) keeps nothing of the prior's differences."""
+    if not log_space:
+        return _max_states(engine, le, lead=1)
+    shift = jnp.max(le, axis=tuple(range(2, le.ndim)))
+    return jnp.where(jnp.isfinite(shift), shift, 0.0)
 
 
 def _max_states(engine: Engine, le, lead: int = 0):
@@ -234,20 +239,21 @@ def _log_start(engine: Engine, tables: Tables, b: int):
 def _log_step(engine: Engine, tables: Tables, b: int, keep: str):
     """One filter step in log space: (carry, (e_t, _, valid_t)) -> (carry, (kept, log c_t [B], False)).
 
-    log alpha_t = log prior_t + e_t - log c_t with log c_t = logsumexp(log prior_t + e_t); a step no state
-    can explain (log c_t = -inf) keeps the previous belief.
+    log alpha_t = log prior_t + e_t - log c_t with log c_t = logsumexp(log prior_t + e_t), both with e_t's
+    maximum shift_t taken out (`_shifts`); a step no state can explain (log c_t = -inf) keeps the previous
+    belief.
     """
     log_mask, log_inv_norm = engine.log_mask(), engine.log_inv_norm(tables)
     ones = (b,) + (1,) * len(engine.sizes)
 
     def step(carry, xs):
         lprior, la_prev = carry
-        le, _, valid = xs
-        lu = lprior + le
+        le, shift, valid = xs
+        lu = lprior + (le - shift.reshape(ones))
         logc = safe_logsumexp(lu.reshape(b, -1), axis=-1)
         ok = jnp.isfinite(logc) & valid
         la = jnp.where(ok.reshape(ones), lu - jnp.where(ok, logc, 0.0).reshape(ones), la_prev)
-        logc = jnp.where(valid, logc, 0.0)
+        logc = jnp.where(valid, logc + shift, 0.0)
         kept = {"none": None, "variables": variables_from_log(engine, la), "joint": la}[keep]
         lprior = log_sum_product(engine.forward_plan, tables.log_factors, la + log_inv_norm) + log_mask
         return (lprior, la), (kept, logc, jnp.zeros((), bool))
@@ -310,8 +316,10 @@ def _log_back_step(engine: Engine, tables: Tables, keep: str, b: int):
         return x - jnp.where(jnp.isfinite(z), z, 0.0).reshape(ones)
 
     def step(lb_next, xs):
-        la_t, le_n, _, valid_n, _ = xs
-        lb = log_sum_product(engine.backward_plan, tables.log_back_factors, lb_next + le_n + log_mask)
+        la_t, le_n, shift_n, valid_n, _ = xs
+        # e_t+1's maximum taken out (`_shifts`): a constant per sequence, which the normalisation drops anyway
+        lb = log_sum_product(engine.backward_plan, tables.log_back_factors,
+                             lb_next + (le_n - shift_n.reshape(ones)) + log_mask)
         lb = jnp.where(valid_n.reshape(ones), normalised(lb + log_inv_norm), log_uniform)
         lg = normalised(la_t + lb)
         kept = variables_from_log(engine, lg) if keep == "variables" else jnp.exp(lg)
@@ -480,14 +488,15 @@ def viterbi_log(engine: Engine, tables: Tables, metrics_tb, valid_tb, labels_tb)
 
     def step(carry, xs):
         lprior, delta_prev = carry
-        le, _, valid = xs
-        new = lprior + jnp.moveaxis(le, 0, -1).reshape(k, b)
+        le, shift, valid = xs
+        # e_t's maximum taken out first (`_shifts`): with |e_t| ~ 1e9 the float32 sum would drop the prior
+        new = lprior + (jnp.moveaxis(le, 0, -1).reshape(k, b) - shift[None, :])
         mx = jnp.max(new, axis=0)
         mx = jnp.where(jnp.isfinite(mx), mx, 0.0)  # keeps float32 precision over long sequences
         delta = jnp.where(valid[None, :], new - mx[None, :], delta_prev)
         best, pointers = max_product(engine.forward_plan, tables.log_factors,
                                      (delta.reshape(engine.sizes + (b,)) + log_inv_norm))
-        return (best.reshape(k, b) + log_mask, delta), (pointers, jnp.where(valid, mx, 0.0))
+        return (best.reshape(k, b) + log_mask, delta), (pointers, jnp.where(valid, mx + shift, 0.0))
 
     # the per-step maxima are summed after the scan, as the filter's log-normalisers are: added up one step
     # at a time in float32 they drifted by 7e-6 relative (1.9 nats) over T = 1e5 steps

@@ -158,10 +158,14 @@ def _linear_step(engine: Engine, tables: Tables, log_prior, le):
 def _log_step(engine: Engine, tables: Tables, log_prior, le):
     """-> (per-variable marginals [pairs, n_v], log c [pairs], next log prior [pairs, K]), in log space."""
     pairs = log_prior.shape[0]
-    lu = log_prior + engine.from_carry(le).reshape(pairs, -1)
+    le = engine.from_carry(le).reshape(pairs, -1)
+    shift = jnp.max(le, axis=-1)  # taken out first, as messages._log_step does: |e_t| ~ 1e9 drops the prior
+    shift = jnp.where(jnp.isfinite(shift), shift, 0.0)
+    lu = log_prior + (le - shift[:, None])
     logc = safe_logsumexp(lu, axis=-1)
     ok = jnp.isfinite(logc)
     la = jnp.where(ok[:, None], lu - jnp.where(ok, logc, 0.0)[:, None], log_prior)
+    logc = logc + shift
     shaped = la.reshape((pairs,) + engine.sizes) + engine.log_inv_norm(tables)
     nxt = log_sum_product(engine.forward_plan, tables.log_factors, shaped) + engine.log_mask()
     return variables_from_log(engine, la.reshape((pairs,) + engine.sizes)), logc, nxt.reshape(pairs, -1)
