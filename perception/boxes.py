@@ -29,7 +29,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from qsr_kinematics.errors import QSRKError
+from qsr_kinematics.errors import QSRKError, input_file, shown
+from qsr_kinematics.tracks import read_csv_table
 
 from .camera import CameraModel
 from .metrics import RateOptions, check_rate_options, pair_rates, savgol_velocity
@@ -141,15 +142,13 @@ def read_box_labels(path: str | os.PathLike) -> pd.DataFrame:
 
 
 def _read_table(path, text_columns, what: str) -> pd.DataFrame:
-    path = Path(path)
-    if not path.is_file():
-        raise QSRKError(f"{path}: no such file ({what} table)")
+    path = input_file(path, f"{what} table")
     suffix = path.suffix.lower()
     try:
         if suffix == ".csv":
             if text_columns is None:  # every column as text; frame is converted when checked
                 return pd.read_csv(path, dtype=str, keep_default_na=False, na_values=[""])
-            return pd.read_csv(path, dtype={c: str for c in text_columns})
+            return read_csv_table(path, text_columns)  # an object may be called "NA" or "None"
         if suffix in (".parquet", ".pq"):
             return pd.read_parquet(path)
     except Exception as exc:  # the reader's own message is the useful part
@@ -175,7 +174,7 @@ def _numbers(df: pd.DataFrame, col: str, source: str) -> np.ndarray:
     bad = ~np.isfinite(values)
     if bad.any():
         pos = int(np.flatnonzero(bad)[0])
-        raise QSRKError(f"{source}: column {col!r}, {_row(pos)}: expected a finite number, got {raw.iloc[pos]!r}")
+        raise QSRKError(f"{source}: column {col!r}, {_row(pos)}: expected a finite number, got {shown(raw.iloc[pos])}")
     return values
 
 
@@ -185,7 +184,7 @@ def _frames(df: pd.DataFrame, source: str) -> np.ndarray:
     if bad.any():
         pos = int(np.flatnonzero(bad)[0])
         raise QSRKError(f"{source}: column 'frame', {_row(pos)}: expected a whole frame number, got "
-                        f"{df['frame'].iloc[pos]!r}")
+                        f"{shown(df['frame'].iloc[pos])}")
     return values.astype(np.int64)
 
 

@@ -25,7 +25,7 @@ import numpy as np
 import pandas as pd
 
 from .calculi import RCC5, Thresholds, dead_zone_from_rates, rcc_from_centre_distance
-from .errors import QSRKError
+from .errors import QSRKError, shown
 from .rules import ThresholdRule, qdc_rule, qtc_rules
 
 if TYPE_CHECKING:
@@ -182,7 +182,7 @@ def validate_baseline(baseline, where: str, labels: Sequence[str]) -> None:
         if baseline.dead_zone is not None:
             b = rule.boundaries
             if len(b) != 2 or b[0] != -b[1]:
-                raise QSRKError(f"{at}.boundaries: expected [-b, b] for a fitted dead zone, got {list(b)}")
+                raise QSRKError(f"{at}.boundaries: expected [-b, b] for a fitted dead zone, got {shown(list(b))}")
     if isinstance(baseline, ThresholdBaseline | ComponentsBaseline) and baseline.dead_zone not in (None, *DEAD_ZONES):
         raise QSRKError(f"{where}.dead_zone: expected one of {list(DEAD_ZONES)} or none, got {baseline.dead_zone!r}")
     unknown = [lab for lab in baseline.produced_labels() if lab not in labels]

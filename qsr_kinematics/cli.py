@@ -87,6 +87,8 @@ def _cmd_fit(args) -> int:
     from .model_io import save_model
     from .spec import load_spec
 
+    if args.batch_size < 1:  # every method reads a Parquet table in chunks of it
+        raise QSRKError(f"fit: --batch-size: expected an integer >= 1, got {args.batch_size}")
     spec = load_spec(args.spec)
     if args.method == "supervised":
         for name in ITERATIVE_ONLY:
@@ -307,8 +309,16 @@ class _VersionAction(argparse.Action):
         parser.exit()
 
 
+class _OneLineParser(argparse.ArgumentParser):
+    """argparse whose refusals are one line like every other error of qsrk (docs/cli.md), status 2; the
+    usage block is one --help away (its subparsers, plugins' included, are of this class too)."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="qsrk", description="Probabilistic qualitative spatial relations "
+    ap = _OneLineParser(prog="qsrk", description="Probabilistic qualitative spatial relations "
                                  "(RCC, QTC, QDC) from metric tracks with a kinematic DBN.")
     ap.add_argument("--version", action=_VersionAction)
     sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -396,7 +406,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_evaluate)
     p = sub.add_parser("sample", help="sample labelled sequences from a model or a random model of a spec")
     p.add_argument("--model", help="model file to sample from")
-    p.add_argument("--spec", help="qsrnet, independent or a spec JSON: draw a random sensible model from --seed")
+    p.add_argument("--spec", help="qsrnet or a spec JSON of a generative model (each metric scored once: not independent or the calculi presets, docs/spec.md): draw a random sensible model from --seed")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--sequences", type=int, required=True)
     p.add_argument("--steps", type=int, required=True)
@@ -462,14 +472,15 @@ def main(argv=None) -> int:
 
 
 def _run(args) -> int:
+    command = " ".join(filter(None, (args.command, getattr(args, "transform", None))))  # "tracks smooth-rates"
     try:
         return int(args.func(args) or 0)
     except QSRKError as exc:
-        print(f"qsrk {args.command}: error: {exc}", file=sys.stderr)
+        print(f"qsrk {command}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt as exc:  # Ctrl-C, or SIGTERM / SIGHUP (the signal number is the argument)
         signum = exc.args[0] if exc.args and isinstance(exc.args[0], int) else int(signal.SIGINT)
-        print(f"qsrk {args.command}: interrupted", file=sys.stderr)
+        print(f"qsrk {command}: interrupted", file=sys.stderr)
         return 128 + signum
     except BrokenPipeError:  # e.g. `qsrk qsrlib ... | head`: the reader left; not an error of ours
         import os

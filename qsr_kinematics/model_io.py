@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import QSRKError
+from .errors import QSRKError, input_file
 from .outputs import atomic_output
 from .params import GROUP_TYPES, Params, validate_params
 from .spec import ModelSpec
@@ -52,8 +52,8 @@ def save_model(model, path: str | os.PathLike) -> None:
         arrays = {"format": np.array(MODEL_FORMAT), **_model_entries(model, "")}
     else:
         raise QSRKError(f"{path}: expected a Model or a ModelSet to save, got {type(model).__name__}")
-    with atomic_output(path) as tmp:
-        np.savez(tmp, **arrays)
+    with atomic_output(path) as tmp, open(tmp, "wb") as f:
+        np.savez(f, **arrays)  # to the open file: given a name, savez appends ".npz" to one ending ".NPZ"
 
 
 def _model_entries(model: Model, prefix: str) -> dict:
@@ -90,9 +90,7 @@ def load_model(path: str | os.PathLike):
     """Read a Model (or a ModelSet: model_set.py) written by `save_model`; parameters come back bit-identical.
     Raises QSRKError for anything that is not a valid model file (never unpickles: model files hold plain
     arrays only)."""
-    path = Path(path)
-    if not path.is_file():
-        raise QSRKError(f"{path}: no such model file")
+    path = input_file(path, "model file")
     not_a_model = f"{path}: not a qsr-kinematics model file (expected the .npz archive written by qsrk fit"
     try:
         with open(path, "rb") as f:

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .calculi import QDC_BOUNDARIES, QDC_LABELS, QTC_SYMBOLS, Thresholds
-from .errors import QSRKError
+from .errors import QSRKError, shown
 
 
 @dataclass(frozen=True)
@@ -43,7 +43,7 @@ class ThresholdRule:
         if not isinstance(self.metric, str) or not self.metric:
             raise QSRKError(f"{where}.metric: expected a metric column name, got {self.metric!r}")
         if not np.all(np.isfinite(b)) or np.any(np.diff(b) <= 0):
-            raise QSRKError(f"{where}.boundaries: expected strictly increasing finite numbers, got {list(b)}")
+            raise QSRKError(f"{where}.boundaries: expected strictly increasing finite numbers, got {shown(list(b))}")
         if len(self.intervals) != len(b) + 1:
             raise QSRKError(f"{where}.intervals: expected {len(b) + 1} intervals for {len(b)} boundaries, got "
                             f"{len(self.intervals)}")
@@ -108,7 +108,7 @@ class ThresholdRule:
         b = d["boundaries"]
         if isinstance(b, str) or not isinstance(b, Sequence) or not all(
                 isinstance(x, int | float) and not isinstance(x, bool) for x in b):
-            raise QSRKError(f"{where}.boundaries: expected a list of numbers, got {b!r}")
+            raise QSRKError(f"{where}.boundaries: expected a list of numbers, got {shown(b)}")
         iv = d["intervals"]
         if isinstance(iv, str) or not isinstance(iv, Sequence):
             raise QSRKError(f"{where}.intervals: expected a list, got {iv!r}")

@@ -256,8 +256,11 @@ def spec_from_dict(d: Mapping) -> ModelSpec:
     for i, z in enumerate(d.get("state_zeros", ())):
         _require_keys(z, f"spec.state_zeros[{i}]", ["state"], [])
         szeros.append(StateZero(dict(z["state"])))
+    max_states = d.get("max_joint_states", DEFAULT_MAX_JOINT_STATES)
+    if isinstance(max_states, bool) or not isinstance(max_states, int) or max_states < 1:
+        raise QSRKError(f"spec.max_joint_states: expected a positive whole number, got {max_states!r}")
     return ModelSpec(d["name"], tuple(variables), tuple(groups), d.get("initial", "joint"), tuple(tzeros),
-                     tuple(szeros), int(d.get("max_joint_states", DEFAULT_MAX_JOINT_STATES)))
+                     tuple(szeros), max_states)
 
 
 def _single(g: Mapping, field: str, plural: str, where: str, what: str):
@@ -347,6 +350,10 @@ def validate_spec(spec: ModelSpec) -> None:
                 raise QSRKError(f"{where}.parents: parent {p!r} is not a declared variable; declared: {names}")
         if len(set(v.parents)) != len(v.parents):
             raise QSRKError(f"{where}.parents: a parent is listed twice in {list(v.parents)}")
+        if v.label_column is not None and (not isinstance(v.label_column, str) or not v.label_column
+                                           or v.label_column in ROW_COLUMNS):
+            raise QSRKError(f"{where}.label_column: expected a column name other than the row key columns "
+                            f"{list(ROW_COLUMNS)}, got {v.label_column!r}")
         if v.observed and not v.label_column:
             raise QSRKError(f"{where}.label_column: an observed variable reads its values from a column; expected "
                             "a column name, got none")

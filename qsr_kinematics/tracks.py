@@ -22,7 +22,7 @@ import numpy as np
 import pandas as pd
 
 from .calculi import METRICS
-from .errors import QSRKError
+from .errors import QSRKError, input_file, shown
 from .outputs import TABLE_SUFFIXES, atomic_output
 
 KEY_COLUMNS = ("sequence", "subject", "object")  # one track: a pair in a recording
@@ -57,13 +57,11 @@ def read_tracks(path: str | os.PathLike) -> pd.DataFrame:
     """Read a track table from .csv or .parquet and check what every use needs: the key columns, t (see
     validate_tracks) and that the m<number> columns present are numbers. Which metric columns a table must
     have depends on its use: the commands check theirs (e.g. a spec's metric_columns)."""
-    path = Path(path)
-    if not path.exists():
-        raise QSRKError(f"{path}: no such file")
+    path = input_file(path, "track table")
     suffix = path.suffix.lower()
     try:
         if suffix == ".csv":
-            df = pd.read_csv(path, dtype={c: str for c in KEY_COLUMNS}, keep_default_na=True)
+            df = read_csv_table(path)
         elif suffix in (".parquet", ".pq"):
             df = pd.read_parquet(path)
         else:
@@ -74,6 +72,41 @@ def read_tracks(path: str | os.PathLike) -> pd.DataFrame:
         raise QSRKError(f"{path}: cannot read track table: {_one_line(exc)}") from exc
     validate_tracks(df, present_metric_columns(df), source=str(path))
     return df
+
+
+# pandas' default missing-value spellings; in a text column they are names and labels like any other
+NA_SPELLINGS = frozenset({"", "#N/A", "#N/A N/A", "#NA", "-1.#IND", "-1.#QNAN", "-NaN", "-nan", "1.#IND", "1.#QNAN",
+                          "<NA>", "N/A", "NA", "NULL", "NaN", "None", "n/a", "nan", "null"})
+
+
+def read_csv_table(path: str | os.PathLike, text_columns: Sequence[str] = KEY_COLUMNS) -> pd.DataFrame:
+    """A CSV table where only an empty cell is missing in a text column (a label or an object may be called
+    "None", "NA" or "null"), while a numeric column also takes pandas' missing spellings (NaN, nan, NA, ...).
+
+    A column is numeric when it is named t or m<number>, or when its cells are numbers and missing spellings
+    with at least one number; those columns are parsed by pandas' own reader, as with its defaults.
+    text_columns: read as text whatever they hold (default the key columns).
+    """
+    df = pd.read_csv(path, dtype={c: str for c in text_columns}, keep_default_na=False, na_values=[""])
+    numeric = [i for i, col in enumerate(df.columns) if col not in text_columns and df[col].dtype.kind in "OT"
+               and _numbers_or_missing(df[col], by_name=isinstance(col, str)
+                                       and (col == "t" or METRIC_NAME.fullmatch(col) is not None))]
+    if numeric:
+        again = pd.read_csv(path, usecols=numeric, keep_default_na=True)
+        for i, j in zip(numeric, range(again.shape[1]), strict=True):  # by position: a header may repeat a name
+            df.isetitem(i, again.iloc[:, j].to_numpy())
+    return df
+
+
+def _numbers_or_missing(column: pd.Series, by_name: bool) -> bool:
+    """Whether every cell is a number or a missing spelling (by_name: a column numeric by its name, where
+    non-numbers are then reported by validate_tracks; else at least one number is needed)."""
+    cells = column.dropna().astype(str).str.strip()
+    missing = cells.isin(NA_SPELLINGS).to_numpy()
+    numbers = pd.to_numeric(cells.where(~missing), errors="coerce").notna().to_numpy()
+    if by_name:
+        return bool(missing.any())
+    return bool(numbers.any() and (numbers | missing).all())
 
 
 def write_tracks(df: pd.DataFrame, path: str | os.PathLike) -> None:
@@ -99,37 +132,35 @@ def read_tracks_loose(path: str | os.PathLike) -> pd.DataFrame:
 
     Checks that the file exists and is a readable .csv / .parquet table with the key columns and numeric t.
     """
-    path = Path(path)
-    if not path.is_file():
-        raise QSRKError(f"{path}: no such file")
+    path = input_file(path, "table")
     suffix = path.suffix.lower()
     if suffix not in TABLE_SUFFIXES:
         raise QSRKError(f"{path}: expected a .csv or .parquet file, got suffix {suffix!r}")
     try:
-        df = pd.read_parquet(path) if suffix != ".csv" else \
-            pd.read_csv(path, dtype={c: str for c in KEY_COLUMNS}, keep_default_na=True)
+        df = pd.read_parquet(path) if suffix != ".csv" else read_csv_table(path)
     except Exception as exc:  # the reader's own message is the useful part
         raise QSRKError(f"{path}: cannot read table: {_one_line(exc)}") from exc
     missing = [c for c in ROW_COLUMNS if c not in df.columns]
     if missing:
         raise QSRKError(f"{path}: missing column(s) {missing} (have {list(df.columns)})")
-    _check_key_cells(df, str(path))  # an empty key matches nothing, or every other empty key
+    check_key_cells(df, str(path))  # an empty key matches nothing, or every other empty key
     _check_not_datetime(df["t"], "t", str(path))
     t = pd.to_numeric(df["t"], errors="coerce")
     bad = ~np.isfinite(t.to_numpy(dtype=float))
     if bad.any():
         pos = int(np.flatnonzero(bad)[0])
         raise QSRKError(f"{path}: column 't', {_row_label(pos)}: expected a finite time in seconds, got "
-                        f"{df['t'].iloc[pos]!r}")
+                        f"{shown(df['t'].iloc[pos])}")
     return df
 
 
-def _check_key_cells(df: pd.DataFrame, source: str) -> None:
-    """Refuse an empty (NaN, None or blank) sequence / subject / object cell, naming the column and row."""
+def check_key_cells(df: pd.DataFrame, source: str, first_row: int = 0) -> None:
+    """Refuse an empty (NaN, None or blank) sequence / subject / object cell, naming the column and row
+    (first_row: the file's row number of df's first row, for a table read in pieces)."""
     for col in KEY_COLUMNS:
         empty = df[col].isna().to_numpy() | (df[col].astype(object).astype(str).str.strip() == "").to_numpy()
         if empty.any():
-            pos = int(np.flatnonzero(empty)[0])
+            pos = first_row + int(np.flatnonzero(empty)[0])
             raise QSRKError(f"{source}: column {col!r}, {_row_label(pos)}: expected a name, got an empty cell")
 
 
@@ -174,7 +205,7 @@ def validate_tracks(
                             f"{metric_columns}; have {list(df.columns)})")
     if len(df) == 0:
         raise QSRKError(f"{source}: expected at least one row, got none (a header without data)")
-    _check_key_cells(df, source)
+    check_key_cells(df, source)
     for col in ["t", *metric_columns]:
         _check_not_datetime(df[col], col, source)
         try:
@@ -186,7 +217,7 @@ def validate_tracks(
         if bad.any():
             pos = int(np.flatnonzero(bad.to_numpy())[0])
             raise QSRKError(
-                f"{source}: column {col!r}, {_row_label(pos)}: expected a number, got {df[col].iloc[pos]!r}"
+                f"{source}: column {col!r}, {_row_label(pos)}: expected a number, got {shown(df[col].iloc[pos])}"
             )
         _check_magnitudes(values.to_numpy(dtype=float), col, source)
     t = pd.to_numeric(df["t"], errors="coerce").to_numpy(dtype=float)

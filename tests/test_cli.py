@@ -44,10 +44,20 @@ def test_sample_fit_filter_smooth_viterbi_evaluate(tmp_path, capsys):
     (["filter", "--model", "missing.npz", "--tracks", "x.csv", "--out", "o.csv"], "no such model file"),
     (["sample", "--sequences", "2", "--steps", "3", "--out", "o.csv"], "exactly one of --model"),
     (["sample", "--spec", "independent", "--sequences", "2", "--steps", "3", "--out", "o.csv"], "not a generative"),
+    (["fit", "--spec", "qsrnet", "--tracks", "x.csv", "--out", "m.npz", "--batch-size", "-3"],
+     "--batch-size: expected an integer >= 1, got -3"),
+    # argparse's own refusals: one line too, the usage block one --help away (it printed 13 lines)
+    (["fit", "--spec", "qsrnet", "--tracks", "x.csv", "--out", "m.npz", "--method", "bogus"],
+     "qsrk fit: error: argument --method: invalid choice: 'bogus'"),
+    (["fit", "--spec", "qsrnet", "--tracks", "x.csv"], "required: --out (see qsrk fit --help)"),
+    (["tracks", "smooth-rates", "x.csv", "--out", "o.csv", "--window", "2"], "qsrk tracks smooth-rates: error: x.csv: no such"),
 ])
 def test_errors_are_one_line_with_status_2(tmp_path, capsys, monkeypatch, argv, message):
     monkeypatch.chdir(tmp_path)
-    code, out, err = run(capsys, *argv)
+    try:
+        code, out, err = run(capsys, *argv)
+    except SystemExit as exit_:  # argparse exits
+        code, err = exit_.code, capsys.readouterr().err
     assert code == 2 and message in err and len(err.strip().splitlines()) == 1 and "Traceback" not in err
     assert not list(tmp_path.iterdir())  # nothing half-written
 

@@ -44,7 +44,8 @@ def assert_refused(capsys, argv, message: str, keep=(), absent=()):
     code, out, err = run(capsys, *argv)
     lines = err.strip().splitlines()
     assert code == 2, (code, out, err)
-    assert len(lines) == 1 and lines[0].startswith(f"qsrk {argv[0]}: error: "), err
+    command = " ".join(map(str, argv[:2])) if argv[0] == "tracks" else argv[0]  # "tracks smooth-rates"
+    assert len(lines) == 1 and lines[0].startswith(f"qsrk {command}: error: "), err
     assert message in lines[0], lines[0]
     assert "Traceback" not in err
     assert {p: digest(p) for p in keep} == before

@@ -6,6 +6,7 @@ import subprocess
 import sys
 import textwrap
 
+import jax
 import numpy as np
 import pandas as pd
 import pytest
@@ -15,7 +16,7 @@ from qsr_kinematics.cli import main
 from qsr_kinematics.errors import QSRKError
 from qsr_kinematics.learning import describe_model, fit
 from qsr_kinematics.learning.em import EMOptions, array_source, fit_em
-from qsr_kinematics.learning.streaming import iter_track_frames, parquet_source
+from qsr_kinematics.learning.streaming import iter_track_frames, parquet_source, tracks_contiguous
 from qsr_kinematics.model_io import Model, load_model
 from qsr_kinematics.pipeline import sample_tracks
 from qsr_kinematics.sampling import random_params
@@ -85,8 +86,31 @@ def test_streaming_rejects_split_tracks(tmp_path):
     df = pd.concat([df.iloc[:2], df.iloc[4:], df.iloc[2:4]], ignore_index=True)  # seq0000 split
     path = tmp_path / "bad.parquet"
     write_tracks(df, path)
-    with pytest.raises(QSRKError, match="contiguous"):
+    with pytest.raises(QSRKError, match=r"row 11: track .*seq0000.* continues here after other tracks' rows"):
         list(parquet_source(spec, path, tracks_per_chunk=2, rows_per_read=3)())
+
+
+def test_fit_reads_an_interleaved_parquet_table_whole(tmp_path):
+    """Tables written frame by frame (qsrk perceive, qsrk simulate) interleave their tracks' rows; EM refused
+    them from Parquet (not contiguous) and took them from CSV. fit now streams only a track-contiguous file
+    (tracks_contiguous) and reads the others whole: the same fit as the table in memory."""
+    spec = small_dbn("full")
+    df = _tracks(spec, n=4, t=6, seed=5)
+    interleaved = df.sort_values(["t", "sequence"], kind="stable").reset_index(drop=True)
+    write_tracks(df, tmp_path / "tracks.parquet")
+    write_tracks(interleaved, tmp_path / "frames.parquet")
+    assert tracks_contiguous(tmp_path / "tracks.parquet", rows_per_read=5)
+    assert not tracks_contiguous(tmp_path / "frames.parquet", rows_per_read=5)
+    hide = interleaved.assign(rcc="", qtc="", qdc="")
+    options = dict(init="thresholds", max_iters=2, tol=0.0, progress=False)
+    from_file = fit(spec, tmp_path / "frames.parquet", "em", **options)
+    in_memory = fit(spec, interleaved, "em", **options)
+    for a, b in zip(jax.tree.leaves(from_file.params), jax.tree.leaves(in_memory.params), strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
+    write_tracks(hide, tmp_path / "hidden.parquet")
+    fit(spec, tmp_path / "hidden.parquet", "em", **options)  # unlabelled, interleaved: fits
+    supervised = fit(spec, tmp_path / "frames.parquet")
+    np.testing.assert_array_equal(supervised.params.transitions[0], fit(spec, df).params.transitions[0])
 
 
 SHARD_SCRIPT = textwrap.dedent("""

@@ -217,7 +217,7 @@ def test_a_configuration_without_rows_or_back_off_is_named():
     # a label column that is empty throughout: the error names it, not the metrics
     none = labels.copy()
     none[..., 2] = -1
-    with pytest.raises(QSRKError, match=r"labels \['rcc', 'qdc'\] of \['R', 'D'\].*with all those labels: 0"):
+    with pytest.raises(QSRKError, match=r"needs labels of every variable; no row labels D \('qdc'\)"):
         fit(spec, (x, lengths, none))
 
 

@@ -22,9 +22,23 @@ def test_round_trip_is_bit_identical(tmp_path, spec):
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no temporary left behind
 
 
+def test_an_upper_case_suffix_writes_the_model_under_its_name(tmp_path):
+    """np.savez given a name appends ".npz" unless it ends so: a model saved as m.NPZ went to a hidden
+    temporary "....partial.NPZ.npz", and the empty temporary was renamed to m.NPZ (fit said it wrote it)."""
+    spec = ALL_SMALL[0]
+    params = random_params(spec, 1)
+    save_model(Model(spec, params), tmp_path / "m.NPZ")
+    back = load_model(tmp_path / "m.NPZ")
+    np.testing.assert_array_equal(np.asarray(back.params.initial[0]), np.asarray(params.initial[0]))
+    assert [p.name for p in tmp_path.iterdir()] == ["m.NPZ"]
+
+
 def test_bad_model_files(tmp_path):
     with pytest.raises(QSRKError, match="no such model file"):
         load_model(tmp_path / "none.npz")
+    (tmp_path / "folder.npz").mkdir()
+    with pytest.raises(QSRKError, match="folder.npz: expected a model file, got a folder"):
+        load_model(tmp_path / "folder.npz")
     (tmp_path / "junk.npz").write_bytes(b"not a zip")
     with pytest.raises(QSRKError, match="not a qsr-kinematics model file"):
         load_model(tmp_path / "junk.npz")

@@ -40,6 +40,10 @@ def _bad(mutate):
     (lambda d: d["observations"][0].update(given=["Z"]), "'Z' is not a declared variable"),
     (lambda d: d["observations"][0].update(covariance="banded"), "covariance: expected one of"),
     (lambda d: d.update(max_joint_states=100), "above max_joint_states = 100"),
+    (lambda d: d.update(max_joint_states="20000"), r"max_joint_states: expected a positive whole number, got '20000'"),
+    (lambda d: d.update(max_joint_states=True), "max_joint_states: expected a positive whole number, got True"),
+    (lambda d: d["variables"][0].update(label_column="t"), r"label_column: expected a column name other than the "
+                                                             r"row key columns .*, got 't'"),
     (lambda d: d.update(initial="uniform"), "spec.initial"),
     (lambda d: d.update(colour="red"), "unknown field"),
     (lambda d: d["variables"][0].pop("labels"), "missing field 'labels'"),

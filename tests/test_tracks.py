@@ -104,3 +104,28 @@ def test_a_table_with_only_the_spec_metrics_goes_through_fit_filter_evaluate(tmp
     assert main(["fit", "--spec", str(tmp_path / "spec4.json"), "--tracks", str(tmp_path / "tracks.csv"), "--out",
                  str(tmp_path / "m4.npz")]) == 2
     assert "missing column 'm4'" in capsys.readouterr().err
+
+
+def test_csv_text_cells_spelled_like_missing_values_stay_text(tmp_path):
+    """pandas reads "None", "NA", "null" as missing by default: a contact label "None" or an object called
+    "NA" silently became unlabelled rows or an 'empty cell' error. Text columns keep them; numeric columns
+    still take those spellings (and NaN, nan) as missing values, parsed by pandas' own reader."""
+    path = tmp_path / "t.csv"
+    path.write_text("sequence,t,subject,object,m1,m2,extra,contact\n"
+                    "v1,0.0,hand,NA,NaN,1.5,NA,None\n"
+                    "v1,0.1,hand,NA,0.25,null,2.5,Touch\n"
+                    "v1,0.2,hand,NA,nan,1e-3,,null\n")
+    back = read_tracks(path)
+    assert back["object"].tolist() == ["NA"] * 3 and back["contact"].tolist() == ["None", "Touch", "null"]
+    assert back["m1"].dtype == np.float64 and np.isnan(back["m1"][[0, 2]]).all() and back["m1"][1] == 0.25
+    assert np.isnan(back["m2"][1]) and back["m2"][2] == 1e-3
+    assert back["extra"].dtype == np.float64 and np.isnan(back["extra"][[0, 2]]).all()  # numbers and NA: numeric
+    write_tracks(back, tmp_path / "again.csv")
+    again = read_tracks(tmp_path / "again.csv")
+    pd.testing.assert_frame_equal(again.astype(str), back.astype(str))
+
+
+def test_a_folder_is_not_reported_as_a_missing_file(tmp_path):
+    (tmp_path / "d.csv").mkdir()
+    with pytest.raises(QSRKError, match="d.csv: expected a track table, got a folder"):
+        read_tracks(tmp_path / "d.csv")

@@ -29,6 +29,7 @@ are those of the standardised metrics (they differ from the user units' by sum l
 from __future__ import annotations
 
 import os
+import warnings
 from collections.abc import Callable, Iterable
 from pathlib import Path
 
@@ -65,12 +66,31 @@ METHODS = ("supervised", "em", "gradient", "bayes")
 INITS = ("thresholds", "kmeans", "labels", "random")
 
 
-def as_source(spec: ModelSpec, data, batch_size: int = 256, source_name: str = "tracks"):
+LARGE_TABLE_ROWS = 1_000_000  # a Parquet table read whole instead of streamed is worth a warning above this
+
+
+def _parquet_rows(path) -> int:
+    import pyarrow.parquet as pq
+
+    return pq.ParquetFile(path).metadata.num_rows
+
+
+def as_source(spec: ModelSpec, data, batch_size: int = 256, source_name: str = "tracks", stream: bool = True):
     """(source, in-memory batch or None). data: a track DataFrame, a TrackBatch, a Chunk / (metrics,
-    lengths, labels) tuple, or a path to a Parquet file (streamed in chunks of batch_size tracks)."""
+    lengths, labels) tuple, or a path to a Parquet file (streamed in chunks of batch_size tracks when
+    `stream`, else read whole like a .csv: supervised counting holds the whole table anyway, and a table
+    read whole need not keep each track's rows together)."""
     if isinstance(data, str | os.PathLike):
         p = Path(data)
-        if p.suffix.lower() not in (".parquet", ".pq"):
+        if stream and p.suffix.lower() in (".parquet", ".pq") and p.is_file():
+            from .streaming import tracks_contiguous
+
+            stream = tracks_contiguous(p)  # a table written frame by frame is read whole, like a .csv
+            if not stream and _parquet_rows(p) > LARGE_TABLE_ROWS:
+                warnings.warn(f"{p}: each track's rows are not one run, so the table is read whole instead of "
+                              "streamed by tracks; sort it by (sequence, subject, object, t) to fit it in "
+                              "bounded memory", stacklevel=2)
+        if not stream or p.suffix.lower() not in (".parquet", ".pq"):
             from ..tracks import read_tracks
 
             data = read_tracks(p)
@@ -211,13 +231,19 @@ def _fit(spec: ModelSpec, data, method: str = "supervised", init=None, restarts:
     if isinstance(batch_size, bool) or not isinstance(batch_size, int | np.integer) or batch_size < 1:
         raise QSRKError(f"batch_size: expected an integer >= 1, got {batch_size!r}")  # before any chunk is cut
     prior = prior or PriorOptions()
-    raw_source, chunk = as_source(spec, data, batch_size, source_name)
+    raw_source, chunk = as_source(spec, data, batch_size, source_name, stream=method != "supervised")
     if method == "supervised":
         if chunk is None:
             chunk = _concat_chunks(raw_source)
         if not _labels_present(chunk.labels):
             raise QSRKError(f"{source_name}: supervised fitting needs label columns "
                             f"{[v.label_column for v in spec.variables]}")
+        unlabelled = [f"{v.name} ({v.label_column!r})" for i, v in enumerate(spec.variables)
+                      if not (chunk.labels[..., i] >= 0).any()]
+        if unlabelled:  # its CPTs would be the prior alone, and every group given it has no complete rows
+            raise QSRKError(f"{source_name}: supervised fitting needs labels of every variable; no row labels "
+                            f"{', '.join(unlabelled)} (the column is missing or empty); fit with --method em "
+                            "to treat it as hidden")
     # the estimators run on standardised metrics; the params come back to the user's units at the end
     scaling = column_scaling(spec, raw_source, source_name)
     check_metric_rank(spec, raw_source, scaling, source_name)

@@ -14,9 +14,9 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from ..errors import QSRKError
+from ..errors import QSRKError, input_file
 from ..spec import ModelSpec
-from ..tracks import KEY_COLUMNS, ROW_COLUMNS, check_observed_columns, tracks_to_batch
+from ..tracks import KEY_COLUMNS, ROW_COLUMNS, check_key_cells, check_observed_columns, tracks_to_batch
 from .em import Chunk
 
 TIME_MULTIPLE = 16  # chunks are padded in time to a multiple of this, to bound recompilation
@@ -41,9 +41,7 @@ def iter_track_frames(path: str | os.PathLike, columns: list[str], tracks_per_ch
     depend on the file format or on where the record batches end."""
     import pyarrow.parquet as pq
 
-    path = Path(path)
-    if not path.exists():
-        raise QSRKError(f"{path}: no such file")
+    path = input_file(path, "track table")
     try:
         pf = pq.ParquetFile(path)
     except Exception as exc:
@@ -55,25 +53,28 @@ def iter_track_frames(path: str | os.PathLike, columns: list[str], tracks_per_ch
     if pf.metadata.num_rows == 0:
         raise QSRKError(f"{path}: expected at least one row, got none (a header without data)")
     read_cols = [c for c in columns if c in have]
-    pending = None
+    pending, first_row = None, 0  # first_row: the file's row number of df's first row
     closed: set[int] = set()
     buffer, count = [], 0  # complete tracks not yet yielded (fewer than tracks_per_chunk)
     for rb in pf.iter_batches(batch_size=rows_per_read, columns=read_cols):
         df = rb.to_pandas()
         if pending is not None:
             df = pd.concat([pending, df], ignore_index=True)
+        check_key_cells(df, str(path), first_row)  # an empty key would read as a track of its own
         keys = df[list(KEY_COLUMNS)].astype(str)
         code = pd.util.hash_pandas_object(keys, index=False).to_numpy()
         starts = np.flatnonzero(np.concatenate([[True], code[1:] != code[:-1]]))
         # every track but the last is complete; the last may continue in the next record batch
         last = starts[-1]
         complete, pending = df.iloc[:last], df.iloc[last:].reset_index(drop=True)
-        track_codes = code[starts[:-1]]
-        again = [c for c in track_codes if int(c) in closed]
-        if again or len(set(track_codes.tolist())) != len(track_codes):
-            raise QSRKError(f"{path}: a track's rows are not contiguous (streaming needs each (sequence, subject, "
-                            "object) track in one run of rows; sort the table by track and t)")
-        closed.update(int(c) for c in track_codes)
+        seen_here: set[int] = set()
+        for start in starts[:-1]:
+            c = int(code[start])
+            if c in closed or c in seen_here:
+                _not_contiguous(path, keys.iloc[start], first_row + int(start))
+            seen_here.add(c)
+        closed.update(seen_here)
+        first_row += last
         bounds = list(starts[:-1]) + [last]
         i, n_complete = 0, len(bounds) - 1
         while i < n_complete:
@@ -84,12 +85,49 @@ def iter_track_frames(path: str | os.PathLike, columns: list[str], tracks_per_ch
                 yield pd.concat(buffer, ignore_index=True)
                 buffer, count = [], 0
     if pending is not None and len(pending):
-        if int(pd.util.hash_pandas_object(pending[list(KEY_COLUMNS)].astype(str).iloc[:1],
-                                          index=False).iloc[0]) in closed:
-            raise QSRKError(f"{path}: a track's rows are not contiguous (sort the table by track and t)")
+        keys = pending[list(KEY_COLUMNS)].astype(str).iloc[:1]
+        if int(pd.util.hash_pandas_object(keys, index=False).iloc[0]) in closed:
+            _not_contiguous(path, keys.iloc[0], first_row)
         buffer.append(pending)  # count < tracks_per_chunk here: the last track joins the last chunk
     if buffer:
         yield pd.concat(buffer, ignore_index=True)
+
+
+def tracks_contiguous(path: str | os.PathLike, rows_per_read: int = 65536) -> bool:
+    """Whether each (sequence, subject, object) track's rows are one run in the Parquet file (what streaming
+    by whole tracks needs), read from the key columns alone. Tables written frame by frame (`qsrk perceive`,
+    `qsrk simulate`) interleave their tracks; `fit` reads those whole."""
+    import pyarrow.parquet as pq
+
+    try:
+        pf = pq.ParquetFile(input_file(path, "track table"))
+        if not set(KEY_COLUMNS) <= set(pf.schema_arrow.names):
+            return True  # iter_track_frames names the missing columns
+        batches = pf.iter_batches(batch_size=rows_per_read, columns=list(KEY_COLUMNS))
+    except Exception:
+        return True  # not readable as Parquet: iter_track_frames says so
+    closed: set[int] = set()
+    current = None  # the track of the last row read
+    for rb in batches:
+        code = pd.util.hash_pandas_object(rb.to_pandas().astype(str), index=False).to_numpy()
+        for start in np.flatnonzero(np.concatenate([[True], code[1:] != code[:-1]])):
+            c = int(code[start])
+            if c == current:  # the run goes on from the previous record batch
+                continue
+            if current is not None:
+                closed.add(current)
+            if c in closed:
+                return False
+            current = c
+    return True
+
+
+def _not_contiguous(path, key: pd.Series, row: int):
+    raise QSRKError(
+        f"{path}: row {row + 1}: track (sequence, subject, object) = ({key['sequence']}, {key['subject']}, "
+        f"{key['object']}) continues here after other tracks' rows; a Parquet table is streamed by whole tracks, "
+        "each track's rows in one run: sort it, e.g. df.sort_values(['sequence', 'subject', 'object', 't'])"
+        ".to_parquet(...), or give a .csv, which is read whole")
 
 
 def parquet_source(spec: ModelSpec, path: str | os.PathLike, tracks_per_chunk: int = 256,

@@ -20,7 +20,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from ..errors import QSRKError
+from ..errors import QSRKError, input_file
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -333,9 +333,7 @@ def to_records(trace: Trace) -> dict[str, dict[str, dict[str, float]]]:
 
 def load_trace(path: str | os.PathLike) -> Trace:
     """Read a .json (QSRlib-style) or .csv (QSRlib data1 layout, or a metric-track table) trace file."""
-    p = Path(path)
-    if not p.exists():
-        raise QSRKError(f"{p}: no such file")
+    p = input_file(path, "trace file")
     suffix = p.suffix.lower()
     if suffix not in (".json", ".csv"):
         raise QSRKError(f"{p}: expected a .json or .csv trace, got suffix {suffix!r}")
@@ -345,9 +343,9 @@ def load_trace(path: str | os.PathLike) -> Trace:
         with open(p, newline="") as f:
             cols = [c.strip() for c in next(csv.reader(f), [])]
         if "object" in cols and ("t" in cols or "frame" in cols):
-            import pandas as pd
+            from ..tracks import read_csv_table
 
-            return from_dataframe(pd.read_csv(p, dtype={"object": str}))
+            return from_dataframe(read_csv_table(p, ("object",)))  # an object may be called "NA" or "None"
         return from_qsrlib_csv(p)
     except QSRKError:
         raise
