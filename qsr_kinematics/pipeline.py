@@ -291,15 +291,22 @@ def _label_columns_to_score(pred: pd.DataFrame, truth: pd.DataFrame, columns: li
 
 def _check_vocabulary(column: str, guess: pd.Series, true: pd.Series, pred: pd.DataFrame) -> None:
     """Refuse predicted labels outside truth's labels, the calculus' labels and those pred's p(column=label)
-    columns name: a typo or another calculus would otherwise count as wrong and lower the score silently."""
+    columns name, and truth labels outside the calculus', the predicted ones and the p(column=label) ones
+    where that vocabulary is known (a calculus column, or a model's output): a typo, another case ('po') or
+    another calculus would otherwise count as wrong and lower the score silently."""
     prefix = f"p({column}="
-    known = set(true) | set(STANDARD_LABELS.get(column, ())) | {
-        c[len(prefix):-1] for c in pred.columns if c.startswith(prefix) and c.endswith(")")} | {""}
-    unknown = sorted(set(guess) - known)
-    if unknown:
-        n = int(guess.isin(unknown).sum())
-        raise QSRKError(f"pred: column {column!r}: unknown labels {unknown[:5]} ({n} rows); expected labels of "
-                        f"the truth or the calculus, e.g. {sorted(known - {''})[:8]}")
+    modelled = {c[len(prefix):-1] for c in pred.columns if c.startswith(prefix) and c.endswith(")")}
+    standard = set(STANDARD_LABELS.get(column, ()))
+    for name, labels, known in (("pred", guess, set(true) | standard | modelled),
+                                ("truth", true, set(guess) | standard | modelled if standard or modelled else None)):
+        if known is None:  # a custom column scored against rules' labels: a true label may never be predicted
+            continue
+        unknown = sorted(set(labels) - known - {""})
+        if unknown:
+            n = int(labels.isin(unknown).sum())
+            other = "truth" if name == "pred" else "prediction (its p(label) columns)"
+            raise QSRKError(f"{name}: column {column!r}: unknown labels {unknown[:5]} ({n} rows); expected labels "
+                            f"of the {other} or the calculus, e.g. {sorted(known - {''})[:8]}")
 
 
 def sample_tracks(model: Model | ModelSet, sequences: int, steps: int, seed: int = 0, dt: float = 0.25,

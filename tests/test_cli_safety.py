@@ -308,6 +308,16 @@ def test_evaluate_refuses_unknown_labels(tmp_path, capsys):
     truth.assign(rcc=truth["rcc"].replace("PO", "P0")).to_csv(tmp_path / "pred.csv", index=False)
     assert_refused(capsys, ["evaluate", "--pred", tmp_path / "pred.csv", "--truth", tmp_path / "truth.csv"],
                    "pred: column 'rcc': unknown labels ['P0'] (6 rows)")
+    # and truth labels outside the calculus' and the prediction's (lower case here) scored every row wrong
+    truth.assign(rcc=truth["rcc"].str.lower()).to_csv(tmp_path / "lower.csv", index=False)
+    assert_refused(capsys, ["evaluate", "--pred", tmp_path / "truth.csv", "--truth", tmp_path / "lower.csv"],
+                   "truth: column 'rcc': unknown labels ['dc'")
+    # a custom column scored against a rule's labels is not checked: a true label may never be predicted
+    truth.assign(contact="none").to_csv(tmp_path / "t2.csv", index=False)
+    truth.assign(contact=["none", "touch"] * (len(truth) // 2)).to_csv(tmp_path / "p2.csv", index=False)
+    code, out, _ = run(capsys, "evaluate", "--pred", tmp_path / "t2.csv", "--truth", tmp_path / "p2.csv",
+                       "--columns", "contact")
+    assert code == 0 and out.startswith("contact: 50.00%"), out
 
 
 def test_evaluate_refuses_a_missing_label_column_and_an_empty_truth(tmp_path, capsys):
