@@ -142,6 +142,9 @@ def check_param_shapes(spec: ModelSpec, params: Params, source: str = "params") 
         actual = tuple(jnp.shape(arr))
         if actual != tuple(shape):
             raise QSRKError(f"{source}.{where}: expected shape {list(shape)}, got {list(actual)}")
+        dtype = jnp.result_type(arr)  # static under jit; integers or float16 broke the scans' carries
+        if dtype not in (jnp.float32, jnp.float64):
+            raise QSRKError(f"{source}.{where}: expected float32 (or float64) values, got {dtype}")
 
     if not isinstance(params, Params):
         raise QSRKError(f"{source}: expected Params(initial, transitions, observations), got {type(params).__name__}")

@@ -216,11 +216,20 @@ def _floored(p: np.ndarray) -> np.ndarray:
     return p / p.sum()
 
 
+def _check_spec_and_seed(spec, seed, where: str) -> None:
+    if not isinstance(spec, ModelSpec):  # e.g. a preset's name: load_spec turns it into a spec
+        raise QSRKError(f"{where}: spec: expected a ModelSpec (spec.load_spec(name) for a preset), got "
+                        f"{type(spec).__name__} {spec!r:.60}")
+    if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
+        raise QSRKError(f"{where}: seed: expected an integer >= 0, got {seed!r}")
+
+
 def random_params(spec: ModelSpec, seed: int = 0) -> Params:
     """A random model that behaves like the calculi it names (rcc/qtc/qdc label columns); any spec works.
 
     Deterministic per seed; the metric signatures, dynamics and their physical reasons: the module docstring.
     """
+    _check_spec_and_seed(spec, seed, "random_params")
     rng = np.random.default_rng(seed)
     initial = []
     for s, allowed in zip(initial_shapes(spec), initial_zero_masks(spec), strict=True):
@@ -343,8 +352,10 @@ def sample(spec: ModelSpec, params: Params, num_sequences: int, num_steps: int, 
     declared impossible (state_zeros) are redrawn, i.e. each step samples the renormalised allowed chain.
     Every metric must belong to one group only (a product of groups over one metric is not generative).
     """
-    if num_sequences < 1 or num_steps < 1:
-        raise QSRKError(f"sample: expected sequences >= 1 and steps >= 1, got {num_sequences}, {num_steps}")
+    _check_spec_and_seed(spec, seed, "sample")
+    for name, n in (("num_sequences", num_sequences), ("num_steps", num_steps)):
+        if isinstance(n, bool) or not isinstance(n, int | np.integer) or n < 1:
+            raise QSRKError(f"sample: {name}: expected an integer >= 1, got {n!r}")
     validate_params(spec, params)
     seen: dict[str, str] = {}
     for g in spec.observations:

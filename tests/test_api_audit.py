@@ -190,6 +190,37 @@ def test_online_step_checks_values_when_concrete():
     np.testing.assert_allclose(np.asarray(out.marginals["Q"][1]), [0.0, 0.0, 1.0], atol=1e-6)
 
 
+def test_the_array_api_names_the_argument_it_refuses():
+    """Each raised an error of numpy or JAX that named no argument (an AttributeError for the spec passed as
+    the engine, a scan's carry mismatch for integer params, a ufunc error for text lengths, a reshape for an
+    online state of another spec) or took the value silently (active 0.5 as True, a complex metric's real
+    part); emission_log_likelihoods scored padded steps as data."""
+    spec = ALL_SMALL[0]
+    params = random_params(spec, 1)
+    engine = engine_for(spec)
+    _, x, _ = sample(spec, params, 2, 6, seed=2)
+    int_initial = params._replace(initial=(np.asarray(params.initial[0]).round().astype(np.int32),))
+    state = online_init(engine, params, 2)
+    cases = [
+        (lambda: filter(spec, params, x), "engine: expected an Engine"),
+        (lambda: filter(engine, int_initial, x), r"params.initial\[0\]: expected float32 \(or float64\) values, got int32"),
+        (lambda: smooth(engine, params, x, np.array(["6", "3"])), "lengths: expected \\[2\\] integers in 1..6, got <U1"),
+        (lambda: online_step(engine, params, state, np.zeros((2, 3), complex)), "metrics: expected real numbers"),
+        (lambda: online_step(engine, params, state, np.zeros((2, 3)), np.array([0.5, 0.0])),
+         "active: expected a bool mask of shape \\[2\\], got float64"),
+        (lambda: online_step(engine, params, state._replace(log_prior=np.zeros((2, 5), np.float32)), np.zeros((2, 3))),
+         "state.log_prior: expected shape"),
+        (lambda: sample(spec, params, 2.5, 4), "sample: num_sequences: expected an integer >= 1, got 2.5"),
+        (lambda: random_params(spec, -1), "random_params: seed: expected an integer >= 0, got -1"),
+        (lambda: random_params("qsrnet"), "random_params: spec: expected a ModelSpec"),
+    ]
+    for call, message in cases:
+        with pytest.raises(QSRKError, match=message):
+            call()
+    le = np.asarray(engine.emission_log_likelihoods(params, x, np.array([6, 3])))
+    assert (le[1, 3:] == 0).all() and (le[1, :3] != 0).any() and (le[0] != 0).any()
+
+
 @pytest.mark.parametrize("bad", [np.full((1, 4, 3), "a"), np.zeros((1, 4, 3), np.complex64) + 1j,
                                  [[[0.0, 0.0, 0.0]], [[0.0, 0.0]]]], ids=["text", "complex", "ragged"])
 def test_batch_functions_reject_metrics_that_are_not_real_numbers(bad):

@@ -313,12 +313,13 @@ class Engine:
         return viterbi(self, params, metrics, lengths, labels)
 
     def emission_log_likelihoods(self, params, metrics, lengths=None):
-        """log p(m_t | z_t = k) for every joint state: [B, T, K] (no scan; for inspection and tests)."""
+        """log p(m_t | z_t = k) for every joint state: [B, T, K] (no scan; for inspection and tests); 0 at
+        the steps at or after a sequence's length, which every inference call ignores (as an unobserved step)."""
         from .functional import check_inputs
 
-        m, _, _ = check_inputs(self, metrics, lengths, None)
-        le = self.emissions(self.tables(params), jnp.swapaxes(m, 0, 1))
-        return self.carry_to_joint(le)
+        m, n, _ = check_inputs(self, metrics, lengths, None)
+        le = self.carry_to_joint(self.emissions(self.tables(params), jnp.swapaxes(m, 0, 1)))
+        return jnp.where((jnp.arange(m.shape[1])[None, :] < n[:, None])[..., None], le, 0.0)
 
 
 @functools.lru_cache(maxsize=32)

@@ -69,16 +69,15 @@ def _concrete(x) -> bool:
 def check_inputs(engine: Engine, metrics, lengths=None, labels=None):
     """Validate shapes always and values when concrete; return (metrics [B, T, M] float32, lengths [B] int32,
     labels [B, T, V] int32 or None). Steps at or after a sequence's length are ignored by every function."""
+    if not isinstance(engine, Engine):  # e.g. the spec itself: an AttributeError deep inside otherwise
+        raise QSRKError(f"engine: expected an Engine (inference.engine_for(spec)), got {type(engine).__name__}")
     try:  # ragged lists raise here; numbers held as objects cast, text does not
         m = metrics if isinstance(metrics, jax.Array) else np.asarray(metrics)
         m = m.astype(np.float32) if m.dtype == object else m
     except (TypeError, ValueError) as e:
         raise QSRKError(f"metrics: expected real numbers [batch, time, {len(engine.metric_columns)}] (NaN = "
                         f"missing), got {type(metrics).__name__} ({e})") from None
-    # one dtype test for numpy and JAX arrays: a complex array would cast with a warning, dropping its
-    # imaginary part
-    if not (jnp.issubdtype(m.dtype, jnp.floating) or jnp.issubdtype(m.dtype, jnp.integer)):
-        raise QSRKError(f"metrics: expected real numbers, got {m.dtype}")
+    check_metric_dtype(m.dtype)
     if m.ndim == 2:
         m = m[None]
     cols = list(engine.metric_columns)
@@ -97,7 +96,9 @@ def check_inputs(engine: Engine, metrics, lengths=None, labels=None):
             raise QSRKError(f"lengths: expected shape [{b}], got {list(np.shape(lengths))}")
         if _concrete(lengths):
             n = np.asarray(lengths)
-            if not np.issubdtype(n.dtype, np.integer) or n.min() < 1 or n.max() > t_len:
+            if not np.issubdtype(n.dtype, np.integer):  # before min/max: text has neither
+                raise QSRKError(f"lengths: expected [{b}] integers in 1..{t_len}, got {n.dtype}")
+            if n.min() < 1 or n.max() > t_len:
                 raise QSRKError(f"lengths: expected [{b}] integers in 1..{t_len}, got {n.dtype} in "
                                 f"{n.min()}..{n.max()}")
         lengths = jnp.asarray(lengths, jnp.int32)
@@ -109,6 +110,13 @@ def check_inputs(engine: Engine, metrics, lengths=None, labels=None):
         check_values(engine, labels=labels)
         labels = jnp.asarray(labels, jnp.int32)
     return m, lengths, labels
+
+
+def check_metric_dtype(dtype) -> None:
+    """One dtype test for numpy and JAX metric arrays, batch and online: real numbers (a complex array would
+    cast with a warning, dropping its imaginary part; text and bools are not metrics)."""
+    if not (jnp.issubdtype(dtype, jnp.floating) or jnp.issubdtype(dtype, jnp.integer)):
+        raise QSRKError(f"metrics: expected real numbers, got {dtype}")
 
 
 def check_values(engine: Engine, metrics=None, labels=None) -> None:

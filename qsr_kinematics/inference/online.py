@@ -32,7 +32,7 @@ from ..errors import QSRKError
 from ..params import Params
 from .engine import Engine, Tables, engine_for
 from .factored import log_sum_product, safe_log, safe_logsumexp
-from .functional import check_values
+from .functional import check_metric_dtype, check_values
 from .messages import UNDERFLOW, _divide, _positive, lost_mass, variables_from_log, variables_in_carry
 from .precision import precise_jit
 
@@ -95,15 +95,24 @@ def online_step(engine: Engine, tables: Tables | Params, state: OnlineState, met
     the spec's observed variables). Returns (new state, OnlineStep). Shapes are checked always; values (inf,
     label indices) when the arrays are concrete, as functional.check_inputs does for the batch functions."""
     pairs = state.steps.shape[0]
+    if tuple(np.shape(state.log_prior)) != (pairs, engine.num_states):
+        raise QSRKError(f"state.log_prior: expected shape [{pairs}, {engine.num_states}] (pairs, joint states of "
+                        f"{engine.spec.name}), got {list(np.shape(state.log_prior))}; start it with online_init")
     m = len(engine.metric_columns)
+    if not hasattr(metrics, "dtype"):
+        metrics = np.asarray(metrics)
+    check_metric_dtype(metrics.dtype)
     if tuple(np.shape(metrics)) != (pairs, m):
         raise QSRKError(f"metrics: expected shape [{pairs}, {m}] (pairs, columns {list(engine.metric_columns)}), "
                         f"got {list(np.shape(metrics))}")
     check_values(engine, metrics)
     if active is None:
         active = jnp.ones(pairs, bool)
-    elif tuple(np.shape(active)) != (pairs,):
-        raise QSRKError(f"active: expected a bool mask of shape [{pairs}], got {list(np.shape(active))}")
+    else:
+        active = active if hasattr(active, "dtype") else np.asarray(active)
+        if tuple(np.shape(active)) != (pairs,) or active.dtype != bool:  # 0.5 or "no" read as True
+            raise QSRKError(f"active: expected a bool mask of shape [{pairs}], got {active.dtype} "
+                            f"{list(np.shape(active))}")
     if labels is not None:
         if tuple(np.shape(labels)) != (pairs, len(engine.sizes)):
             raise QSRKError(f"labels: expected shape [{pairs}, {len(engine.sizes)}] (pairs, variables "
@@ -245,9 +254,7 @@ class OnlineFilter:
         """Advance the active pairs by one step. metrics [pairs, M] in the spec's metric column order;
         observed: {label column: [pairs] label names} for the spec's observed variables (required when it
         has any; e.g. {"visibility": ["seen", "carried", ...]})."""
-        x = np.asarray(metrics, dtype=np.float32)
-        if np.isinf(x).any():
-            raise QSRKError("metrics: contains inf; use NaN for a missing metric")
+        x = np.asarray(metrics)  # online_step checks the dtype and the values, and converts
         self.state, out = online_step(self.engine, self.tables, self.state, x, active, self._clamp(observed))
         marg, idx, logc, used = jax.device_get((out.marginals, out.labels, out.log_likelihood, out.log_space))
         names = self.engine.variable_names
@@ -287,7 +294,7 @@ class OnlineFilterSet:
 
     def step(self, metrics, active=None, observed=None) -> OnlineResult:
         """Advance the active pairs by one step (as OnlineFilter.step, over all pairs of every member)."""
-        x = np.asarray(metrics, dtype=np.float32)
+        x = np.asarray(metrics)  # online_step checks the dtype and converts
         if x.ndim != 2 or x.shape[0] != self.num_pairs:
             raise QSRKError(f"metrics: expected [{self.num_pairs} pairs, metrics], got shape {list(x.shape)}")
         outs = {v: f.step(x[idx], self._split(active, v),
