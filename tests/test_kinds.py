@@ -202,6 +202,15 @@ def test_threshold_fit_is_unit_free():
     b = fit(scaled_spec, (x100, np.full(20, 80), labels)).params.observations[2]
     for field in ("boundaries", "sigma", "tails"):
         np.testing.assert_allclose(100 * np.asarray(getattr(a, field)), np.asarray(getattr(b, field)), rtol=1e-3)
+    # fixed (not fitted) boundaries come back exactly as the spec gives them, in either unit (they went
+    # through float32 standardisation and back: 0.5 as 0.499986)
+    x_far = x.copy()
+    x_far[..., spec.metric_columns.index("m5")] += 1000.0  # the boundary 1.0 far below the data: standardised
+    for model_spec, x_table in ((spec, x), (scaled_spec, x100), (spec, x_far)):  # and back, it lost 1e-4
+        model = fit(model_spec, (x_table, np.full(20, 80), labels))
+        for group, gp in zip(model_spec.observations, model.params.observations, strict=True):
+            if group.kind == "threshold" and not group.fit_boundaries:
+                np.testing.assert_array_equal(np.asarray(gp.boundaries), np.float32(group.rule.boundaries))
 
 
 @pytest.mark.parametrize("sigma", [1e-3, 0.02])

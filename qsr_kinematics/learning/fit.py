@@ -254,7 +254,7 @@ def _fit(spec: ModelSpec, data, method: str = "supervised", init=None, restarts:
                                       chunk.lengths, supervised)
         hist = {"method": "supervised", "sequences": int(len(chunk.lengths)), "steps": int(chunk.lengths.sum())}
         info = _info(spec, "supervised", hist, info["transition_counts"], info["group_counts"], scaling)
-        return check_fitted(user_spec, params_to_user(spec, params, scaling), info, source_name), hist
+        return check_fitted(user_spec, params_to_user(spec, params, scaling, user_spec), info, source_name), hist
     prepared = prepare_source(spec, source, source_name)
     first = _first_chunk(raw_source)
     inits = start_list(default_init(first) if init is None else init, restarts)
@@ -298,7 +298,7 @@ def _fit(spec: ModelSpec, data, method: str = "supervised", init=None, restarts:
     history.setdefault("sequences", stats.sequences)  # gradient and bayes histories may not count them
     history.setdefault("steps", stats.steps)
     info = _info(spec, method, history, stats.transitions, _group_counts(stats), scaling)
-    return check_fitted(user_spec, params_to_user(spec, params, scaling), info, source_name), history
+    return check_fitted(user_spec, params_to_user(spec, params, scaling, user_spec), info, source_name), history
 
 
 ITERATIVE_OPTIONS = ("init", "restarts", "max_iters", "tol", "seed", "progress", "prior", "batch_size", "shard",

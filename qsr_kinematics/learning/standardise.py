@@ -235,9 +235,19 @@ def params_to_standard(spec: ModelSpec, params: Params, scaling: ColumnScaling) 
     return _transform_params(spec, params, scaling, True)
 
 
-def params_to_user(spec: ModelSpec, params: Params, scaling: ColumnScaling) -> Params:
-    """Params over standardised metrics -> the same model in the user's units (inverse of params_to_standard)."""
-    return _transform_params(spec, params, scaling, False)
+def params_to_user(spec: ModelSpec, params: Params, scaling: ColumnScaling,
+                   user_spec: ModelSpec | None = None) -> Params:
+    """Params over standardised metrics -> the same model in the user's units (inverse of params_to_standard).
+
+    user_spec: the spec in the user's units; its fixed (not fitted) threshold boundaries are then copied as
+    they are instead of moved back through float32 standardisation (QDC's 0.5 m came back as 0.499986)."""
+    params = _transform_params(spec, params, scaling, False)
+    if user_spec is None:
+        return params
+    groups = tuple(gp._replace(boundaries=np.asarray(group.rule.boundaries, np.float32))
+                   if group.kind == "threshold" and not group.fit_boundaries else gp
+                   for group, gp in zip(user_spec.observations, params.observations, strict=True))
+    return params._replace(observations=groups)
 
 
 def observation_mean_std(spec: ModelSpec, g: int, params) -> tuple[np.ndarray, np.ndarray] | None:
