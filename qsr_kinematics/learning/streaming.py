@@ -99,26 +99,27 @@ def tracks_contiguous(path: str | os.PathLike, rows_per_read: int = 65536) -> bo
     `qsrk simulate`) interleave their tracks; `fit` reads those whole."""
     import pyarrow.parquet as pq
 
+    closed: set[int] = set()
+    current = None  # the track of the last row read
     try:
         pf = pq.ParquetFile(input_file(path, "track table"))
         if not set(KEY_COLUMNS) <= set(pf.schema_arrow.names):
             return True  # iter_track_frames names the missing columns
-        batches = pf.iter_batches(batch_size=rows_per_read, columns=list(KEY_COLUMNS))
+        for rb in pf.iter_batches(batch_size=rows_per_read, columns=list(KEY_COLUMNS)):
+            code = pd.util.hash_pandas_object(rb.to_pandas().astype(str), index=False).to_numpy()
+            for start in np.flatnonzero(np.concatenate([[True], code[1:] != code[:-1]])):
+                c = int(code[start])
+                if c == current:  # the run goes on from the previous record batch
+                    continue
+                if current is not None:
+                    closed.add(current)
+                if c in closed:
+                    return False
+                current = c
+    except QSRKError:
+        raise
     except Exception:
-        return True  # not readable as Parquet: iter_track_frames says so
-    closed: set[int] = set()
-    current = None  # the track of the last row read
-    for rb in batches:
-        code = pd.util.hash_pandas_object(rb.to_pandas().astype(str), index=False).to_numpy()
-        for start in np.flatnonzero(np.concatenate([[True], code[1:] != code[:-1]])):
-            c = int(code[start])
-            if c == current:  # the run goes on from the previous record batch
-                continue
-            if current is not None:
-                closed.add(current)
-            if c in closed:
-                return False
-            current = c
+        return True  # not readable as Parquet: iter_track_frames says so, naming the file
     return True
 
 
