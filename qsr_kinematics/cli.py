@@ -237,6 +237,8 @@ def _cmd_smooth_rates(args) -> int:
     if (args.tracks is None) == (args.tracks_in is None):
         raise QSRKError("smooth-rates: expected the input table once, as IN or as --tracks, got "
                         + ("neither" if args.tracks is None else f"both ({args.tracks_in!r} and {args.tracks!r})"))
+    if args.order is not None and args.method != "savgol":  # average has no degree: it was ignored
+        raise QSRKError(f"smooth-rates: --order applies to --method savgol, got --method {args.method}")
     given = "--tracks" if args.tracks is not None else "IN"
     args.tracks = args.tracks if args.tracks is not None else args.tracks_in
     check_outputs([Output("--out", args.out, "table")], {given: args.tracks})
@@ -244,7 +246,8 @@ def _cmd_smooth_rates(args) -> int:
     from .transforms import smooth_rates
 
     columns = [c.strip() for item in args.columns for c in item.split(",") if c.strip()]
-    out = smooth_rates(read_tracks(args.tracks), args.window, args.method, columns, args.order, source=args.tracks)
+    order = 2 if args.order is None else args.order
+    out = smooth_rates(read_tracks(args.tracks), args.window, args.method, columns, order, source=args.tracks)
     write_tracks(out, args.out)
     print(f"smooth-rates: {', '.join(columns)} ({args.method}, window {args.window}) over {len(out)} rows -> "
           f"{args.out}")
@@ -424,7 +427,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--window", type=int, required=True, help="steps in the causal window (the current one included)")
     p.add_argument("--method", choices=["average", "savgol"], default="average",
                    help="average: mean of the window (default); savgol: least-squares polynomial at the newest step")
-    p.add_argument("--order", type=int, default=2, help="savgol: polynomial degree, < window (default 2)")
+    p.add_argument("--order", type=int, help="savgol: polynomial degree, < window (default 2)")
     p.add_argument("--columns", nargs="+", default=["m3,m4,m5"],
                    help="columns to smooth, space- or comma-separated (default m3 m4 m5)")
     p.set_defaults(func=_cmd_smooth_rates)

@@ -105,6 +105,11 @@ def test_cli_smooth_rates(tmp_path, capsys):
         assert main(["tracks", "smooth-rates", *argv, "--out", str(tmp_path / "c.csv"), "--window", "3"]) == 2
         assert "expected the input table once, as IN or as --tracks" in capsys.readouterr().err
         assert not (tmp_path / "c.csv").exists()
+    # --order with the moving average (which has no degree) was ignored in silence
+    assert main(["tracks", "smooth-rates", str(tmp_path / "in.csv"), "--out", str(tmp_path / "c.csv"),
+                 "--window", "3", "--order", "7"]) == 2
+    assert "--order applies to --method savgol, got --method average" in capsys.readouterr().err
+    assert not (tmp_path / "c.csv").exists()
 
 
 def test_savgol_batches_give_the_same_answer(monkeypatch):
