@@ -333,7 +333,7 @@ def to_records(trace: Trace) -> dict[str, dict[str, dict[str, float]]]:
 
 def load_trace(path: str | os.PathLike) -> Trace:
     """Read a .json (QSRlib-style) or .csv (QSRlib data1 layout, or a metric-track table) trace file."""
-    p = input_file(path, "trace file")
+    p = input_file(path, "trace")
     suffix = p.suffix.lower()
     if suffix not in (".json", ".csv"):
         raise QSRKError(f"{p}: expected a .json or .csv trace, got suffix {suffix!r}")
