@@ -413,11 +413,16 @@ def _stage_input(plan: Plan, st: Stage, f, x, axes, batch_last: bool = False):
     return jnp.broadcast_to(xb, (b,) + sizes).reshape((b,) + sizes[:len(keep)] + (-1,)), keep
 
 
+def finite_max(x, axis, keepdims: bool = False):
+    """max over `axis`, 0 where it is not finite (every term -inf): the shift a log-space sum takes out."""
+    mx = jnp.max(x, axis=axis, keepdims=keepdims)
+    return jnp.where(jnp.isfinite(mx), mx, 0.0)
+
+
 def safe_logsumexp(x, axis):
     """log sum exp over `axis`, -inf where every term is -inf, with finite gradients there too (the double
     `where` keeps 0 * inf out of the backward pass)."""
-    mx = jnp.max(x, axis=axis, keepdims=True)
-    mx = jax.lax.stop_gradient(jnp.where(jnp.isfinite(mx), mx, 0.0))
+    mx = jax.lax.stop_gradient(finite_max(x, axis, keepdims=True))
     s = jnp.sum(jnp.exp(x - mx), axis=axis, keepdims=True)
     pos = s > 0
     out = jnp.where(pos, jnp.log(jnp.where(pos, s, 1.0)) + mx, -jnp.inf)

@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 
 from .engine import Engine, Tables
-from .factored import log_sum_product, max_product, previous_state, safe_log, safe_logsumexp
+from .factored import finite_max, log_sum_product, max_product, previous_state, safe_log, safe_logsumexp
 
 UNDERFLOW = 1e-30          # a normaliser below this may have dropped float32-denormal mass: redo in log space
 CHUNK_BYTES = 128 * 2**20  # emissions of one chunk of time, [C, B, K] float32, kept below this
@@ -129,16 +129,12 @@ def _shifts(engine: Engine, le, log_space: bool):
     """Per step the evidence's maximum over states [T, B] (0 where every state is -inf), taken out of e_t by
     both passes: the linear one to exponentiate, the log one (canonical layout [T, B, *sizes]) because a
     float32 sum log prior + e_t with |e_t| ~ 1e9 (an outlier metric) keeps nothing of the prior's differences."""
-    if not log_space:
-        return _max_states(engine, le, lead=1)
-    shift = jnp.max(le, axis=tuple(range(2, le.ndim)))
-    return jnp.where(jnp.isfinite(shift), shift, 0.0)
+    return _max_states(engine, le, lead=1) if not log_space else finite_max(le, tuple(range(2, le.ndim)))
 
 
 def _max_states(engine: Engine, le, lead: int = 0):
     """max over states of carry-laid evidence [*lead, *carry] -> [*lead, B] (0 where every state is -inf)."""
-    shift = jnp.max(le, axis=tuple(lead + a for a in engine.state_axes))
-    return jnp.where(jnp.isfinite(shift), shift, 0.0)
+    return finite_max(le, tuple(lead + a for a in engine.state_axes))
 
 
 def _positive(s):
@@ -491,8 +487,7 @@ def viterbi_log(engine: Engine, tables: Tables, metrics_tb, valid_tb, labels_tb)
         le, shift, valid = xs
         # e_t's maximum taken out first (`_shifts`): with |e_t| ~ 1e9 the float32 sum would drop the prior
         new = lprior + (jnp.moveaxis(le, 0, -1).reshape(k, b) - shift[None, :])
-        mx = jnp.max(new, axis=0)
-        mx = jnp.where(jnp.isfinite(mx), mx, 0.0)  # keeps float32 precision over long sequences
+        mx = finite_max(new, 0)  # keeps float32 precision over long sequences
         delta = jnp.where(valid[None, :], new - mx[None, :], delta_prev)
         best, pointers = max_product(engine.forward_plan, tables.log_factors,
                                      (delta.reshape(engine.sizes + (b,)) + log_inv_norm))

@@ -31,7 +31,7 @@ import numpy as np
 from ..errors import QSRKError
 from ..params import Params
 from .engine import Engine, Tables, engine_for
-from .factored import log_sum_product, safe_log, safe_logsumexp
+from .factored import finite_max, log_sum_product, safe_log, safe_logsumexp
 from .functional import check_metric_dtype, check_values
 from .messages import UNDERFLOW, _divide, _positive, lost_mass, variables_from_log, variables_in_carry
 from .precision import precise_jit
@@ -145,13 +145,11 @@ def _linear_step(engine: Engine, tables: Tables, log_prior, le):
     """-> ((per-variable marginals [pairs, n_v], log c [pairs], next log prior [pairs, K]), lost [pairs])."""
     pairs = log_prior.shape[0]
     shape = (pairs,) + engine.sizes
-    top = jnp.max(log_prior, axis=-1)
-    top = jnp.where(jnp.isfinite(top), top, 0.0)
+    top = finite_max(log_prior, -1)
     rel = log_prior - top[:, None]
     flushed = jnp.any(jnp.isfinite(rel) & (rel < jnp.log(UNDERFLOW)), axis=-1)  # tiny states a log step left
     prior = engine.to_carry(jnp.exp(rel).reshape(shape))
-    shift = jnp.max(le, axis=engine.state_axes)
-    shift = jnp.where(jnp.isfinite(shift), shift, 0.0)  # as messages._max_states: no state explains the step
+    shift = finite_max(le, engine.state_axes)  # as messages._max_states: 0 where no state explains the step
     u = prior * jnp.exp(le - engine.per_sequence(shift))
     s = engine.sum_states(u)
     alpha = _divide(u, engine.per_sequence(_positive(s)))
@@ -168,8 +166,7 @@ def _log_step(engine: Engine, tables: Tables, log_prior, le):
     """-> (per-variable marginals [pairs, n_v], log c [pairs], next log prior [pairs, K]), in log space."""
     pairs = log_prior.shape[0]
     le = engine.from_carry(le).reshape(pairs, -1)
-    shift = jnp.max(le, axis=-1)  # taken out first, as messages._log_step does: |e_t| ~ 1e9 drops the prior
-    shift = jnp.where(jnp.isfinite(shift), shift, 0.0)
+    shift = finite_max(le, -1)  # taken out first, as messages._log_step does: |e_t| ~ 1e9 drops the prior
     lu = log_prior + (le - shift[:, None])
     logc = safe_logsumexp(lu, axis=-1)
     ok = jnp.isfinite(logc)

@@ -33,6 +33,12 @@ def _pad_time(batch_metrics, labels, multiple=TIME_MULTIPLE):
     return m, lab
 
 
+def _track_runs(keys: pd.DataFrame) -> tuple[np.ndarray, np.ndarray]:
+    """(a code per row of its (sequence, subject, object) key [N], the rows where a run of one key starts)."""
+    code = pd.util.hash_pandas_object(keys, index=False).to_numpy()
+    return code, np.flatnonzero(np.concatenate([[True], code[1:] != code[:-1]]))
+
+
 def iter_track_frames(path: str | os.PathLike, columns: list[str], tracks_per_chunk: int,
                       rows_per_read: int = 65536) -> Iterable[pd.DataFrame]:
     """DataFrames of whole tracks, read with ParquetFile.iter_batches: tracks_per_chunk tracks each (the last
@@ -62,8 +68,7 @@ def iter_track_frames(path: str | os.PathLike, columns: list[str], tracks_per_ch
             df = pd.concat([pending, df], ignore_index=True)
         check_key_cells(df, str(path), first_row)  # an empty key would read as a track of its own
         keys = df[list(KEY_COLUMNS)].astype(str)
-        code = pd.util.hash_pandas_object(keys, index=False).to_numpy()
-        starts = np.flatnonzero(np.concatenate([[True], code[1:] != code[:-1]]))
+        code, starts = _track_runs(keys)
         # every track but the last is complete; the last may continue in the next record batch
         last = starts[-1]
         complete, pending = df.iloc[:last], df.iloc[last:].reset_index(drop=True)
@@ -86,7 +91,7 @@ def iter_track_frames(path: str | os.PathLike, columns: list[str], tracks_per_ch
                 buffer, count = [], 0
     if pending is not None and len(pending):
         keys = pending[list(KEY_COLUMNS)].astype(str).iloc[:1]
-        if int(pd.util.hash_pandas_object(keys, index=False).iloc[0]) in closed:
+        if int(_track_runs(keys)[0][0]) in closed:
             _not_contiguous(path, keys.iloc[0], first_row)
         buffer.append(pending)  # count < tracks_per_chunk here: the last track joins the last chunk
     if buffer:
@@ -106,8 +111,8 @@ def tracks_contiguous(path: str | os.PathLike, rows_per_read: int = 65536) -> bo
         if not set(KEY_COLUMNS) <= set(pf.schema_arrow.names):
             return True  # iter_track_frames names the missing columns
         for rb in pf.iter_batches(batch_size=rows_per_read, columns=list(KEY_COLUMNS)):
-            code = pd.util.hash_pandas_object(rb.to_pandas().astype(str), index=False).to_numpy()
-            for start in np.flatnonzero(np.concatenate([[True], code[1:] != code[:-1]])):
+            code, starts = _track_runs(rb.to_pandas().astype(str))
+            for start in starts:
                 c = int(code[start])
                 if c == current:  # the run goes on from the previous record batch
                     continue
